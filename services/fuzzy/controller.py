@@ -167,8 +167,10 @@ def _cone_one(a: float, b: float, k: float) -> tuple[float, float]:
     """Scalar :func:`kinematics._project_cone`."""
     if abs(b) <= k * abs(a):
         return a, b
-    ab = a * b
-    sigma = math.copysign(1.0, ab) if ab != 0 else (1.0 if b >= 0 else -1.0)
+    if a != 0 and b != 0:  # not sign(a * b): the product underflows to 0 for tiny a, b
+        sigma = math.copysign(1.0, a) * math.copysign(1.0, b)
+    else:
+        sigma = 1.0 if b >= 0 else -1.0
     t = (a + sigma * k * b) / (1.0 + k * k)
     return t, sigma * k * t
 
@@ -244,24 +246,27 @@ class TransitionSupervisor:
     target, and the drag |s_i| sin(e_i) stays small during mode changes.
     """
 
-    def __init__(self, robot: RobotConfig, settings: SupervisorSettings = SupervisorSettings()):
+    def __init__(self, robot: RobotConfig, settings: SupervisorSettings = SupervisorSettings(), n: int | None = None):
         self.robot = robot
         self.settings = settings
-        self.steer = np.zeros(4)
+        self.shape = (4,) if n is None else (n, 4)  # one robot, or a batch of n
+        self.steer = np.zeros(self.shape)
 
     def reset(self, steer: np.ndarray | None = None) -> None:
-        self.steer = np.zeros(4) if steer is None else np.array(steer, dtype=float)
+        self.steer = np.zeros(self.shape) if steer is None else np.array(steer, dtype=float)
 
     def step(self, target_steer: np.ndarray, target_speed: np.ndarray, dt: float,
              measured_steer: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """One control step -> (steering command, speed command) for the wheels."""
+        """One control step -> (steering command, speed command) for the wheels.
+
+        Works on one robot (4,) or a batch (N, 4); the scale is per robot.
+        """
         if measured_steer is not None:
             self.steer = np.array(measured_steer, dtype=float)
         d_t, s_t = kin.optimise_steering(target_steer, target_speed, self.steer, self.robot.steer_range)
-        err = np.abs(d_t - self.steer)
+        err = np.abs(d_t - self.steer).max(axis=-1, keepdims=True)
         lo, hi = np.radians(self.settings.align_full_deg), np.radians(self.settings.align_zero_deg)
-        scale = float(np.clip((hi - err.max()) / (hi - lo), 0.0, 1.0))
-        speed = scale * s_t
+        speed = np.clip((hi - err) / (hi - lo), 0.0, 1.0) * s_t
         # The wheels move towards the target at the steering rate during this step.
         step = self.robot.steer_rate * dt
         self.steer = self.steer + np.clip(d_t - self.steer, -step, step)
@@ -324,3 +329,39 @@ class FuzzyController:
         """Protective stop: keep the wheel angles, zero every speed."""
         steer = self.supervisor.steer.tolist()
         return WheelCommand(self.mode, dict.fromkeys(MODE_NAMES, 0.0), steer, [0.0] * 4, (0.0, 0.0, 0.0))
+
+
+class BatchFuzzyController:
+    """:class:`FuzzyController` for N robots at once (training), same rules and settings."""
+
+    def __init__(self, robot: RobotConfig, n: int, settings: ControllerSettings = ControllerSettings(),
+                 fuzzy: FuzzySettings = FuzzySettings()):
+        self.robot, self.n, self.settings = robot, n, settings
+        self.selector = ModeSelector(robot, fuzzy)
+        self.supervisor = TransitionSupervisor(robot, settings.supervisor, n)
+        self.mode = np.zeros(n, dtype=int)
+        self._dwell = np.full(n, np.inf)
+
+    def reset(self, idx: np.ndarray) -> None:
+        self.mode[idx] = int(Mode.SM)
+        self._dwell[idx] = np.inf
+        self.supervisor.steer[idx] = 0.0
+
+    def step(self, cmd: np.ndarray, dt: float, measured_steer: np.ndarray | None = None):
+        """Commands (N, 3) -> (modes (N,), degrees (N, 4), steer (N, 4), speed (N, 4))."""
+        deg = self.selector.degrees_batch(cmd)
+        best = np.argmax(deg, axis=1)
+        s = self.settings
+        self._dwell += dt
+        if s.paper_exact:
+            mode = best
+        else:
+            rows = np.arange(self.n)
+            switch = (self._dwell >= s.min_dwell) & (deg[rows, best] >= deg[rows, self.mode] + s.hysteresis)
+            mode = np.where(switch | (best == self.mode), best, self.mode)
+        self._dwell = np.where(mode != self.mode, 0.0, self._dwell)
+        self.mode = mode
+        steer, speed, _ = kin.mode_wheels(self.robot, mode, cmd)
+        if not s.paper_exact:
+            steer, speed = self.supervisor.step(steer, speed, dt, measured_steer)
+        return mode, deg, steer, speed

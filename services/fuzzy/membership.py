@@ -52,7 +52,7 @@ class Trapezoid:
         return (self.d - x) / (self.d - self.c)
 
     def batch(self, x: np.ndarray) -> np.ndarray:
-        with np.errstate(invalid="ignore", divide="ignore"):
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):  # unused branches
             rise = np.where(x <= self.a, 0.0, (x - self.a) / (self.b - self.a))
             fall = np.where(x >= self.d, 0.0, (self.d - x) / (self.d - self.c))
         return np.where(x < self.b, rise, np.where(x <= self.c, 1.0, fall))
@@ -118,9 +118,10 @@ def fuzzy_inputs_batch(cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     """Vectorised :func:`fuzzy_inputs` over commands of shape (N, 3)."""
     ax, ay, aw = np.abs(cmd[:, 0]), np.abs(cmd[:, 1]), np.abs(cmd[:, 2])
     safe_w = np.where(aw > 0.0, aw, 1.0)
-    r = np.where(aw > 0.0, ax / safe_w, INF)
+    with np.errstate(over="ignore"):  # a tiny wz gives inf, as in the scalar path
+        r = np.where(aw > 0.0, ax / safe_w, INF)
+        e = np.where(ay == 0.0, 0.0, np.where(aw > 0.0, ay / safe_w, INF))
     a = np.arctan2(ay, ax)
-    e = np.where(ay == 0.0, 0.0, np.where(aw > 0.0, ay / safe_w, INF))
     return r, a, e
 
 

@@ -1,0 +1,177 @@
+"""Bus-free core of the fuzzy service: validate inputs, pick who drives, watchdog, one tick.
+
+:class:`FuzzyNode` is everything ``services/fuzzy/service.py`` does except Zenoh:
+
+- :meth:`FuzzyNode.handle` decodes one payload of an input topic (``cmd_vel``,
+  ``teleop``, ``control``, ``wheel_state``) with the robot's :class:`Limits`; a bad
+  payload is counted by reason and dropped, never acted on.
+- :class:`CommandArbiter` picks the command that drives: while ``control`` is ``auto``
+  the newest policy ``cmd_vel``, while ``teleop`` the newest operator ``teleop``;
+  either only while *fresh* (received within ``deadline`` seconds, local monotonic
+  receive time, so no clock agreement between processes is needed). In ``teleop`` a
+  stale operator stops the robot; it is not silently handed back to the policy - that
+  takes a ``Control(mode="auto")``.
+- :meth:`FuzzyNode.tick` runs :class:`FuzzyController` on that command, or, with no
+  fresh command, the WATCHDOG's protective stop: every wheel speed 0, the wheel angles
+  kept where they are (``FuzzyController.stop``). Fresh measured wheel angles
+  (``wheel_state``) feed the transition supervisor.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+from services.common.msgs import (
+    BadMessage,
+    CmdVel,
+    Control,
+    Counters,
+    DropCounter,
+    Limits,
+    Message,
+    ModeMsg,
+    ServiceState,
+    Status,
+    WheelCmd,
+    WheelState,
+    decode,
+)
+from services.common.robot import RobotConfig
+from services.fuzzy.controller import ControllerSettings, FuzzyController
+
+log = logging.getLogger(__name__)
+
+# Input topic -> (message class, the CmdVel source it must carry).
+INPUTS: dict[str, tuple[type[Message], str | None]] = {
+    "cmd_vel": (CmdVel, "policy"),
+    "teleop": (CmdVel, "teleop"),
+    "control": (Control, None),
+    "wheel_state": (WheelState, None),
+}
+
+
+class CommandArbiter:
+    """The newest command of each source and the control mode; picks the fresh one that drives."""
+
+    def __init__(self, deadline: float):
+        self.deadline = deadline  # [s]
+        self.control = "auto"
+        self._latest: dict[str, tuple[CmdVel, float]] = {}
+
+    def offer(self, cmd: CmdVel, received: float) -> None:
+        self._latest[cmd.source] = (cmd, received)
+
+    def set_control(self, mode: str) -> None:
+        self.control = mode
+
+    def select(self, now: float) -> CmdVel | None:
+        """The command to drive with now, or None (watchdog: nothing fresh from the active source)."""
+        hit = self._latest.get("teleop" if self.control == "teleop" else "policy")
+        if hit is None or now - hit[1] > self.deadline:
+            return None
+        return hit[0]
+
+
+@dataclass(frozen=True)
+class TickOutput:
+    """What one tick publishes."""
+
+    wheel: WheelCmd
+    mode: ModeMsg
+    stopped: bool  # protective stop (no fresh command)
+
+
+class FuzzyNode:
+    """Fuzzy controller + arbiter + watchdog + counters, driven by ``handle`` and ``tick``."""
+
+    def __init__(self, robot: RobotConfig, deadline: float, rate_hz: float,
+                 settings: ControllerSettings = ControllerSettings()):
+        self.robot = robot
+        self.deadline = deadline  # [s]
+        self.period = 1.0 / rate_hz  # [s]
+        self.limits = Limits.from_robot(robot)
+        self.controller = FuzzyController(robot, settings)
+        self.arbiter = CommandArbiter(deadline)
+        self.counters = Counters()
+        self.drops = DropCounter()
+        self.stopped = True  # no command yet: start in protective stop
+        self.active_source = "none"
+        self._wheel_state: tuple[WheelState, float] | None = None
+        self._last_tick: float | None = None
+
+    # ---- inputs ------------------------------------------------------------------
+    def handle(self, topic: str, payload: bytes, received: float) -> Message | None:
+        """Validate and take one input payload; return the message, or None if dropped."""
+        cls, source = INPUTS[topic]
+        try:
+            msg = decode(cls, payload, limits=self.limits)
+            if source is not None and msg.source != source:
+                raise BadMessage("source", f"{topic} carries source {msg.source!r}, expected {source!r}")
+        except BadMessage as exc:
+            self._drop(topic, exc)
+            return None
+        self.counters.add(f"received.{topic}")
+        if isinstance(msg, CmdVel):
+            self.arbiter.offer(msg, received)
+        elif isinstance(msg, Control):
+            if msg.mode != self.arbiter.control:
+                log.info("control: %s -> %s", self.arbiter.control, msg.mode)
+            self.arbiter.set_control(msg.mode)
+        else:
+            self._wheel_state = (msg, received)
+        return msg
+
+    def _drop(self, topic: str, exc: BadMessage) -> None:
+        first = self.drops.get(exc.reason) == 0
+        self.drops.drop(exc)
+        (log.warning if first else log.debug)("dropped a %s message: %s", topic, exc)
+
+    # ---- control step ------------------------------------------------------------
+    def tick(self, now: float, stamp: float) -> TickOutput:
+        """One control step at monotonic time ``now`` [s]; ``stamp`` [s] goes on the outputs."""
+        dt = self.period if self._last_tick is None else min(max(now - self._last_tick, 0.0), 5 * self.period)
+        self._last_tick = now
+        cmd = self.arbiter.select(now)
+        if cmd is None:
+            if not self.stopped:
+                self.counters.add("watchdog_stops")
+                log.warning("watchdog: no fresh %s command for %.0f ms, protective stop",
+                            self.arbiter.control, self.deadline * 1e3)
+            self.stopped, self.active_source = True, "none"
+            self.counters.add("ticks")
+            return self.stop_output(stamp)
+        measured = None
+        if self._wheel_state is not None and now - self._wheel_state[1] <= self.deadline:
+            measured = list(self._wheel_state[0].steer)
+        switches = self.controller.switches
+        out = self.controller.step(cmd.vx, cmd.vy, cmd.wz, dt, measured)
+        self.counters.add("mode_switches", self.controller.switches - switches)
+        self.counters.add("ticks")
+        self.stopped, self.active_source = False, cmd.source
+        mode = out.mode.name
+        return TickOutput(WheelCmd(stamp, out.steer, out.speed, mode, cmd.source),
+                          ModeMsg(stamp, mode, out.memberships), False)
+
+    def stop_output(self, stamp: float) -> TickOutput:
+        """Protective stop: every wheel speed 0, the wheel angles kept (no state change)."""
+        out = self.controller.stop()
+        mode = out.mode.name
+        return TickOutput(WheelCmd(stamp, out.steer, out.speed, mode, "watchdog"),
+                          ModeMsg(stamp, mode, out.memberships), True)
+
+    # ---- health ------------------------------------------------------------------
+    @property
+    def state(self) -> ServiceState:
+        return "protective_stop" if self.stopped else "running"
+
+    def status(self, stamp: float, state: ServiceState | None = None,
+               params: dict[str, bool | int | float | str] | None = None) -> Status:
+        """The service's :class:`Status`: counters (received.*, dropped.*, published.*, ...)."""
+        counters = self.counters.snapshot()
+        drops = self.drops.snapshot()
+        counters.update({f"dropped.{k}": v for k, v in drops.items()})
+        counters["dropped"] = sum(drops.values())
+        detail = (f"control={self.arbiter.control} driving={self.active_source} "
+                  f"mode={self.controller.mode.name}")
+        return Status(stamp, "fuzzy", state or self.state, counters, detail, dict(params or {}))

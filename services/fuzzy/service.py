@@ -1,0 +1,212 @@
+"""`python -m services.fuzzy`: the fuzzy mode controller as a bus service.
+
+A thin process around :class:`services.fuzzy.node.FuzzyNode` (and so
+:class:`services.fuzzy.controller.FuzzyController`), for robot ``<robot>``:
+
+==============  ===================================  ==========================================
+subscribes      swervenav/<robot>/cmd_vel            CmdVel (source policy)
+                swervenav/<robot>/teleop             CmdVel (source teleop)
+                swervenav/<robot>/control            Control: auto | teleop
+                swervenav/<robot>/wheel_state        WheelState (measured angles, optional)
+publishes       swervenav/<robot>/wheel_cmd          WheelCmd, every tick (``--rate-hz``)
+                swervenav/<robot>/mode               ModeMsg, every tick
+queryable       swervenav/<robot>/status/fuzzy       Status: counters and parameters
+liveliness      swervenav/alive/fuzzy/<robot>        while the service runs
+==============  ===================================  ==========================================
+
+Zenoh callbacks only copy the payload and its receive time into a bounded queue (full:
+counted as ``dropped.queue_full``); the loop drains it, validates, and ticks. With no
+fresh command for ``--deadline-ms`` the watchdog publishes zero wheel speeds with the
+wheel angles kept; on exit the service publishes one last protective stop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from functools import partial
+
+import zenoh
+
+from services.common import msgs
+from services.common.bus import BusConfig, BusConfigError, add_bus_args, bus_from_args, open_session
+from services.common.msgs import ServiceState, alive_key, encode, key, status_key
+from services.common.robot import ConfigError, RobotConfig
+from services.fuzzy.node import INPUTS, FuzzyNode, TickOutput
+
+log = logging.getLogger(__name__)
+
+SERVICE = "fuzzy"
+INBOX_SIZE = 256  # queued input samples between two ticks
+
+
+@dataclass(frozen=True)
+class FuzzyServiceConfig:
+    """Options of the fuzzy service (``--help`` lists them with units)."""
+
+    robot_id: str = "0"  # which robot's keys to serve
+    deadline_ms: float = 300.0  # [ms] a command older than this triggers the protective stop
+    rate_hz: float = 50.0  # [Hz] control loop and publishing rate
+    robot: str | None = None  # robot config file (YAML/TOML); None: the shipped robot
+    bus: BusConfig = field(default_factory=BusConfig)
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return value
+
+
+def _robot_id(text: str) -> str:
+    try:
+        return msgs.check_robot_id(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = FuzzyServiceConfig()
+    p = argparse.ArgumentParser(
+        prog="python -m services.fuzzy",
+        description="Fuzzy mode controller service: cmd_vel/teleop -> wheel_cmd + mode, "
+        "with a watchdog protective stop.",
+    )
+    p.add_argument("--robot-id", type=_robot_id, default=d.robot_id,
+                   help=f"robot id in the key expressions (default: {d.robot_id})")
+    p.add_argument("--deadline-ms", type=_positive, default=d.deadline_ms,
+                   help=f"[ms] command freshness deadline before the protective stop (default: {d.deadline_ms:g})")
+    p.add_argument("--rate-hz", type=_positive, default=d.rate_hz,
+                   help=f"[Hz] control loop rate (default: {d.rate_hz:g})")
+    p.add_argument("--robot", default=None, metavar="FILE",
+                   help="robot config file, YAML or TOML (default: the shipped robot)")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_bus_args(p)
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> FuzzyServiceConfig:
+    return FuzzyServiceConfig(args.robot_id, args.deadline_ms, args.rate_hz, args.robot, bus_from_args(args))
+
+
+class FuzzyService:
+    """The node, its inbox and the bus handles of one running service."""
+
+    def __init__(self, config: FuzzyServiceConfig, robot: RobotConfig):
+        self.config = config
+        self.robot = robot
+        self.node = FuzzyNode(robot, config.deadline_ms / 1e3, config.rate_hz)
+        self.inbox: queue.Queue[tuple[str, bytes, float]] = queue.Queue(INBOX_SIZE)
+        self.state: ServiceState = "starting"
+        self.params: dict[str, bool | int | float | str] = {
+            "robot_id": config.robot_id,
+            "deadline_ms": float(config.deadline_ms),
+            "rate_hz": float(config.rate_hz),
+            "robot": robot.name,
+            "inbox_size": INBOX_SIZE,
+        }
+
+    # ---- Zenoh callbacks (Zenoh's threads: copy and return) -----------------------
+    def on_sample(self, topic: str, sample: zenoh.Sample) -> None:
+        try:
+            self.inbox.put_nowait((topic, sample.payload.to_bytes(), time.monotonic()))
+        except queue.Full:
+            self.node.drops.drop("queue_full")
+
+    def on_query(self, query: zenoh.Query) -> None:
+        status = self.node.status(time.time(), self.state, self.params)
+        query.reply(status_key(self.config.robot_id, SERVICE), encode(status))
+
+    # ---- loop --------------------------------------------------------------------
+    def drain(self) -> None:
+        for _ in range(INBOX_SIZE):
+            try:
+                topic, payload, received = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+            self.node.handle(topic, payload, received)
+
+    def serve(self, session: zenoh.Session, stop_event: threading.Event) -> None:
+        robot_id = self.config.robot_id
+        publishers = {t: session.declare_publisher(key(robot_id, t)) for t in ("wheel_cmd", "mode")}
+        # Held until the session closes (a dropped handle may undeclare its entity).
+        handles: list[object] = [
+            session.declare_subscriber(key(robot_id, topic), partial(self.on_sample, topic))
+            for topic in INPUTS
+        ]
+        handles.append(session.declare_queryable(status_key(robot_id, SERVICE), self.on_query))
+        handles.append(session.liveliness().declare_token(alive_key(SERVICE, robot_id)))
+        log.info("fuzzy service for robot %s: %s", robot_id, self.params)
+
+        def publish(out: TickOutput) -> None:
+            publishers["wheel_cmd"].put(encode(out.wheel))
+            publishers["mode"].put(encode(out.mode))
+            self.node.counters.add("published.wheel_cmd")
+            self.node.counters.add("published.mode")
+
+        period = self.node.period
+        next_tick = time.monotonic()
+        try:
+            while not stop_event.is_set():
+                self.drain()
+                out = self.node.tick(time.monotonic(), time.time())
+                self.state = self.node.state
+                publish(out)
+                next_tick += period
+                now = time.monotonic()
+                if next_tick < now:  # overran: skip the missed ticks, do not burst
+                    next_tick = now
+                stop_event.wait(next_tick - now)
+        finally:
+            self.state = "stopping"
+            publish(self.node.stop_output(time.time()))  # a last protective stop
+            log.info("fuzzy service for robot %s stopped: %s", robot_id, self.node.counters.snapshot())
+
+
+def run(config: FuzzyServiceConfig, stop_event: threading.Event) -> None:
+    """Open the session and serve until ``stop_event`` is set (raises ConfigError, ZError)."""
+    robot = RobotConfig.load(config.robot)
+    service = FuzzyService(config, robot)
+    with open_session(config.bus) as session:
+        service.serve(session, stop_event)
+
+
+def main(argv: list[str] | None = None, stop_event: threading.Event | None = None) -> int:
+    """Run the service; set ``stop_event`` (or SIGINT/SIGTERM) to stop it."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        config = config_from_args(args)
+    except BusConfigError as exc:
+        parser.error(str(exc))
+    if config.deadline_ms < 1e3 / config.rate_hz:
+        parser.error(f"--deadline-ms {config.deadline_ms:g} is shorter than one tick "
+                     f"({1e3 / config.rate_hz:g} ms at --rate-hz {config.rate_hz:g})")
+    stop_event = stop_event if stop_event is not None else threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop_event.set())
+    log.debug("config: %s", asdict(config))
+    try:
+        run(config, stop_event)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except zenoh.ZError as exc:
+        print(f"error: zenoh: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,81 @@
+"""`swervenav train` and `swervenav ablation`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train the SAC policy on random layouts",
+                       description="Train SAC (hierarchical: SAC -> fuzzy; pure: SAC -> 8 wheel commands) on the "
+                       "procedural layout generator. Ctrl-C keeps a usable checkpoint; --resume DIR continues.")
+    p.add_argument("--mode", choices=("hierarchical", "pure"), default="hierarchical")
+    p.add_argument("--episodes", type=int, default=None, help="episodes to train for (default 2000)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="runs/train", help="output directory")
+    p.add_argument("--envs", type=int, default=None, help="parallel episodes (default 8)")
+    p.add_argument("--updates-per-step", type=int, default=None, help="SAC updates per vectorised step")
+    p.add_argument("--time-limit", type=float, default=None, help="stop after this many minutes")
+    p.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_train)
+
+    a = sub.add_parser("ablation", help="hierarchical vs pure DRL, same settings and seeds",
+                       description="Train both variants for every seed and write one figure and a table.")
+    a.add_argument("--episodes", type=int, default=600)
+    a.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
+    a.add_argument("--out", default="runs/ablation")
+    a.add_argument("--time-limit", type=float, default=0.0, help="minutes per run (0 = no limit)")
+    a.add_argument("--no-progress", action="store_true")
+    a.set_defaults(func=run_ablation)
+
+
+def _positive(name: str, v: int | float | None) -> None:
+    if v is not None and v <= 0:
+        raise SystemExit(f"error: --{name} must be > 0, got {v}")
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from services.policy.train import Trainer, TrainConfig
+
+    for name in ("episodes", "envs", "updates_per_step", "time_limit"):
+        _positive(name.replace("_", "-"), getattr(args, name))
+    if args.resume:
+        cfg_file = Path(args.resume) / "config.json"
+        if not cfg_file.is_file():
+            print(f"error: {cfg_file}: no run to resume", file=sys.stderr)
+            return 2
+        cfg = TrainConfig.from_dict(json.loads(cfg_file.read_text()))
+        out, resume = Path(args.resume), True
+    else:
+        cfg, out, resume = TrainConfig(mode=args.mode, seed=args.seed), Path(args.out), False
+    if args.episodes is not None:
+        cfg.episodes = args.episodes
+    if args.envs is not None and not resume:
+        cfg.envs = args.envs
+    if args.updates_per_step is not None:
+        cfg.updates_per_step = args.updates_per_step
+    if args.time_limit is not None:
+        cfg.time_limit_min = args.time_limit
+    trainer = Trainer(cfg, out, resume=resume, progress=not args.no_progress)
+    summary = trainer.run()
+    print(json.dumps(summary))
+    print(f"policy: {out / 'policy.pt'}  curves: {out / 'curves.png'}  metrics: {out / 'metrics.csv'}")
+    return 130 if summary["interrupted"] else 0
+
+
+def run_ablation(args: argparse.Namespace) -> int:
+    from services.policy.ablation import run_ablation as run
+
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        print(f"error: --seeds must be comma-separated integers, got {args.seeds!r}", file=sys.stderr)
+        return 2
+    _positive("episodes", args.episodes)
+    table = run(args.episodes, seeds, Path(args.out), args.time_limit, progress=not args.no_progress)
+    print(table)
+    return 0

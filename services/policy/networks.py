@@ -1,0 +1,129 @@
+"""SAC networks and the deployable policy (no training code needed to run it).
+
+Actor: s -> 512 -> 512 (ReLU) -> mean m(s) and standard deviation
+sigma(s) = softplus(.) + sigma_min; a sampled action is squashed,
+
+    u ~ N(m, sigma),   a = tanh(u),
+    log pi(a|s) = log N(u; m, sigma) - sum_i log(1 - tanh(u_i)^2),
+
+with log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)) for numerical stability.
+The deterministic deployment action is tanh(m(s)).
+
+Critic: Q(s, a): (s, a) -> 512 -> 512 (ReLU) -> 1; SAC uses two (twin) and their
+targets.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+SIGMA_MIN = 1e-4
+LOG2 = math.log(2.0)
+
+
+def mlp(inp: int, hidden: int, layers: int = 2) -> nn.Sequential:
+    mods: list[nn.Module] = []
+    for i in range(layers):
+        mods += [nn.Linear(inp if i == 0 else hidden, hidden), nn.ReLU()]
+    return nn.Sequential(*mods)
+
+
+class Actor(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512):
+        super().__init__()
+        self.body = mlp(obs_dim, hidden)
+        self.mean = nn.Linear(hidden, act_dim)
+        self.std = nn.Linear(hidden, act_dim)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(pre-tanh mean, standard deviation)."""
+        h = self.body(obs)
+        return self.mean(h), F.softplus(self.std(h)) + SIGMA_MIN
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised squashed sample a in (-1, 1) and its log-probability (B,)."""
+        mu, std = self(obs)
+        u = mu + std * torch.randn_like(mu)
+        return squash(u, mu, std)
+
+    @torch.no_grad()
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self(obs)[0])
+
+
+def squash(u: torch.Tensor, mu: torch.Tensor, std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """tanh squashing of u ~ N(mu, std) with the log-probability correction."""
+    log_n = -0.5 * ((u - mu) / std) ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)
+    log_det = 2.0 * (LOG2 - u - F.softplus(-2.0 * u))
+    return torch.tanh(u), (log_n - log_det).sum(-1)
+
+
+class Critic(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512):
+        super().__init__()
+        self.body = mlp(obs_dim + act_dim, hidden)
+        self.out = nn.Linear(hidden, 1)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return self.out(self.body(torch.cat([obs, act], dim=-1))).squeeze(-1)
+
+
+class PolicyError(RuntimeError):
+    """A policy checkpoint is missing, corrupt or does not fit."""
+
+
+class Policy:
+    """Deterministic deployed actor: observation (41,) -> action in [-1, 1]^A.
+
+    Loads ``policy.pt`` (the actor's state dict) and ``policy.json`` (its shape and
+    action mode) from a directory, runs on the CPU with torch's inference mode.
+    """
+
+    def __init__(self, actor: Actor, meta: dict):
+        self.actor = actor.eval()
+        self.meta = meta
+        self.action_mode = meta.get("action_mode", "hierarchical")
+        self.obs_dim = int(meta["obs_dim"])
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Policy":
+        path = Path(path)
+        pt = path / "policy.pt" if path.is_dir() else path
+        meta_file = pt.with_suffix(".json")
+        if not pt.is_file():
+            raise PolicyError(f"{pt}: policy checkpoint not found")
+        if not meta_file.is_file():
+            raise PolicyError(f"{meta_file}: policy metadata not found")
+        try:
+            meta = json.loads(meta_file.read_text())
+            actor = Actor(int(meta["obs_dim"]), int(meta["act_dim"]), int(meta.get("hidden", 512)))
+            state = torch.load(pt, map_location="cpu", weights_only=True)
+            actor.load_state_dict(state)
+        except (json.JSONDecodeError, KeyError, ValueError) as exc:
+            raise PolicyError(f"{meta_file}: bad policy metadata: {exc}") from exc
+        except Exception as exc:  # torch raises many types on corrupt files
+            raise PolicyError(f"{pt}: corrupt policy checkpoint: {type(exc).__name__}: {exc}") from exc
+        return cls(actor, meta)
+
+    def save(self, directory: str | Path) -> Path:
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        torch.save(self.actor.state_dict(), directory / "policy.pt")
+        (directory / "policy.json").write_text(json.dumps(self.meta, indent=2))
+        return directory / "policy.pt"
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic action for one (41,) or a batch (N, 41) of observations."""
+        x = np.asarray(obs, dtype=np.float32)
+        if x.shape[-1] != self.obs_dim or not np.all(np.isfinite(x)):
+            raise ValueError(f"observation must be finite with {self.obs_dim} values, got shape {x.shape}")
+        with torch.inference_mode():
+            a = torch.tanh(self.actor(torch.from_numpy(x))[0])
+        return a.numpy()

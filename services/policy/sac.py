@@ -1,0 +1,175 @@
+"""Soft Actor-Critic (Haarnoja et al. 2018, with automatic entropy tuning), as the method uses it.
+
+For a batch (s, a, r, s', done) and temperature alpha = exp(log_alpha):
+
+    y      = r + gamma (1 - done) [ min_j Q'_j(s', a') - alpha log pi(a'|s') ],  a' ~ pi(.|s')
+    L_Q    = sum_j mean (Q_j(s, a) - y)^2
+    L_pi   = mean [ alpha log pi(a~|s) - min_j Q_j(s, a~) ],                 a~ ~ pi(.|s)
+    L_alpha = mean [ -log_alpha (log pi(a~|s) + H_target) ],  H_target = -dim(A)
+    Q'_j  <- tau Q_j + (1 - tau) Q'_j
+
+Every hyperparameter lives in :class:`SACConfig` with the method's defaults.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from services.policy.networks import Actor, Critic
+
+
+@dataclass
+class SACConfig:
+    hidden: int = 512  # units in each of the 2 hidden layers
+    gamma: float = 0.99  # discount
+    tau: float = 0.005  # target smoothing coefficient
+    lr_actor: float = 3e-4  # actor learning rate
+    lr_critic: float = 3e-4  # critic learning rate
+    lr_alpha: float = 3e-4  # temperature learning rate
+    batch_size: int = 128  # minibatch size
+    buffer_size: int = 500_000  # replay capacity (preallocated)
+    init_alpha: float = 0.2  # initial entropy temperature
+    autotune: bool = True  # automatic entropy tuning
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class ReplayBuffer:
+    """Ring buffer in preallocated tensors (no Python lists)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int):
+        self.capacity = capacity
+        self.obs = torch.zeros((capacity, obs_dim))
+        self.next_obs = torch.zeros((capacity, obs_dim))
+        self.act = torch.zeros((capacity, act_dim))
+        self.rew = torch.zeros(capacity)
+        self.done = torch.zeros(capacity)
+        self.pos = 0
+        self.full = False
+
+    def __len__(self) -> int:
+        return self.capacity if self.full else self.pos
+
+    def add(self, obs, act, rew, next_obs, done) -> None:
+        """Add a batch of transitions (N, .) (numpy or torch)."""
+        n = len(rew)
+        idx = (torch.arange(n) + self.pos) % self.capacity
+        self.obs[idx] = torch.as_tensor(obs, dtype=torch.float32)
+        self.act[idx] = torch.as_tensor(act, dtype=torch.float32)
+        self.rew[idx] = torch.as_tensor(rew, dtype=torch.float32)
+        self.next_obs[idx] = torch.as_tensor(next_obs, dtype=torch.float32)
+        self.done[idx] = torch.as_tensor(done, dtype=torch.float32)
+        self.full = self.full or self.pos + n >= self.capacity
+        self.pos = (self.pos + n) % self.capacity
+
+    def sample(self, batch: int, generator: torch.Generator | None = None):
+        idx = torch.randint(0, len(self), (batch,), generator=generator)
+        return self.obs[idx], self.act[idx], self.rew[idx], self.next_obs[idx], self.done[idx]
+
+    def state_dict(self) -> dict:
+        n = len(self)
+        return {"obs": self.obs[:n].clone(), "act": self.act[:n].clone(), "rew": self.rew[:n].clone(),
+                "next_obs": self.next_obs[:n].clone(), "done": self.done[:n].clone(), "pos": self.pos,
+                "full": self.full}
+
+    def load_state_dict(self, d: dict) -> None:
+        n = len(d["rew"])
+        for k in ("obs", "act", "rew", "next_obs", "done"):
+            getattr(self, k)[:n] = d[k]
+        self.pos, self.full = int(d["pos"]), bool(d["full"])
+
+
+def critic_loss(q1: nn.Module, q2: nn.Module, q1_t: nn.Module, q2_t: nn.Module, actor: Actor, alpha: torch.Tensor,
+                gamma: float, obs, act, rew, next_obs, done) -> tuple[torch.Tensor, torch.Tensor]:
+    """(L_Q, mean Q estimate) - the soft Bellman target uses the twin minimum."""
+    with torch.no_grad():
+        a2, logp2 = actor.sample(next_obs)
+        q_next = torch.min(q1_t(next_obs, a2), q2_t(next_obs, a2)) - alpha * logp2
+        y = rew + gamma * (1.0 - done) * q_next
+    p1, p2 = q1(obs, act), q2(obs, act)
+    return F.mse_loss(p1, y) + F.mse_loss(p2, y), p1.detach().mean()
+
+
+def actor_loss(q1: nn.Module, q2: nn.Module, actor: Actor, alpha: torch.Tensor, obs) -> tuple[torch.Tensor, torch.Tensor]:
+    """(L_pi, log pi of the sampled actions)."""
+    a, logp = actor.sample(obs)
+    q = torch.min(q1(obs, a), q2(obs, a))
+    return (alpha * logp - q).mean(), logp
+
+
+def alpha_loss(log_alpha: torch.Tensor, logp: torch.Tensor, target_entropy: float) -> torch.Tensor:
+    return (-log_alpha * (logp.detach() + target_entropy)).mean()
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """theta' <- tau theta + (1 - tau) theta'."""
+    for t, s in zip(target.parameters(), source.parameters()):
+        t.mul_(1.0 - tau).add_(s, alpha=tau)
+
+
+class SAC:
+    """Actor, twin critics with targets, temperature, and their optimisers."""
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig = SACConfig()):
+        self.cfg = cfg
+        self.actor = Actor(obs_dim, act_dim, cfg.hidden)
+        self.q1, self.q2 = Critic(obs_dim, act_dim, cfg.hidden), Critic(obs_dim, act_dim, cfg.hidden)
+        self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
+        for p in (*self.q1_t.parameters(), *self.q2_t.parameters()):
+            p.requires_grad_(False)
+        self.log_alpha = torch.tensor(float(torch.log(torch.tensor(cfg.init_alpha))), requires_grad=True)
+        self.target_entropy = -float(act_dim)
+        self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor)
+        self.opt_critic = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=cfg.lr_critic)
+        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr_alpha)
+        self.updates = 0
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        return self.log_alpha.exp().detach()
+
+    def update(self, batch) -> dict[str, float]:
+        obs, act, rew, next_obs, done = batch
+        lq, q_mean = critic_loss(self.q1, self.q2, self.q1_t, self.q2_t, self.actor, self.alpha,
+                                 self.cfg.gamma, obs, act, rew, next_obs, done)
+        self.opt_critic.zero_grad(set_to_none=True)
+        lq.backward()
+        self.opt_critic.step()
+        lpi, logp = actor_loss(self.q1, self.q2, self.actor, self.alpha, obs)
+        self.opt_actor.zero_grad(set_to_none=True)
+        lpi.backward()
+        self.opt_actor.step()
+        la = torch.tensor(0.0)
+        if self.cfg.autotune:
+            la = alpha_loss(self.log_alpha, logp, self.target_entropy)
+            self.opt_alpha.zero_grad(set_to_none=True)
+            la.backward()
+            self.opt_alpha.step()
+        soft_update(self.q1_t, self.q1, self.cfg.tau)
+        soft_update(self.q2_t, self.q2, self.cfg.tau)
+        self.updates += 1
+        return {"loss_q": lq.item(), "loss_pi": lpi.item(), "loss_alpha": la.item(), "q": q_mean.item(),
+                "alpha": self.alpha.item(), "entropy": -logp.detach().mean().item()}
+
+    def state_dict(self) -> dict:
+        return {"actor": self.actor.state_dict(), "q1": self.q1.state_dict(), "q2": self.q2.state_dict(),
+                "q1_t": self.q1_t.state_dict(), "q2_t": self.q2_t.state_dict(), "log_alpha": self.log_alpha.detach(),
+                "opt_actor": self.opt_actor.state_dict(), "opt_critic": self.opt_critic.state_dict(),
+                "opt_alpha": self.opt_alpha.state_dict(), "updates": self.updates}
+
+    def load_state_dict(self, d: dict) -> None:
+        for k in ("actor", "q1", "q2", "q1_t", "q2_t"):
+            getattr(self, k).load_state_dict(d[k])
+        with torch.no_grad():
+            self.log_alpha.copy_(d["log_alpha"])
+        self.opt_actor.load_state_dict(d["opt_actor"])
+        self.opt_critic.load_state_dict(d["opt_critic"])
+        self.opt_alpha.load_state_dict(d["opt_alpha"])
+        self.updates = int(d["updates"])

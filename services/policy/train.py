@@ -1,0 +1,285 @@
+"""Train the SAC navigation policy on procedural layouts (fast vectorised backend).
+
+Reads top to bottom: settings, environment, agent, the loop, the artefacts.
+
+Budget (documented trade): one SAC update at 2x512 / batch 128 costs ~20 ms on the
+2-core reference machine, so the paper's one update per env step over 200k steps is
+over an hour. We run ``envs`` episodes in parallel on the numpy backend (~0.3 ms per
+env step) and do ``updates_per_step`` gradient updates per vectorised step, i.e. an
+update-to-data ratio of updates_per_step / envs (default 1/4): the replay buffer fills
+4x faster than with one env while every update still sees fresh data, which
+converges in far less wall time than UTD 1 (see the README's training section).
+
+S1, S2 and S3 are evaluation-only: training draws every episode from a pool of
+:func:`services.sim.layouts.random_layout` floors (``train_scenarios`` in the saved
+config says so).
+
+Artefacts in ``--out``: ``config.json``, ``metrics.csv`` (one row per episode),
+``tb/`` (TensorBoard), ``checkpoint.pt`` (everything, for ``--resume``),
+``policy.pt`` + ``policy.json`` (the deployable actor) and ``curves.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import signal
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.policy.networks import Policy
+from services.policy.sac import SAC, ReplayBuffer, SACConfig
+from services.sim.env import FastVecNav, PoolConfig, layout_pool
+from services.sim.observation import TaskConfig
+
+METRIC_FIELDS = ("episode", "env_steps", "updates", "wall_s", "return", "success", "collision", "length",
+                 "drag", "jerk", "q", "alpha", "entropy", "mode_SM", "mode_OM", "mode_LM", "mode_RM")
+
+
+@dataclass
+class TrainConfig:
+    mode: str = "hierarchical"  # hierarchical (SAC -> fuzzy) or pure (SAC -> 8 wheel commands)
+    episodes: int = 2000  # episodes to train for
+    seed: int = 0  # seed of everything
+    envs: int = 8  # parallel episodes on the fast backend
+    updates_per_step: int = 2  # gradient updates per vectorised env step
+    learning_starts: int = 4000  # random-action transitions before learning
+    max_steps: int = 100  # steps per episode (10 Hz)
+    threads: int = 2  # torch threads
+    layouts: int = 256  # random layouts in the training pool
+    tasks_per_layout: int = 8  # tasks per layout
+    min_dist: float = 1.5  # [m] shortest start-goal distance
+    max_dist: float = 5.0  # [m] longest start-goal distance
+    difficulty: float = 1.0  # obstacle density of the random layouts in [0, 1]
+    checkpoint_every: int = 200  # episodes between checkpoints
+    time_limit_min: float = 0.0  # stop after this many minutes (0 = no limit)
+    sac: SACConfig = field(default_factory=SACConfig)
+    train_scenarios: str = "random procedural layouts only (S1, S2, S3 are held out for evaluation)"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        d = dict(d)
+        sac = SACConfig(**d.pop("sac", {}))
+        known = {f.name for f in fields(cls)}
+        return cls(sac=sac, **{k: v for k, v in d.items() if k in known})
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, out: str | Path, resume: bool = False, progress: bool = True):
+        self.cfg, self.out, self.progress = cfg, Path(out), progress
+        self.out.mkdir(parents=True, exist_ok=True)
+        torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        self.task_cfg = TaskConfig(max_steps=cfg.max_steps)
+        pool = layout_pool(_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
+                                                         cfg.seed, cfg.difficulty), progress=progress)
+        self.env = FastVecNav(cfg.envs, cfg.mode, pool=pool, task_config=self.task_cfg, seed=cfg.seed)
+        self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac)
+        self.buffer = ReplayBuffer(self.env.obs_dim, self.env.act_dim, cfg.sac.buffer_size)
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.episode = 0
+        self.env_steps = 0
+        self.wall0 = 0.0
+        self.last_stats: dict[str, float] = {"q": math.nan, "alpha": cfg.sac.init_alpha, "entropy": math.nan}
+        if resume:
+            self._load()
+        (self.out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+
+    # ---- artefacts -------------------------------------------------------------------
+    def policy(self) -> Policy:
+        meta = {"obs_dim": self.env.obs_dim, "act_dim": self.env.act_dim, "hidden": self.cfg.sac.hidden,
+                "action_mode": self.cfg.mode, "episodes": self.episode, "env_steps": self.env_steps,
+                "updates": self.agent.updates, "seed": self.cfg.seed}
+        return Policy(self.agent.actor, meta)
+
+    def save(self) -> None:
+        tmp = self.out / "checkpoint.pt.tmp"
+        torch.save({"agent": self.agent.state_dict(), "buffer": self.buffer.state_dict(), "episode": self.episode,
+                    "env_steps": self.env_steps, "wall": self._wall()}, tmp)
+        tmp.replace(self.out / "checkpoint.pt")  # atomic: a Ctrl-C never leaves half a file
+        self.policy().save(self.out)
+
+    def _load(self) -> None:
+        ck = self.out / "checkpoint.pt"
+        if not ck.is_file():
+            raise FileNotFoundError(f"{ck}: no checkpoint to resume from")
+        d = torch.load(ck, map_location="cpu", weights_only=False)
+        self.agent.load_state_dict(d["agent"])
+        self.buffer.load_state_dict(d["buffer"])
+        self.episode, self.env_steps, self.wall0 = int(d["episode"]), int(d["env_steps"]), float(d["wall"])
+
+    def _wall(self) -> float:
+        return self.wall0 + time.perf_counter() - self._t0
+
+    # ---- the loop ----------------------------------------------------------------------
+    def run(self) -> dict:
+        cfg = self.cfg
+        self._t0 = time.perf_counter()
+        n = cfg.envs
+        csv_path = self.out / "metrics.csv"
+        new_file = not csv_path.exists() or self.episode == 0
+        fcsv = csv_path.open("w" if new_file else "a", newline="")
+        writer = csv.DictWriter(fcsv, fieldnames=METRIC_FIELDS)
+        if new_file:
+            writer.writeheader()
+        tb = _tensorboard(self.out / "tb")
+        ep_ret, ep_len = np.zeros(n), np.zeros(n, dtype=int)
+        ep_drag, ep_jerk = np.zeros(n), np.zeros(n)
+        ep_modes = np.zeros((n, 4))
+        prev_acc = np.zeros((n, 2))
+        recent = deque(maxlen=100)
+        bar = _progress(cfg.episodes, self.episode, self.progress)
+        obs = self.env.reset()
+        steps0 = self.env_steps
+        interrupted = False
+        old_handler = signal.getsignal(signal.SIGINT)
+        try:
+            while self.episode < cfg.episodes:
+                if cfg.time_limit_min and self._wall() > cfg.time_limit_min * 60:
+                    break
+                if len(self.buffer) < cfg.learning_starts:
+                    act = self.rng.uniform(-1, 1, (n, self.env.act_dim)).astype(np.float32)
+                else:
+                    with torch.no_grad():
+                        act = self.agent.actor.sample(torch.from_numpy(obs))[0].numpy()
+                next_obs, rew, term, trunc, info = self.env.step(act)
+                done = term | trunc
+                real_next = np.where(done[:, None], info["final_obs"], next_obs)
+                self.buffer.add(obs, act, rew, real_next, term.astype(np.float32))
+                obs = next_obs
+                self.env_steps += n
+                ep_ret += rew
+                ep_len += 1
+                ep_drag += info["drag"]
+                ep_jerk += np.linalg.norm(info["accel"] - prev_acc, axis=1) / self.task_cfg.dt
+                prev_acc = np.where(done[:, None], 0.0, info["accel"])
+                modes = info["mode"]
+                ok = modes >= 0
+                ep_modes[ok, modes[ok]] += 1
+                if len(self.buffer) >= cfg.learning_starts:
+                    for _ in range(cfg.updates_per_step):
+                        self.last_stats = self.agent.update(self.buffer.sample(cfg.sac.batch_size, self.gen))
+                for i in np.flatnonzero(done):
+                    self.episode += 1
+                    row = self._row(i, ep_ret, ep_len, ep_drag, ep_jerk, ep_modes, info)
+                    writer.writerow(row)
+                    fcsv.flush()
+                    recent.append(row["success"])
+                    for k in ("return", "success", "drag", "jerk", "q", "alpha"):
+                        tb.add_scalar(f"episode/{k}", row[k], self.episode)
+                    ep_ret[i], ep_len[i], ep_drag[i], ep_jerk[i], ep_modes[i] = 0, 0, 0, 0, 0
+                    bar.update(1)
+                    elapsed = max(time.perf_counter() - self._t0, 1e-9)
+                    bar.set_postfix(ret=f"{row['return']:.1f}", sr100=f"{np.mean(recent):.2f}",
+                                    sps=f"{(self.env_steps - steps0) / elapsed:.0f}")
+                    if self.episode % cfg.checkpoint_every == 0:
+                        self.save()
+                    if self.episode >= cfg.episodes:
+                        break
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the save short
+            self.save()
+            signal.signal(signal.SIGINT, old_handler)
+            bar.close()
+            fcsv.close()
+            tb.close()
+        plot_curves(csv_path, self.out / "curves.png", title=f"SAC {cfg.mode} (seed {cfg.seed})")
+        summary = {"episodes": self.episode, "env_steps": self.env_steps, "updates": self.agent.updates,
+                   "wall_s": self._wall(), "success_last100": float(np.mean(recent)) if recent else 0.0,
+                   "interrupted": interrupted}
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
+        return summary
+
+    def _row(self, i, ep_ret, ep_len, ep_drag, ep_jerk, ep_modes, info) -> dict:
+        length = max(int(ep_len[i]), 1)
+        shares = ep_modes[i] / length
+        return {"episode": self.episode, "env_steps": self.env_steps, "updates": self.agent.updates,
+                "wall_s": round(self._wall(), 2), "return": float(ep_ret[i]), "success": int(info["is_success"][i]),
+                "collision": int(info["collision"][i]), "length": length, "drag": float(ep_drag[i] / length),
+                "jerk": float(ep_jerk[i] / length), "q": self.last_stats["q"], "alpha": self.last_stats["alpha"],
+                "entropy": self.last_stats["entropy"],
+                **{f"mode_{m}": float(s) for m, s in zip(("SM", "OM", "LM", "RM"), shares)}}
+
+
+def _robot():
+    from services.common.robot import default_robot
+
+    return default_robot()
+
+
+class _NullWriter:
+    def add_scalar(self, *a, **k) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _tensorboard(path: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard not installed: keep training, skip the logs
+        return _NullWriter()
+    return SummaryWriter(str(path))
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc="episodes", disable=not enabled, dynamic_ncols=True)
+
+
+def read_metrics(csv_path: str | Path) -> dict[str, np.ndarray]:
+    with open(csv_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: np.array([float(r[k]) for r in rows]) for k in METRIC_FIELDS} if rows else {k: np.array([]) for k in METRIC_FIELDS}
+
+
+def smooth(x: np.ndarray, window: int = 50) -> np.ndarray:
+    """Trailing moving average (same length)."""
+    if len(x) == 0:
+        return x
+    c = np.cumsum(np.insert(np.asarray(x, dtype=float), 0, 0.0))
+    idx = np.arange(1, len(x) + 1)
+    lo = np.maximum(idx - window, 0)
+    return (c[idx] - c[lo]) / (idx - lo)
+
+
+def plot_curves(csv_path: str | Path, out: str | Path, title: str = "training") -> None:
+    """PNG of return, success rate, Q estimate and entropy temperature per episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    m = read_metrics(csv_path)
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    ep = m["episode"]
+    for ax, key, label in zip(axes.ravel(), ("return", "success", "q", "alpha"),
+                              ("episode return", "success rate (50-ep avg)", "Q estimate", "entropy temperature alpha")):
+        y = m[key]
+        if key in ("return", "success"):
+            if key == "return":
+                ax.plot(ep, y, alpha=0.25, lw=0.8)
+            ax.plot(ep, smooth(y), lw=2)
+        else:
+            ax.plot(ep, y, lw=1.5)
+        ax.set_title(label, fontsize=10)
+        ax.set_xlabel("episode")
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)

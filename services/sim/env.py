@@ -1,0 +1,261 @@
+"""Gymnasium navigation environment ``swervenav/Nav-v0`` and a vectorised training twin.
+
+- Observation: the 41-value state of :mod:`services.sim.observation`, Box float32.
+- ``action_mode="hierarchical"`` (default): a in [-1, 1]^3, twist = a * (vx_max, vy_max,
+  wz_max), through the fuzzy mode controller (with its transition supervisor) to the
+  8 wheel commands. ``action_mode="pure"``: a in [-1, 1]^8, steering angles
+  a[:4] * 90 deg and rim speeds a[4:] * wheel_speed_max straight to the wheels.
+- Reward: the method's three terms plus terminal terms (``observation.reward_terms``);
+  ``info`` carries every term, ``drag``, ``mode``, ``collision`` and ``is_success``.
+- Episodes: 10 Hz control, 100 steps by default (``truncated`` at the limit), success
+  within 0.2 m of the goal, failure (``terminated``) on collision.
+- ``scenario=`` a shipped name (S1, S2, S3), ``"random"`` (a new procedural layout
+  each reset) or a YAML path; ``task=`` picks a task (default: random per reset);
+  ``backend="fast"`` (numpy, :mod:`services.sim.fast`) or ``"pybullet"``.
+
+:class:`FastVecNav` runs N such episodes at once on the fast backend with automatic
+resets from a pool of random layouts; the trainer uses it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from services.common import kinematics as kin
+from services.common.kinematics import MODE_NAMES
+from services.common.robot import RobotConfig, default_robot
+from services.fuzzy.controller import BatchFuzzyController, ControllerSettings
+from services.sim.fast import FastSingle, FastWorld
+from services.sim.layouts import random_layout
+from services.sim.lidar import LidarConfig, reduce_scan
+from services.sim.observation import OBS_DIM, TaskConfig, goal_polar, make_obs, obs_bounds, reward_terms
+from services.sim.scenario import Scenario, load_scenario
+
+ACTION_DIMS = {"hierarchical": 3, "pure": 8}
+
+
+class WheelMapper:
+    """Policy action (N, A) in [-1, 1] -> wheel commands (steer, speed) (N, 4) each."""
+
+    def __init__(self, robot: RobotConfig, action_mode: str, n: int,
+                 controller: ControllerSettings = ControllerSettings()):
+        if action_mode not in ACTION_DIMS:
+            raise ValueError(f"action_mode must be one of {sorted(ACTION_DIMS)}, got {action_mode!r}")
+        self.robot, self.action_mode = robot, action_mode
+        self.fuzzy = BatchFuzzyController(robot, n, controller)
+        self.last_mode = np.zeros(n, dtype=int)
+
+    def reset(self, idx: np.ndarray) -> None:
+        self.fuzzy.reset(idx)
+
+    def __call__(self, action: np.ndarray, dt: float, measured_steer: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = np.clip(np.nan_to_num(np.asarray(action, dtype=float)), -1.0, 1.0)
+        if self.action_mode == "hierarchical":
+            mode, _, steer, speed = self.fuzzy.step(a * self.robot.limits, dt, measured_steer)
+            self.last_mode = mode
+            return steer, speed
+        steer = a[:, :4] * self.robot.steer_range
+        speed = a[:, 4:] * self.robot.wheel_speed_max
+        # Report the mode whose shape the wheels are closest to (for the ablation's statistics).
+        self.last_mode = np.full(len(a), -1)
+        return steer, speed
+
+
+def sector_clearances(robot: RobotConfig, lidar: LidarConfig, ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return reduce_scan(robot, lidar, ranges)
+
+
+class NavEnv(gym.Env):
+    """Single-robot navigation env on either backend (see the module docstring)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, scenario: str | Scenario = "random", task: int | None = None, backend: str = "fast",
+                 action_mode: str = "hierarchical", max_steps: int | None = None,
+                 robot: RobotConfig | None = None, lidar: LidarConfig = LidarConfig(),
+                 task_config: TaskConfig = TaskConfig(), controller: ControllerSettings = ControllerSettings()):
+        super().__init__()
+        self.robot = robot or default_robot()
+        self.lidar = lidar
+        self.cfg = task_config if max_steps is None else TaskConfig(**{**task_config.__dict__, "max_steps": max_steps})
+        if backend not in ("fast", "pybullet"):
+            raise ValueError(f"backend must be 'fast' or 'pybullet', got {backend!r}")
+        self.backend = backend
+        self.action_mode = action_mode
+        self._random = isinstance(scenario, str) and scenario == "random"
+        self.scenario = None if self._random else (scenario if isinstance(scenario, Scenario) else load_scenario(scenario))
+        if self.scenario is not None and task is not None and not 0 <= task < len(self.scenario.tasks):
+            raise ValueError(f"task {task} out of range: {self.scenario.name} has {len(self.scenario.tasks)} tasks")
+        self.task_index = task
+        low, high = obs_bounds()
+        self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIMS[action_mode],), dtype=np.float32)
+        self.mapper = WheelMapper(self.robot, action_mode, 1, controller)
+        self.world = None
+        self._world_scenario: Scenario | None = None
+
+    # ---- backend -------------------------------------------------------------------
+    def _make_world(self, scenario: Scenario):
+        if self.world is not None and self._world_scenario is scenario:
+            return
+        if self.world is not None:
+            self.world.close()
+        seed = int(self.np_random.integers(2**31))
+        if self.backend == "fast":
+            self.world = FastSingle(self.robot, scenario, self.lidar, seed=seed)
+        else:
+            from services.sim.world import PybulletWorld
+
+            self.world = PybulletWorld(self.robot, scenario, self.lidar, seed=seed)
+        self._world_scenario = scenario
+
+    def _observe(self, state) -> tuple[np.ndarray, float, float]:
+        sectors, r_obs = sector_clearances(self.robot, self.lidar, self.world.scan_ranges())
+        d, b = goal_polar(state.pose, self.goal)
+        obs = make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu())[0]
+        return obs, float(d), float(np.min(r_obs))
+
+    # ---- gym API -------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        scenario = self.scenario
+        if self._random:
+            scenario = random_layout(self.np_random, self.robot)
+        idx = options.get("task", self.task_index)
+        if idx is None:
+            idx = int(self.np_random.integers(len(scenario.tasks)))
+        task = scenario.tasks[idx]
+        self._make_world(scenario)
+        self.goal = np.asarray(options.get("goal", task.goal), dtype=float)
+        start = np.asarray(options.get("start", task.start), dtype=float)
+        state = self._state = self.world.reset(tuple(start))
+        self.mapper.reset(np.array([0]))
+        self.steps = 0
+        obs, self._d, _ = self._observe(state)
+        self.start_distance = self._d
+        return obs, {"task": idx, "scenario": scenario.name, "distance": self._d}
+
+    def step(self, action):
+        a = np.asarray(action, dtype=float).reshape(1, -1)
+        steer, speed = self.mapper(a, self.cfg.dt, self._state.steer.reshape(1, 4))
+        state = self._state = self.world.step(steer[0], speed[0], self.cfg.dt)
+        self.steps += 1
+        obs, d, r_obs = self._observe(state)
+        success = d <= self.cfg.goal_tol
+        collision = state.collision is not None
+        terms = reward_terms(self.cfg, np.array(self._d), np.array(d), np.array(r_obs),
+                             np.array([state.ax, state.ay]), np.array(state.wz),
+                             np.array(success), np.array(collision))
+        self._d = d
+        reward = float(sum(float(v) for v in terms.values()))
+        terminated = bool(success or collision)
+        truncated = bool(not terminated and self.steps >= self.cfg.max_steps)
+        mode = int(self.mapper.last_mode[0])
+        info = {**{k: float(v) for k, v in terms.items()}, "drag": float(np.sqrt(np.sum(state.drag**2))),
+                "mode": MODE_NAMES[mode] if mode >= 0 else "none", "collision": state.collision,
+                "is_success": bool(success), "distance": d, "pose": state.pose, "twist": state.twist}
+        return obs, reward, terminated, truncated, info
+
+    def close(self) -> None:
+        if self.world is not None:
+            self.world.close()
+            self.world = None
+
+
+@dataclass
+class PoolConfig:
+    """Random-layout pool for vectorised training (S1-S3 are never used here)."""
+
+    layouts: int = 256  # random layouts generated up front
+    tasks_per_layout: int = 8
+    dist_range: tuple[float, float] = (1.5, 6.0)  # [m] start-goal distance
+    seed: int = 0
+    difficulty: float = 1.0
+    extra: dict = field(default_factory=dict)
+
+
+def layout_pool(robot: RobotConfig, cfg: PoolConfig, progress: bool = False) -> list[Scenario]:
+    rng = np.random.default_rng(cfg.seed)
+    it = range(cfg.layouts)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc="random layouts", leave=False)
+    return [random_layout(rng, robot, n_tasks=cfg.tasks_per_layout, dist_range=cfg.dist_range,
+                          difficulty=cfg.difficulty) for _ in it]
+
+
+class FastVecNav:
+    """N navigation episodes at once on the fast backend, auto-resetting (training)."""
+
+    def __init__(self, n: int, action_mode: str = "hierarchical", pool: list[Scenario] | None = None,
+                 pool_config: PoolConfig = PoolConfig(), robot: RobotConfig | None = None,
+                 lidar: LidarConfig = LidarConfig(), task_config: TaskConfig = TaskConfig(),
+                 controller: ControllerSettings = ControllerSettings(), seed: int = 0):
+        self.robot = robot or default_robot()
+        self.lidar, self.cfg, self.n = lidar, task_config, n
+        self.rng = np.random.default_rng(seed)
+        self.pool = pool if pool is not None else layout_pool(self.robot, pool_config)
+        self.obs_dim, self.act_dim = OBS_DIM, ACTION_DIMS[action_mode]
+        self.mapper = WheelMapper(self.robot, action_mode, n, controller)
+        picks = self.rng.integers(len(self.pool), size=n)
+        self.world = FastWorld(self.robot, [self.pool[i] for i in picks], lidar=lidar, seed=seed)
+        self.goal = np.zeros((n, 2))
+        self.steps = np.zeros(n, dtype=int)
+        self.d = np.zeros(n)
+        self._reset_idx(np.arange(n), rebuild=False)
+
+    def _reset_idx(self, idx: np.ndarray, rebuild: bool = True) -> None:
+        starts = np.zeros((len(idx), 3))
+        for k, i in enumerate(idx):
+            scn = self.pool[int(self.rng.integers(len(self.pool)))]
+            if rebuild:
+                self.world.scenarios[i] = scn
+            task = scn.tasks[int(self.rng.integers(len(scn.tasks)))]
+            starts[k], self.goal[i] = task.start, task.goal
+        if rebuild:
+            self.world.set_scenarios(self.world.scenarios)
+        self.world.reset(idx, starts)
+        self.mapper.reset(idx)
+        self.steps[idx] = 0
+        self.d[idx] = goal_polar(self.world.pose[idx], self.goal[idx])[0]
+
+    def observe(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        sectors, r_obs = reduce_scan(self.robot, self.lidar, self.world.scan_ranges())
+        d, b = goal_polar(self.world.pose, self.goal)
+        return make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu()), d, r_obs
+
+    def reset(self) -> np.ndarray:
+        self._reset_idx(np.arange(self.n))
+        return self.observe()[0]
+
+    def step(self, action: np.ndarray):
+        """-> obs (N, 41), reward (N,), terminated (N,), truncated (N,), info (dict of arrays).
+
+        Finished episodes are reset at once; ``info["final_obs"]`` holds their last state.
+        """
+        steer, speed = self.mapper(action, self.cfg.dt, self.world.steer)
+        self.world.step(steer, speed, self.cfg.dt)
+        self.steps += 1
+        obs, d, r_obs = self.observe()
+        success = d <= self.cfg.goal_tol
+        collision = self.world.collided.copy()
+        terms = reward_terms(self.cfg, self.d, d, r_obs, self.world.accel, self.world.twist[:, 2], success, collision)
+        reward = sum(terms.values())
+        self.d = d
+        terminated = success | collision
+        truncated = ~terminated & (self.steps >= self.cfg.max_steps)
+        info = {**terms, "is_success": success, "collision": collision,
+                "drag": np.sqrt(np.sum(self.world.drag**2, axis=1)), "mode": self.mapper.last_mode.copy(),
+                "twist": self.world.twist.copy(), "accel": self.world.accel.copy(), "final_obs": obs.copy()}
+        done = terminated | truncated
+        if done.any():
+            self._reset_idx(np.flatnonzero(done))
+            obs_new = self.observe()[0]
+            obs = np.where(done[:, None], obs_new, obs)
+        return obs, reward, terminated, truncated, info

@@ -1,0 +1,89 @@
+"""The policy's 41-value state and the method's reward, vectorised over robots.
+
+State layout (float32), the one definition every user (env, policy service) shares::
+
+    [0:36]  LiDAR sectors, normalised clearance n(c) in [0, 1]   (services.sim.lidar)
+    [36]    goal distance  min(d_goal, D) / D in [0, 1], D = ``goal_scale`` [m]
+    [37]    goal bearing   (atan2(yg - y, xg - x) - th) / pi in [-1, 1]
+    [38:40] IMU ax, ay     a / A clipped to [-1, 1], A = ``accel_scale`` [m/s^2]
+    [40]    IMU yaw rate   wz / wz_max clipped to [-1, 1]
+
+Reward (Wang et al.), per step:
+
+    R_progress  =  l_p (d_prev - d)                     l_p  = 0.5
+    R_safety    = -l_s (r_safe - r_obs) if r_obs < r_safe   l_s  = 0.3
+    R_stability = -l_st (ax^2 + ay^2 + |wz|)               l_st = 0.5
+
+with r_obs the smallest LiDAR clearance from the footprint. *Our reading* adds the
+terminal terms: +``r_goal`` when the goal is reached (within ``goal_tol``), ``r_collision``
+on a collision; a timeout adds nothing (it is a truncation). The stability term uses
+the true (noise-free) accelerations so that sensor noise is not punished.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.common.kinematics import wrap_angle
+from services.common.robot import RobotConfig
+from services.sim.lidar import N_SECTORS, LidarConfig, normalise
+
+OBS_DIM = N_SECTORS + 5
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """Episode, observation scaling and reward settings (the method's weights)."""
+
+    dt: float = 0.1  # [s] control period (10 Hz)
+    max_steps: int = 100  # episode length [steps]
+    goal_tol: float = 0.2  # [m] success radius
+    goal_scale: float = 10.0  # [m] distance normalisation D
+    accel_scale: float = 3.0  # [m/s^2] IMU normalisation A
+    w_progress: float = 0.5  # l_p
+    w_safety: float = 0.3  # l_s
+    w_stability: float = 0.5  # l_st
+    r_safe: float = 0.5  # [m] clearance below which R_safety applies
+    r_goal: float = 15.0  # terminal bonus on success (our reading)
+    r_collision: float = -15.0  # terminal penalty on collision (our reading)
+
+
+def goal_polar(pose: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distance [m], bearing [rad] in the body frame) of goals (N, 2) from poses (N, 3)."""
+    d = goal - pose[..., :2]
+    return np.hypot(d[..., 0], d[..., 1]), wrap_angle(np.arctan2(d[..., 1], d[..., 0]) - pose[..., 2])
+
+
+def make_obs(robot: RobotConfig, lidar: LidarConfig, task: TaskConfig, sectors: np.ndarray,
+             dist: np.ndarray, bearing: np.ndarray, imu: np.ndarray) -> np.ndarray:
+    """Assemble the (N, 41) float32 state from sector clearances (N, 36) [m] and the rest."""
+    sectors = np.atleast_2d(sectors)
+    n = sectors.shape[0]
+    out = np.empty((n, OBS_DIM), dtype=np.float32)
+    out[:, :N_SECTORS] = normalise(sectors, lidar)
+    out[:, 36] = np.clip(np.asarray(dist) / task.goal_scale, 0.0, 1.0)
+    out[:, 37] = np.clip(np.asarray(bearing) / math.pi, -1.0, 1.0)
+    imu = np.atleast_2d(imu)
+    out[:, 38:40] = np.clip(imu[:, :2] / task.accel_scale, -1.0, 1.0)
+    out[:, 40] = np.clip(imu[:, 2] / robot.wz_max, -1.0, 1.0)
+    return out
+
+
+def obs_bounds() -> tuple[np.ndarray, np.ndarray]:
+    """Documented bounds of the state (low, high)."""
+    low = np.zeros(OBS_DIM, dtype=np.float32)
+    low[37:] = -1.0
+    return low, np.ones(OBS_DIM, dtype=np.float32)
+
+
+def reward_terms(task: TaskConfig, d_prev: np.ndarray, d: np.ndarray, r_obs: np.ndarray,
+                 accel: np.ndarray, wz: np.ndarray, success: np.ndarray, collision: np.ndarray) -> dict[str, np.ndarray]:
+    """Every reward term (N,) by name; their sum is the reward."""
+    progress = task.w_progress * (d_prev - d)
+    safety = -task.w_safety * np.maximum(task.r_safe - r_obs, 0.0)
+    stability = -task.w_stability * (accel[..., 0] ** 2 + accel[..., 1] ** 2 + np.abs(wz))
+    terminal = np.where(success, task.r_goal, 0.0) + np.where(collision, task.r_collision, 0.0)
+    return {"progress": progress, "safety": safety, "stability": stability, "terminal": terminal}
