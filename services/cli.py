@@ -15,6 +15,7 @@ SUBCOMMANDS = (
     "services.sim.cli",
     "services.policy.cli",
     "services.planner.cli",
+    "services.eval_cli",
     "services.launcher",
 )
 

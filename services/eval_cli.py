@@ -1,0 +1,69 @@
+"""`swervenav eval`: the method's table (PP, AS, PE, SR) for a method on scenarios."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from services.common.robot import ConfigError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from services.evaluate import METHODS
+
+    p = sub.add_parser("eval", help="evaluate a method on S1/S2/S3 (the method's table)",
+                       description="Run every task (or --trials N) of each scenario with A* waypoints + the local "
+                       "method + the fuzzy controller, and print PP, AS, PE, SR, drag, jerk and mode shares.")
+    p.add_argument("--method", choices=METHODS, default="proposed")
+    p.add_argument("--scenario", default="all", help="S1, S2, S3, all, or a scenario YAML path")
+    p.add_argument("--trials", type=int, default=None, help="tasks per scenario (default: all)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--backend", choices=("pybullet", "fast"), default="pybullet")
+    p.add_argument("--policy", default=None, help="policy directory for 'proposed' (default: the shipped one)")
+    p.add_argument("--json", metavar="OUT", default=None, help="write the results as JSON")
+    p.add_argument("--plots", metavar="DIR", default=None, help="trajectory and comparison plots")
+    p.add_argument("--workers", type=int, default=2, help="parallel processes")
+    p.add_argument("--compare", action="store_true", help="all four methods on all scenarios, Markdown table")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.evaluate import METHODS, EvalConfig, compare_table, evaluate, format_table, plot_trials, save_json
+    from services.policy.networks import PolicyError
+    from services.planner.astar import PlanningError
+
+    if args.trials is not None and args.trials <= 0:
+        print(f"error: --trials must be > 0, got {args.trials}", file=sys.stderr)
+        return 2
+    scenarios = ["S1", "S2", "S3"] if args.scenario == "all" or args.compare else [args.scenario]
+    cfg = EvalConfig(backend=args.backend)
+    if args.policy:
+        cfg.policy = args.policy
+    methods = list(METHODS) if args.compare else [args.method]
+    t0 = time.perf_counter()
+    all_results, all_trials = {}, []
+    try:
+        for method in methods:
+            res, trials = evaluate(method, scenarios, args.trials, args.seed, cfg, args.workers, not args.no_progress)
+            all_results[method] = res
+            all_trials += trials
+            print(format_table(res))
+    except (PolicyError, PlanningError, ConfigError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.compare:
+        table = compare_table(all_results)
+        print("\n" + table)
+        out = Path(args.plots or ".") / "compare.md"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(table + "\n")
+    if args.json:
+        save_json(all_results if args.compare else all_results[args.method], args.json)
+    if args.plots:
+        plot_trials(all_trials, Path(args.plots), all_results)
+    print(f"evaluated {len(all_trials)} trials in {time.perf_counter() - t0:.0f} s ({cfg.backend} backend)")
+    return 0

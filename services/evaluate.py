@@ -1,0 +1,330 @@
+"""Evaluation that reproduces the method's table: PP, AS, PE, SR per scenario and method.
+
+One trial = one scenario task driven end to end:
+
+1. A* (:class:`services.planner.astar.GlobalPlanner`) plans the start-goal path on
+   the inflated grid; its length L* is the reference of path efficiency.
+2. Long-route mode, always on: a :class:`WaypointFollower` hands the local layer a
+   goal ``lookahead`` (3 m) ahead along the path, waypoint after waypoint, since the
+   policy was trained on goals up to 5 m away and the tasks are 5-20 m long.
+3. The local layer (``proposed``: the shipped SAC policy; ``pure``: a pure-DRL policy;
+   ``dwa``/``teb``) gives a body twist, the fuzzy controller (with its transition
+   supervisor) the wheel commands - except ``pure``, whose actions are the wheels.
+4. The world (pybullet by default, or the fast backend) steps at 10 Hz.
+
+Metrics (the method's definitions):
+
+- SR: reached within 0.2 m of the goal without collision before the time limit
+  T = 20 s + 4 s/m * L* (twice the time at 0.5 m/s, plus a start-up allowance).
+- PP: final position error [m], over successful trials.
+- AS: travelled distance / time [m/s]; PE: L* / travelled distance [%]
+  (over successful trials).
+- drag: mean per-step robot drag [m/s] (kinematics.total_drag of the measured
+  wheels); jerk: mean |d a / dt| of the body [m/s^3]; modes: share of steps per mode.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from services.common.kinematics import MODE_NAMES
+from services.common.robot import RobotConfig, default_robot
+from services.planner.follower import WaypointFollower
+from services.planner.local import LocalContext, make_local_planner, to_body
+from services.sim.env import WheelMapper
+from services.sim.lidar import LidarConfig, beams_body, reduce_scan
+from services.sim.observation import TaskConfig, goal_polar, make_obs
+from services.sim.scenario import SHIPPED, Scenario, load_scenario
+
+METHODS = ("proposed", "pure", "dwa", "teb")
+DEFAULT_POLICY = Path(__file__).parent / "policy" / "trained"
+PAPER = {  # Wang et al., Table (PP m, AS m/s, PE %, SR %)
+    ("S1", "dwa"): (0.184, 0.358, 98.7, 90.0), ("S1", "teb"): (0.097, 0.437, 92.4, 73.3),
+    ("S1", "proposed"): (0.199, 0.506, 74.8, 96.7), ("S2", "dwa"): (0.185, 0.384, 99.5, 84.8),
+    ("S2", "teb"): (0.068, 0.478, 97.4, 87.9), ("S2", "proposed"): (0.155, 0.616, 90.6, 100.0),
+    ("S3", "dwa"): (0.187, 0.424, 102.2, 66.7), ("S3", "teb"): (0.116, 0.489, 99.0, 85.2),
+    ("S3", "proposed"): (0.161, 0.558, 86.1, 92.6),
+}
+
+
+@dataclass
+class EvalConfig:
+    backend: str = "pybullet"  # pybullet | fast
+    lookahead: float = 3.0  # [m] local goal distance along the A* path
+    base_time: float = 20.0  # [s] time limit T = base_time + time_per_m * L*
+    time_per_m: float = 4.0  # [s/m]
+    goal_tol: float = 0.2  # [m]
+    policy: str = str(DEFAULT_POLICY)  # proposed policy directory
+    pure_policy: str = str(Path(__file__).parent / "policy" / "trained_pure")
+
+
+@dataclass
+class Trial:
+    scenario: str
+    task: int
+    method: str
+    success: bool
+    collision: str | None
+    timeout: bool
+    final_error: float  # [m]
+    time: float  # [s]
+    travelled: float  # [m]
+    planned: float  # [m]
+    drag: float  # [m/s] mean per step
+    jerk: float  # [m/s^3] mean
+    modes: dict[str, float] = field(default_factory=dict)
+    trajectory: list[list[float]] = field(default_factory=list)  # [x, y, mode index]
+
+
+class PolicyPlanner:
+    """The SAC policy behind the local planner interface (uses ``ctx.obs``)."""
+
+    def __init__(self, directory: str | Path):
+        from services.policy.networks import Policy
+
+        self.policy = Policy.load(directory)
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, ctx: LocalContext) -> np.ndarray:
+        return self.policy.act(ctx.obs)
+
+
+def make_method(method: str, robot: RobotConfig, cfg: EvalConfig):
+    if method == "proposed":
+        return PolicyPlanner(cfg.policy), "hierarchical"
+    if method == "pure":
+        return PolicyPlanner(cfg.pure_policy), "pure"
+    if method in ("dwa", "teb"):
+        return make_local_planner(method, robot), "hierarchical"
+    raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
+
+
+def _make_world(backend: str, robot: RobotConfig, scn: Scenario, lidar: LidarConfig, seed: int):
+    if backend == "fast":
+        from services.sim.fast import FastSingle
+
+        return FastSingle(robot, scn, lidar, seed=seed)
+    if backend == "pybullet":
+        from services.sim.world import PybulletWorld
+
+        return PybulletWorld(robot, scn, lidar, seed=seed)
+    raise ValueError(f"backend must be 'pybullet' or 'fast', got {backend!r}")
+
+
+def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = EvalConfig(), seed: int = 0,
+              robot: RobotConfig | None = None, planner_cache: dict | None = None) -> Trial:
+    """Drive one task end to end and measure it."""
+    from services.planner.astar import GlobalPlanner
+
+    robot = robot or default_robot()
+    lidar, task_cfg = LidarConfig(), TaskConfig()
+    task = scn.tasks[task_index]
+    cache = planner_cache if planner_cache is not None else {}
+    gp = cache.get(scn.name) or cache.setdefault(scn.name, GlobalPlanner(scn, robot))
+    path = gp.plan(task.start[:2], task.goal)
+    follower = WaypointFollower(path, lookahead=cfg.lookahead)
+    local, action_mode = make_method(method, robot, cfg)
+    local.reset()
+    mapper = WheelMapper(robot, action_mode, 1)
+    mapper.reset(np.array([0]))
+    origins, dirs = beams_body(robot, lidar)
+    limit = cfg.base_time + cfg.time_per_m * path.length
+    goal = np.asarray(task.goal, dtype=float)
+    with _make_world(cfg.backend, robot, scn, lidar, seed) as world:
+        state = world.reset(task.start)
+        travelled, drag_sum, jerk_sum, steps = 0.0, 0.0, 0.0, 0
+        prev_acc = np.zeros(2)
+        mode_counts = np.zeros(len(MODE_NAMES))
+        traj = [[state.x, state.y, 0]]
+        collision = None
+        while steps * task_cfg.dt < limit:
+            ranges = world.scan_ranges()
+            sectors, _ = reduce_scan(robot, lidar, ranges)
+            local_goal = follower.local_goal(state.x, state.y)
+            d, b = goal_polar(state.pose, local_goal)
+            obs = make_obs(robot, lidar, task_cfg, sectors, d, b, world.imu())[0]
+            hit = ranges < lidar.max_range - 1e-6
+            points = (origins + ranges[:, None] * dirs)[hit]
+            ctx = LocalContext(to_body(state.pose, local_goal[None])[0], state.twist, points, obs, task_cfg.dt)
+            out = np.asarray(local.act(ctx), dtype=float)
+            action = out if isinstance(local, PolicyPlanner) else out / robot.limits
+            steer, speed = mapper(action[None], task_cfg.dt, state.steer[None])
+            prev_xy = np.array([state.x, state.y])
+            state = world.step(steer[0], speed[0], task_cfg.dt)
+            steps += 1
+            travelled += float(np.hypot(state.x - prev_xy[0], state.y - prev_xy[1]))
+            drag_sum += float(np.sqrt(np.sum(state.drag**2)))
+            acc = np.array([state.ax, state.ay])
+            jerk_sum += float(np.linalg.norm(acc - prev_acc)) / task_cfg.dt
+            prev_acc = acc
+            m = int(mapper.last_mode[0])
+            if m >= 0:
+                mode_counts[m] += 1
+            traj.append([round(state.x, 3), round(state.y, 3), m])
+            if state.collision is not None:
+                collision = state.collision
+                break
+            if math.hypot(state.x - goal[0], state.y - goal[1]) <= cfg.goal_tol:
+                break
+        err = math.hypot(state.x - goal[0], state.y - goal[1])
+    success = collision is None and err <= cfg.goal_tol
+    t = steps * task_cfg.dt
+    shares = {n: float(c / max(steps, 1)) for n, c in zip(MODE_NAMES, mode_counts)}
+    return Trial(scn.name, task_index, method, bool(success), collision, bool(not success and collision is None),
+                 float(err), float(t), float(travelled), float(path.length), drag_sum / max(steps, 1),
+                 jerk_sum / max(steps, 1), shares, traj)
+
+
+def aggregate(trials: list[Trial], method: str) -> dict:
+    ok = [t for t in trials if t.success]
+    n = len(trials)
+    modes = {m: float(np.mean([t.modes.get(m, 0.0) for t in trials])) if trials else 0.0 for m in MODE_NAMES}
+    nan = float("nan")
+    return {
+        "method": method,
+        "PP": float(np.mean([t.final_error for t in ok])) if ok else nan,
+        "AS": float(np.mean([t.travelled / max(t.time, 1e-9) for t in ok])) if ok else nan,
+        "PE": float(100 * np.mean([t.planned / max(t.travelled, 1e-9) for t in ok])) if ok else nan,
+        "SR": float(100 * len(ok) / n) if n else nan,
+        "successes": len(ok),
+        "trials": n,
+        "drag": float(np.mean([t.drag for t in trials])) if trials else nan,
+        "jerk": float(np.mean([t.jerk for t in trials])) if trials else nan,
+        "modes": modes,
+        "collisions": sum(t.collision is not None for t in trials),
+        "timeouts": sum(t.timeout for t in trials),
+    }
+
+
+def _trial_job(args) -> Trial:
+    scn_ref, task, method, cfg, seed = args
+    scn = load_scenario(scn_ref) if isinstance(scn_ref, str) else scn_ref
+    cache = _trial_job.cache if hasattr(_trial_job, "cache") else {}
+    _trial_job.cache = cache
+    return run_trial(scn, task, method, cfg, seed, planner_cache=cache)
+
+
+def evaluate(method: str, scenarios: list[str], trials: int | None = None, seed: int = 0,
+             cfg: EvalConfig = EvalConfig(), workers: int = 2, progress: bool = True) -> tuple[dict, list[Trial]]:
+    """Run ``trials`` tasks (all by default) of each scenario; returns (results, trials)."""
+    jobs = []
+    for name in scenarios:
+        scn = load_scenario(name)
+        n = len(scn.tasks) if trials is None else min(trials, len(scn.tasks))
+        jobs += [(name, k, method, cfg, seed + k) for k in range(n)]
+    done: list[Trial] = []
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs), desc=f"eval {method}", disable=not progress, dynamic_ncols=True)
+    if workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(workers) as pool:
+            for tr in pool.map(_trial_job, jobs):
+                done.append(tr)
+                bar.update(1)
+                bar.set_postfix(sr=f"{np.mean([t.success for t in done]):.2f}")
+    else:
+        for job in jobs:
+            done.append(_trial_job(job))
+            bar.update(1)
+            bar.set_postfix(sr=f"{np.mean([t.success for t in done]):.2f}")
+    bar.close()
+    results = {}
+    for name in scenarios:
+        key = Path(name).stem if name not in SHIPPED else name
+        results[key] = aggregate([t for t in done if t.scenario == load_scenario(name).name], method)
+    return results, done
+
+
+def format_table(results: dict[str, dict]) -> str:
+    rows = ["| Env | Method | PP (m) | AS (m/s) | PE (%) | SR (%) | drag (m/s) | jerk (m/s^3) | SM/OM/LM/RM (%) |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    for env, r in results.items():
+        modes = "/".join(f"{100 * r['modes'][m]:.0f}" for m in MODE_NAMES)
+        rows.append(f"| {env} | {r['method']} | {r['PP']:.3f} | {r['AS']:.3f} | {r['PE']:.1f} | "
+                    f"{r['SR']:.1f} ({r['successes']}/{r['trials']}) | {r['drag']:.4f} | {r['jerk']:.2f} | {modes} |")
+    return "\n".join(rows)
+
+
+def compare_table(all_results: dict[str, dict[str, dict]]) -> str:
+    """Markdown table like the method's, with the paper's figures beside ours."""
+    rows = ["| Env | Method | PP (m) ours / paper | AS (m/s) ours / paper | PE (%) ours / paper | SR (%) ours / paper |",
+            "|---|---|---|---|---|---|"]
+    for env in SHIPPED:
+        for method in METHODS:
+            r = all_results.get(method, {}).get(env)
+            if r is None:
+                continue
+            p = PAPER.get((env, method))
+            ps = [f"{v:.3f}" if i < 2 else f"{v:.1f}" for i, v in enumerate(p)] if p else ["-"] * 4
+            rows.append(f"| {env} | {method} | {r['PP']:.3f} / {ps[0]} | {r['AS']:.3f} / {ps[1]} | "
+                        f"{r['PE']:.1f} / {ps[2]} | {r['SR']:.1f} ({r['successes']}/{r['trials']}) / {ps[3]} |")
+    return "\n".join(rows)
+
+
+def plot_trials(trials: list[Trial], out_dir: Path, all_results: dict[str, dict[str, dict]] | None = None) -> None:
+    """Trajectories over each scenario map coloured by mode, and a bar chart of the methods."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Polygon
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    colours = {0: "tab:blue", 1: "tab:green", 2: "tab:orange", 3: "tab:red", -1: "tab:grey"}
+    for (scn_name, method) in sorted({(t.scenario, t.method) for t in trials}):
+        scn = load_scenario(scn_name) if scn_name in SHIPPED else None
+        fig, ax = plt.subplots(figsize=(9, 6.5))
+        if scn is not None:
+            for b in scn.boxes():
+                ax.add_patch(Polygon(b.corners(), color="0.35"))
+            for c in scn.cylinders():
+                ax.add_patch(Circle(c.center, c.radius, color="0.35"))
+        for t in (t for t in trials if t.scenario == scn_name and t.method == method):
+            tr = np.asarray(t.trajectory)
+            for m, col in colours.items():
+                sel = tr[:, 2] == m
+                ax.scatter(tr[sel, 0], tr[sel, 1], s=1.5, color=col)
+            ax.plot(tr[-1, 0], tr[-1, 1], "o" if t.success else "x", color="k", ms=4)
+        for m, col in colours.items():
+            if m >= 0:
+                ax.scatter([], [], color=col, label=MODE_NAMES[m])
+        ax.legend(loc="upper right", markerscale=3)
+        ax.set_aspect("equal")
+        ax.set_title(f"{scn_name} - {method}: trajectories coloured by motion mode (x = failure)")
+        fig.tight_layout()
+        fig.savefig(out_dir / f"traj_{scn_name}_{method}.png", dpi=100)
+        plt.close(fig)
+    if all_results:
+        fig, axes = plt.subplots(1, 4, figsize=(16, 4))
+        envs = list(SHIPPED)
+        for ax, key in zip(axes, ("SR", "AS", "PE", "PP")):
+            w = 0.8 / max(len(all_results), 1)
+            for k, (method, res) in enumerate(all_results.items()):
+                ax.bar(np.arange(len(envs)) + k * w, [res.get(e, {}).get(key, np.nan) for e in envs], w, label=method)
+            ax.set_xticks(np.arange(len(envs)) + 0.4 - w / 2, envs)
+            ax.set_title(key)
+        axes[0].legend()
+        fig.tight_layout()
+        fig.savefig(out_dir / "compare.png", dpi=100)
+        plt.close(fig)
+
+
+def save_json(results: dict, path: str | Path) -> None:
+    Path(path).write_text(json.dumps(results, indent=2))
+
+
+def trials_json(trials: list[Trial]) -> list[dict]:
+    return [{k: v for k, v in asdict(t).items() if k != "trajectory"} for t in trials]
+
+
+def elapsed(t0: float) -> str:
+    return f"{time.perf_counter() - t0:.0f} s"

@@ -1,0 +1,455 @@
+"""PyBullet world: the robot's URDF on a floor with a scenario's obstacles, LiDAR and IMU.
+
+One :class:`PybulletWorld` owns its own physics clients (DIRECT unless ``gui``), so
+several worlds coexist in one process. Contents of the physics client:
+
+- a floor plane (``floor``), static boxes and walls (``scenario.boxes()``, boundary
+  walls included) and cylinders, each a mass-0 multibody with a name;
+- dynamic obstacles (workers: cylinders 1.7 m high; carts: boxes 1.0 m high) moved
+  kinematically every physics substep with ``resetBasePositionAndOrientation`` along
+  :meth:`Dynamic.pose_at`;
+- the robot from :func:`services.sim.urdf.robot_urdf`. Its wheels (sphere contacts)
+  touch only the floor; obstacles touch the chassis, whose footprint holds the wheels
+  (the shipped wheels stick out 1.5 cm fore and aft at axle height, which is ignored).
+
+Control (one :meth:`step`, ``n = round(dt f)`` substeps of h = 1 / f; the world
+advances n h, which equals dt when dt f is an integer):
+
+- steering: the position target d* moves towards the command d_cmd at the steering
+  rate, d*_{k+1} = d*_k + clip(d_cmd - d*_k, -rate h, rate h), and the joint's
+  ``POSITION_CONTROL`` tracks it with the ramp (d*_{k+1} - d*_k) / h as velocity
+  feed-forward and its own velocity capped at 1.5 rate;
+- driving: ``VELOCITY_CONTROL`` at s_i / r_w [rad/s] with the drive torque limit
+  T = 2 M a_max r_w / 4 (:func:`services.sim.urdf.wheel_torque`); wheels and floor
+  have lateral friction mu = 0.9, so a misaligned wheel really scrubs and drags the body;
+  the tyre patch's scrub torque is spinning friction, T = mu_spin N, mu_spin = 0.02 m.
+- commands are clipped to the steering range and the rim-speed limit; NaN / inf
+  never reach pybullet (the angle keeps its current target, the speed becomes 0)
+  and each step that held one counts in ``rejected_commands``.
+
+Reported state (:class:`RobotState`): the true pose; the body twist
+v_b = R(th)^T v_w, wz; the body acceleration a_b = R(th)^T (v_w(t) - v_w(t - dt)) / dt,
+which is what a chassis-mounted accelerometer reads without gravity (differencing
+world velocities and then rotating includes the rotating-frame term w x v_b that
+d v_b / dt alone would miss); measured steering angles and rim speeds
+s_i = r_w q_dot_i; drag = :func:`kinematics.drag` of the *measured* wheels; the first
+non-floor body touching the robot during the step.
+
+LiDAR: the beams of :func:`lidar.beams_body` are cast from 0.3 m above the floor in
+one ``rayTestBatch`` in a second, sensor-only client that holds the obstacles as
+triangle meshes (cylinders as 32-sided prisms, at most 0.5 % of the radius inside
+the true circle) and no robot. Bullet's ray tests against its convex primitives
+(GJK casts) cost about 1 ms per 180 beams on the shipped scenarios, and the robot's
+own shapes, which every beam starts on, another 1 ms even when masked out; meshes
+without the robot take about 0.2 ms. The range is r = f_hit R_max (R_max where
+nothing is hit), plus N(0, sigma^2) noise, clipped to [0, R_max].
+
+Physics rate trade-off (2-core dev machine, CPU time, scan and IMU included): one
+substep costs about 0.1 ms with the robot on its four wheel contacts and 20 solver
+iterations (0.17 ms with the default 50, which tracks no better). Steady twists are
+realised within 2 mm/s at any rate from 60 Hz up (motors are constraints); what the
+rate buys is accuracy through transients. Over 18 s of random mode switches (a new
+mode and twist every 0.3 s) the pose drifts from a 480 Hz reference by
+
+    f [Hz]        60      120     240
+    drift [m]     0.063   0.033   0.010
+    steps/s       ~530    ~400    ~220
+
+so 120 Hz (12 substeps per 10 Hz step) is the default: the most accurate rate that
+still runs well above 300 control steps/s; pass 240 for reference runs.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from types import TracebackType
+
+import numpy as np
+import pybullet as p
+
+from services.common import kinematics
+from services.common.robot import WHEELS, RobotConfig
+from services.sim.lidar import LidarConfig, beams_body
+from services.sim.scenario import Box, Cylinder, Dynamic, Scenario
+from services.sim.state import RobotState
+from services.sim.urdf import STEER_TORQUE, chassis_height, urdf_file, wheel_torque
+
+FRICTION = 0.9  # lateral (Coulomb) friction of wheels and floor [-]
+SPIN_FRICTION = 0.02  # [m] torsional friction of the tyre patch (torque / normal force)
+SOLVER_ITERATIONS = 20
+LIDAR_HEIGHT = 0.3  # [m] beam plane above the floor
+WORKER_HEIGHT = 1.7  # [m]
+CART_HEIGHT = 1.0  # [m]
+PRISM_SIDES = 32  # polygon sides of a cylinder in the sensor scene
+STEER_KP = 0.4  # POSITION_CONTROL position gain [-]
+STEER_KD = 1.0  # POSITION_CONTROL velocity gain [-]
+FLOOR = "floor"
+
+# collision groups: wheels touch the floor only, the chassis the floor and obstacles
+G_FLOOR, G_OBSTACLE, G_CHASSIS, G_WHEEL = 0x1, 0x2, 0x4, 0x8
+MASKS = {G_FLOOR: G_CHASSIS | G_WHEEL, G_OBSTACLE: G_CHASSIS, G_CHASSIS: G_FLOOR | G_OBSTACLE, G_WHEEL: G_FLOOR}
+
+Shape = Box | Cylinder
+
+
+class PybulletWorld:
+    """A scenario in PyBullet with one 4WISD robot; the same interface as the fast backend."""
+
+    def __init__(
+        self,
+        robot: RobotConfig,
+        scenario: Scenario,
+        lidar: LidarConfig = LidarConfig(),
+        physics_hz: float = 120.0,
+        gui: bool = False,
+        seed: int | None = None,
+        imu_noise: float = 0.02,
+    ) -> None:
+        if not math.isfinite(physics_hz) or physics_hz <= 0:
+            raise ValueError(f"physics_hz must be > 0, got {physics_hz}")
+        self.robot = robot
+        self.scenario = scenario
+        self.lidar = lidar
+        self.physics_hz = float(physics_hz)
+        self.gui = bool(gui)  # visual shapes are only built for the GUI
+        self.imu_noise = float(imu_noise)  # [m/s^2] and [rad/s], std of each IMU channel
+        self.rng = np.random.default_rng(seed)
+        self.time = 0.0  # [s], ticks / physics_hz
+        self._ticks = 0  # physics substeps since reset
+        self.rejected_commands = 0  # steps whose command held NaN / inf
+        self.names: dict[int, str] = {}  # physics body id -> obstacle name
+        self.client = self.sensor_client = -1
+        try:
+            self.client = _connect(p.GUI if gui else p.DIRECT)
+            self.sensor_client = _connect(p.DIRECT)
+            self._setup_physics()
+            self._add_floor()
+            for shape, name in _static_shapes(scenario):
+                self._add_obstacle(shape, name)
+            self._loops = [_Loop(d) for d in scenario.dynamic]
+            self._movers = [self._add_obstacle(shape, name) for shape, name in _dynamic_shapes(scenario)]
+            self._add_robot()
+        except BaseException:
+            self.close()
+            raise
+        self._beam_origins, self._beam_dirs = beams_body(robot, lidar)
+        self._target = np.zeros(4)  # [rad] rate-limited steering targets
+        self._sent_steering: tuple[list[float], list[float]] | None = None  # last sent to pybullet
+        self._v_world = np.zeros(2)  # [m/s] world linear velocity at the last step
+        self._sensor_time = -1.0  # [s] time the sensor scene's movers were placed at
+        self._state = self.reset((0.0, 0.0, 0.0))
+
+    # ---- building the world -------------------------------------------------------
+    def _setup_physics(self) -> None:
+        c = self.client
+        p.setGravity(0.0, 0.0, -9.81, physicsClientId=c)
+        p.setTimeStep(1.0 / self.physics_hz, physicsClientId=c)
+        p.setPhysicsEngineParameter(numSolverIterations=SOLVER_ITERATIONS, deterministicOverlappingPairs=1,
+                                    physicsClientId=c)
+
+    def _add_floor(self) -> None:
+        c = self.client
+        self.floor = p.createMultiBody(0.0, p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c),
+                                       physicsClientId=c)
+        self.names[self.floor] = FLOOR
+        p.setCollisionFilterGroupMask(self.floor, -1, G_FLOOR, MASKS[G_FLOOR], physicsClientId=c)
+        p.changeDynamics(self.floor, -1, lateralFriction=FRICTION, physicsClientId=c)
+
+    def _add_obstacle(self, shape: Shape, name: str) -> tuple[int, int]:
+        """A mass-0 body in the physics client (primitive) and the sensor client (mesh)."""
+        c, yaw = self.client, getattr(shape, "yaw", 0.0)
+        pos = [shape.center[0], shape.center[1], shape.height / 2]
+        orn = p.getQuaternionFromEuler([0.0, 0.0, yaw])
+        if isinstance(shape, Box):
+            half = [shape.size[0] / 2, shape.size[1] / 2, shape.height / 2]
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
+            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.6, 0.6, 0.65, 1],
+                                      physicsClientId=c) if self.gui else -1
+            verts, idx = _box_mesh(*half)
+        else:
+            col = p.createCollisionShape(p.GEOM_CYLINDER, radius=shape.radius, height=shape.height, physicsClientId=c)
+            vis = p.createVisualShape(p.GEOM_CYLINDER, radius=shape.radius, length=shape.height,
+                                      rgbaColor=[0.3, 0.45, 0.8, 1], physicsClientId=c) if self.gui else -1
+            verts, idx = _prism_mesh(shape.radius, shape.height / 2, PRISM_SIDES)
+        body = p.createMultiBody(0.0, col, vis, pos, orn, physicsClientId=c)
+        p.setCollisionFilterGroupMask(body, -1, G_OBSTACLE, MASKS[G_OBSTACLE], physicsClientId=c)
+        self.names[body] = name
+        s = self.sensor_client
+        mesh = p.createCollisionShape(p.GEOM_MESH, vertices=verts, indices=idx,
+                                      flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=s)
+        return body, p.createMultiBody(0.0, mesh, -1, pos, orn, physicsClientId=s)
+
+    def _add_robot(self) -> None:
+        c = self.client
+        self.body = p.loadURDF(str(urdf_file(self.robot)), [0.0, 0.0, chassis_height(self.robot)],
+                               physicsClientId=c)
+        index = {p.getJointInfo(self.body, j, physicsClientId=c)[1].decode(): j
+                 for j in range(p.getNumJoints(self.body, physicsClientId=c))}
+        self.steer_joints = [index[f"steer_{w}"] for w in WHEELS]
+        self.wheel_joints = [index[f"wheel_{w}"] for w in WHEELS]
+        self._all_joints = self.steer_joints + self.wheel_joints
+        self._wheel_forces = [wheel_torque(self.robot)] * 4  # [N m]
+        for link in [-1, *self.steer_joints]:
+            p.setCollisionFilterGroupMask(self.body, link, G_CHASSIS, MASKS[G_CHASSIS], physicsClientId=c)
+        for link in [-1, *self._all_joints]:
+            p.changeDynamics(self.body, link, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
+        for j in self.wheel_joints:
+            p.setCollisionFilterGroupMask(self.body, j, G_WHEEL, MASKS[G_WHEEL], physicsClientId=c)
+            p.changeDynamics(self.body, j, lateralFriction=FRICTION, rollingFriction=0.0,
+                             spinningFriction=SPIN_FRICTION, physicsClientId=c)
+
+    # ---- dynamic obstacles --------------------------------------------------------
+    def _place_movers(self, t: float, client: int, which: int) -> None:
+        """Move every dynamic obstacle to its loop pose at time t [s] (which: 0 physics, 1 sensor)."""
+        for loop, ids in zip(self._loops, self._movers):
+            x, y, yaw = loop.pose(t)
+            quat = [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
+            p.resetBasePositionAndOrientation(ids[which], [x, y, loop.z], quat, physicsClientId=client)
+
+    def dynamic_poses(self) -> list[tuple[str, float, float, float]]:
+        """(name, x [m], y [m], yaw [rad]) of every dynamic obstacle now."""
+        return [(self.names[ids[0]], *loop.pose(self.time)) for loop, ids in zip(self._loops, self._movers)]
+
+    # ---- episode ------------------------------------------------------------------
+    def reset(self, start: tuple[float, float, float]) -> RobotState:
+        """Place the robot at (x [m], y [m], yaw [rad]) at rest, wheels straight, time 0."""
+        x, y, yaw = (float(v) for v in start)
+        if not all(math.isfinite(v) for v in (x, y, yaw)):
+            raise ValueError(f"start pose must be finite, got {start}")
+        c = self.client
+        p.resetBasePositionAndOrientation(self.body, [x, y, chassis_height(self.robot)],
+                                          p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=c)
+        p.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0], physicsClientId=c)
+        for j in self._all_joints:
+            p.resetJointState(self.body, j, 0.0, 0.0, physicsClientId=c)
+        self._target = np.zeros(4)
+        self._sent_steering = None
+        self._command_steering(self._target, np.zeros(4))
+        self._command_wheels(np.zeros(4))
+        self.time, self._ticks = 0.0, 0
+        self._place_movers(0.0, c, 0)
+        self._v_world = np.zeros(2)
+        self._state = self._read_state(0.0, np.zeros(2), None)
+        return self._state
+
+    def step(self, steer: np.ndarray, speed: np.ndarray, dt: float = 0.1) -> RobotState:
+        """Apply wheel commands (steer (4,) [rad], rim speed (4,) [m/s]) for dt [s]."""
+        if not math.isfinite(dt) or dt <= 0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        steer_cmd, speed_cmd = self._sanitise(steer, speed)
+        n = max(1, int(round(dt * self.physics_hz)))
+        h = 1.0 / self.physics_hz
+        max_delta = self.robot.steer_rate * h  # [rad] per substep
+        v_before = self._v_world.copy()
+        collision: str | None = None
+        self._command_wheels(speed_cmd)
+        for _ in range(n):
+            delta = np.clip(steer_cmd - self._target, -max_delta, max_delta)
+            self._target = self._target + delta
+            self._command_steering(self._target, delta / h)
+            self._ticks += 1
+            self.time = self._ticks / self.physics_hz
+            self._place_movers(self.time, self.client, 0)
+            p.stepSimulation(physicsClientId=self.client)
+            if collision is None:
+                collision = self._contact_name()
+        self._state = self._read_state(n * h, v_before, collision)
+        return self._state
+
+    def _sanitise(self, steer: np.ndarray, speed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Commands reaching pybullet: non-finite angles keep the current target, speeds 0."""
+        d = np.asarray(steer, dtype=float).reshape(-1)
+        s = np.asarray(speed, dtype=float).reshape(-1)
+        if d.shape != (4,) or s.shape != (4,):
+            raise ValueError(f"steer and speed must have 4 entries each, got {d.shape} and {s.shape}")
+        bad_d, bad_s = ~np.isfinite(d), ~np.isfinite(s)
+        if bad_d.any() or bad_s.any():
+            self.rejected_commands += 1
+        d = np.where(bad_d, self._target, d)
+        s = np.where(bad_s, 0.0, s)
+        lim, vmax = self.robot.steer_range, self.robot.wheel_speed_max
+        return np.clip(d, -lim, lim), np.clip(s, -vmax, vmax)
+
+    def _command_steering(self, target: np.ndarray, rate: np.ndarray) -> None:
+        """Steering position targets [rad] with feed-forward rates [rad/s] (sent when changed)."""
+        key = (target.tolist(), rate.tolist())
+        if key == self._sent_steering:
+            return
+        self._sent_steering = key
+        c = self.client
+        for j, d, w in zip(self.steer_joints, *key):
+            p.setJointMotorControl2(self.body, j, p.POSITION_CONTROL, targetPosition=d, targetVelocity=w,
+                                    force=STEER_TORQUE, positionGain=STEER_KP, velocityGain=STEER_KD,
+                                    maxVelocity=1.5 * self.robot.steer_rate, physicsClientId=c)
+
+    def _command_wheels(self, speed: np.ndarray) -> None:
+        """Wheel rim speeds [m/s] -> joint velocity targets s / r_w [rad/s], torque-limited."""
+        p.setJointMotorControlArray(self.body, self.wheel_joints, p.VELOCITY_CONTROL,
+                                    targetVelocities=(speed / self.robot.wheel_radius).tolist(),
+                                    forces=self._wheel_forces, physicsClientId=self.client)
+
+    def _contact_name(self) -> str | None:
+        """Name of the first non-floor body touching the robot, if any."""
+        for cp in p.getContactPoints(bodyA=self.body, physicsClientId=self.client):
+            if cp[2] != self.floor:
+                return self.names.get(cp[2], f"body_{cp[2]}")
+        return None
+
+    def _read_state(self, dt: float, v_before: np.ndarray, collision: str | None) -> RobotState:
+        c = self.client
+        pos, quat = p.getBasePositionAndOrientation(self.body, physicsClientId=c)
+        lin, ang = p.getBaseVelocity(self.body, physicsClientId=c)
+        yaw = _yaw(quat)
+        v_w = np.array(lin[:2])
+        a_w = (v_w - v_before) / dt if dt > 0 else np.zeros(2)
+        vx, vy = _to_body(v_w, yaw)
+        ax, ay = _to_body(a_w, yaw)
+        joints = p.getJointStates(self.body, self._all_joints, physicsClientId=c)
+        steer = np.array([js[0] for js in joints[:4]])
+        speed = np.array([js[1] for js in joints[4:]]) * self.robot.wheel_radius
+        self._v_world = v_w
+        return RobotState(pos[0], pos[1], yaw, vx, vy, ang[2], ax, ay, steer, speed,
+                          kinematics.drag(self.robot, steer, speed), collision)
+
+    # ---- sensors ------------------------------------------------------------------
+    @property
+    def state(self) -> RobotState:
+        """The state reported by the last :meth:`reset` or :meth:`step`."""
+        return self._state
+
+    def scan_ranges(self) -> np.ndarray:
+        """Ranges [m] of all 2 B beams, in :func:`lidar.beams_body` order."""
+        if self._sensor_time != self.time:
+            self._place_movers(self.time, self.sensor_client, 1)
+            self._sensor_time = self.time
+        s = self._state
+        cy, sy = math.cos(s.yaw), math.sin(s.yaw)
+        rot = np.array([[cy, -sy], [sy, cy]])
+        n = len(self._beam_dirs)
+        start = np.empty((n, 3))
+        start[:, :2] = self._beam_origins @ rot.T + (s.x, s.y)
+        start[:, 2] = LIDAR_HEIGHT
+        end = start.copy()
+        end[:, :2] += (self._beam_dirs @ rot.T) * self.lidar.max_range
+        hits = p.rayTestBatch(start, end, physicsClientId=self.sensor_client)
+        frac = np.fromiter((h[2] if h[0] >= 0 else 1.0 for h in hits), dtype=float, count=n)
+        r = frac * self.lidar.max_range
+        if self.lidar.noise_std > 0:
+            r = r + self.rng.normal(0.0, self.lidar.noise_std, n)
+        return np.clip(r, 0.0, self.lidar.max_range)
+
+    def imu(self) -> np.ndarray:
+        """(ax [m/s^2], ay [m/s^2], wz [rad/s]) in the body frame, with Gaussian noise."""
+        s = self._state
+        clean = np.array([s.ax, s.ay, s.wz])
+        return clean + self.rng.normal(0.0, self.imu_noise, 3) if self.imu_noise > 0 else clean
+
+    # ---- lifetime -----------------------------------------------------------------
+    def close(self) -> None:
+        """Disconnect both clients (idempotent)."""
+        for attr in ("client", "sensor_client"):
+            cid = getattr(self, attr, -1)
+            if cid >= 0:
+                try:
+                    p.disconnect(physicsClientId=cid)
+                except p.error:
+                    pass
+                setattr(self, attr, -1)
+
+    def __enter__(self) -> "PybulletWorld":
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: pybullet may already be gone
+            pass
+
+
+# ---- helpers ---------------------------------------------------------------------------
+def _connect(method: int) -> int:
+    client = p.connect(method)
+    if client < 0:
+        raise RuntimeError("pybullet: cannot connect (GUI needs a display; use gui=False)")
+    return client
+
+
+class _Loop:
+    """:meth:`Dynamic.pose_at` with the closed polyline precomputed (same result, ~20x faster)."""
+
+    def __init__(self, d: Dynamic) -> None:
+        pts = [tuple(map(float, w)) for w in (*d.waypoints, d.waypoints[0])]
+        self.start = pts[0]
+        self.segs = [(a[0], a[1], b[0] - a[0], b[1] - a[1]) for a, b in zip(pts[:-1], pts[1:])]
+        self.lens = [math.hypot(dx, dy) for _, _, dx, dy in self.segs]
+        self.ends = list(np.cumsum(self.lens))  # [m] arc length at each segment's end
+        self.total = float(sum(self.lens))
+        self.speed = float(d.speed)
+        self.z = (WORKER_HEIGHT if d.type == "worker" else CART_HEIGHT) / 2
+
+    def pose(self, t: float) -> tuple[float, float, float]:
+        """(x [m], y [m], heading [rad]) at time t [s]."""
+        if self.total <= 0 or self.speed <= 0:
+            return self.start[0], self.start[1], 0.0
+        s = (self.speed * t) % self.total
+        i = min(bisect.bisect_right(self.ends, s), len(self.segs) - 1)
+        x0, y0, dx, dy = self.segs[i]
+        f = (s - (self.ends[i] - self.lens[i])) / max(self.lens[i], 1e-9)
+        return x0 + dx * f, y0 + dy * f, math.atan2(dy, dx)
+
+
+def _static_shapes(scn: Scenario) -> list[tuple[Shape, str]]:
+    """Static primitives with unique fallback names (boxes and walls, then cylinders)."""
+    out: list[tuple[Shape, str]] = [(b, b.name or f"box_{i}") for i, b in enumerate(scn.boxes())]
+    return out + [(c, c.name or f"cylinder_{i}") for i, c in enumerate(scn.cylinders())]
+
+
+def _dynamic_shapes(scn: Scenario) -> list[tuple[Shape, str]]:
+    """Each mover's body at t = 0: a worker cylinder or a cart box."""
+    out: list[tuple[Shape, str]] = []
+    for i, d in enumerate(scn.dynamic):
+        x, y, _ = d.pose_at(0.0)
+        name = d.name or f"{d.type}_{i}"
+        if d.type == "worker":
+            out.append((Cylinder((x, y), d.radius, WORKER_HEIGHT, name), name))
+        else:
+            out.append((Box((x, y), tuple(d.size), 0.0, CART_HEIGHT, name), name))
+    return out
+
+
+def _box_mesh(hx: float, hy: float, hz: float) -> tuple[list[list[float]], list[int]]:
+    """Vertices and outward-wound triangles of a box of half extents (hx, hy, hz)."""
+    verts = [[sx * hx, sy * hy, sz * hz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
+    faces = [0, 1, 3, 0, 3, 2, 4, 6, 7, 4, 7, 5, 0, 4, 5, 0, 5, 1,
+             2, 3, 7, 2, 7, 6, 0, 2, 6, 0, 6, 4, 1, 5, 7, 1, 7, 3]
+    return verts, faces
+
+
+def _prism_mesh(radius: float, hz: float, sides: int) -> tuple[list[list[float]], list[int]]:
+    """A regular prism, vertices on the circle of ``radius`` (inside it by <= r (1 - cos(pi / n)))."""
+    ang = [2 * math.pi * k / sides for k in range(sides)]
+    verts = [[radius * math.cos(a), radius * math.sin(a), z] for z in (-hz, hz) for a in ang]
+    faces: list[int] = []
+    for i in range(sides):
+        j = (i + 1) % sides
+        faces += [i, j, sides + j, i, sides + j, sides + i]
+    for i in range(1, sides - 1):
+        faces += [0, i + 1, i, sides, sides + i, sides + i + 1]
+    return verts, faces
+
+
+def _to_body(v: np.ndarray, yaw: float) -> tuple[float, float]:
+    """World vector (2,) -> body frame: R(yaw)^T v."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return c * v[0] + s * v[1], -s * v[0] + c * v[1]
+
+
+def _yaw(q: tuple[float, float, float, float]) -> float:
+    """Yaw [rad] of a quaternion (x, y, z, w): atan2(2 (w z + x y), 1 - 2 (y^2 + z^2))."""
+    x, y, z, w = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
