@@ -164,7 +164,8 @@ def _project_cone(a: np.ndarray, b: np.ndarray, k: float) -> tuple[np.ndarray, n
     sigma = sign(a b) (sign(b) when a = 0): t = (a + sigma k b) / (1 + k^2).
     """
     inside = np.abs(b) <= k * np.abs(a)
-    sigma = np.where(a * b != 0, np.sign(a * b), np.where(b >= 0, 1.0, -1.0))
+    # sign(a) sign(b), not sign(a b): the product underflows to 0 for tiny a, b
+    sigma = np.where((a != 0) & (b != 0), np.sign(a) * np.sign(b), np.where(b >= 0, 1.0, -1.0))
     t = (a + sigma * k * b) / (1.0 + k * k)
     return np.where(inside, a, t), np.where(inside, b, sigma * k * t)
 

@@ -215,7 +215,7 @@ class _Reader:
         v = d[key]
         if not isinstance(v, (list, tuple)) or len(v) != n:
             raise self.fail(f"{where}.{key}", f"must be a list of {n} numbers, got {v!r}")
-        return tuple(self.num({"v": x}, "v", f"{where}.{key}") for x in v)
+        return tuple(self.num({f"{key}[{j}]": x}, f"{key}[{j}]", where) for j, x in enumerate(v))
 
     def mapping(self, v: Any, where: str) -> dict:
         if not isinstance(v, dict):
@@ -258,7 +258,7 @@ def parse_scenario(raw: Any, source: str = "<dict>") -> Scenario:
         wps = o.get("waypoints")
         if not isinstance(wps, list) or len(wps) < 2:
             raise r.fail(f"{w}.waypoints", "must be a list of at least 2 [x, y] points")
-        pts = tuple(r.vec({"p": p}, "p", f"{w}.waypoints[{j}]", 2) for j, p in enumerate(wps))
+        pts = tuple(r.vec({f"waypoints[{j}]": p}, f"waypoints[{j}]", w, 2) for j, p in enumerate(wps))
         dynamic.append(Dynamic(kind, pts, r.num(o, "speed", w, positive=True),
                                r.num(o, "radius", w, 0.3, True),
                                r.vec(o, "size", w, 2) if "size" in o else (1.2, 0.8),
