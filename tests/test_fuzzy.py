@@ -582,7 +582,9 @@ TRANSITIONS = {
 @pytest.mark.parametrize("name", list(TRANSITIONS))
 def test_supervisor_holds_speed_while_misaligned(name):
     first, second, new_mode = TRANSITIONS[name]
-    ctrl = FuzzyController(ROBOT)
+    # accel_limit off: the command jumps, so the supervisor alone must protect the wheels
+    ctrl = FuzzyController(ROBOT, ControllerSettings(accel_limit=False))
+    tol = ctrl.settings.supervisor.slip_tol
     log = _drive(ctrl, [first] * 20 + [second] * 40)
     target = target_wheels(ctrl.selector, *second)
     assert target.mode == new_mode
@@ -592,11 +594,12 @@ def test_supervisor_holds_speed_while_misaligned(name):
     np.testing.assert_allclose(speed, target_wheels(ctrl.selector, *first).speed, atol=1e-12)
     after = log[20:]
     assert any(w.mode == new_mode for *_, w in after)
-    held = [speed for _, speed, err, _, w in after if err >= math.radians(ctrl.settings.supervisor.align_zero_deg)]
+    held = [speed for _, speed, err, _, w in after if err >= math.radians(10)]
     assert len(held) >= 3  # it took several steps to steer into place ...
-    for speed in held:  # ... with the wheels not driven
-        np.testing.assert_array_equal(speed, 0.0)
+    for speed in held:  # ... with the wheels driven at a fraction of their target speed
+        assert np.max(np.abs(speed)) <= 0.5 * np.max(np.abs(target.speed))
     assert max(d for d, *_ in log) < 0.05
+    assert max(d for d, *_ in log) <= 2 * tol + 1e-9  # 4 wheels, each scrubbing at most tol
     # in the end: wheels at the targets and full speed again
     _, speed, err, estimate, w = log[-1]
     assert w.mode == new_mode and err < 1e-9
@@ -615,22 +618,34 @@ def test_driving_while_misaligned_drags(name):
     paper = max(d for d, *_ in _drive(FuzzyController(ROBOT, ControllerSettings(paper_exact=True)),
                                       [first] * 20 + [second] * 40))
     assert paper > 0.15
-    assert ours < 0.05 and ours * 5 < paper
+    assert ours < 0.05 and ours * 4 < paper
 
 
 def test_supervisor_scale_and_measurements():
-    sup = TransitionSupervisor(ROBOT, SupervisorSettings(align_full_deg=2.0, align_zero_deg=8.0))
+    sup = TransitionSupervisor(ROBOT, SupervisorSettings(slip_tol=0.02))
     target = np.zeros(4)
     speed = np.full(4, 0.5)
-    for err_deg, scale in [(0.0, 1.0), (2.0, 1.0), (5.0, 0.5), (8.0, 0.0), (30.0, 0.0)]:
+    for err_deg in (0.0, 2.0, 5.0, 8.0, 30.0, 89.0):
         sup.reset(np.full(4, math.radians(err_deg)))
         _, s = sup.step(target, speed, dt=0.0)
+        slip = 0.5 * math.sin(math.radians(err_deg))
+        scale = min(1.0, 0.02 / slip) if slip > 0 else 1.0
         np.testing.assert_allclose(s, scale * speed, atol=1e-12)
-    # a measurement replaces the estimate
+        assert np.max(np.abs(s)) * math.sin(math.radians(err_deg)) <= 0.02 + 1e-12
+    # a measurement replaces the estimate; the worst wheel sets the scale of all four
     sup.reset()
     _, s = sup.step(target, speed, dt=0.01, measured_steer=np.array([0.0, 0.0, 0.0, math.radians(40)]))
-    np.testing.assert_array_equal(s, 0.0)
+    np.testing.assert_allclose(s, speed * 0.02 / (0.5 * math.sin(math.radians(40))), atol=1e-12)
     assert sup.steer[3] == pytest.approx(math.radians(40) - ROBOT.steer_rate * 0.01)
+
+
+def test_accel_limit_smooths_a_step_command():
+    ctrl = FuzzyController(ROBOT)
+    dv = ROBOT.ax_max * 0.1
+    out = [ctrl.step(0.75, 0.0, 0.0, dt=0.1).twist[0] for _ in range(12)]
+    np.testing.assert_allclose(np.diff([0.0, *out])[:7], dv, atol=1e-12)  # ramps at ax_max
+    assert out[-1] == pytest.approx(0.75)
+    assert ctrl.stop().speed == [0.0] * 4 and ctrl.twist == (0.0, 0.0, 0.0)
 
 
 def test_stop_zeroes_speeds():

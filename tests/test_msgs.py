@@ -40,6 +40,11 @@ SAMPLES: list[msgs.Message] = [
     msgs.Status(8.0, "fuzzy", "running", {"received.cmd_vel": 3, "dropped": 0}, "ok",
                 {"deadline_ms": 300.0, "robot_id": "0", "inbox_size": 256, "debug": False}),
     msgs.Obstacles(9.0, [(1.0, 2.0, 0.5)], [(0.0, 3.0, 1.0, 0.5, 0.3)]),
+    msgs.EStop(10.0, True, "operator"),
+    msgs.Cancel(10.5, 7),
+    msgs.Reset(11.0, "S2", 2, 1),
+    msgs.ScanPoints(12.0, [(1.5, -0.25), (0.0, 2.0)]),
+    msgs.Progress(12.5, 3, "active", 4.2, 3.9, 1, "replanned: stuck"),
 ]
 
 

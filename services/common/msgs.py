@@ -20,9 +20,10 @@ Keys (``<robot>`` is a robot id such as ``0``; rates are nominal):
 key                                    message     publisher   subscribers           rate        fields
 =====================================  ==========  ==========  ====================  ==========  ==================================================
 swervenav/<robot>/scan                 Scan        sim         policy, dashboard     10 Hz       stamp, ranges[36] in [0,1], range_max, min_clearance
-swervenav/<robot>/odom                 Odom        sim         policy, planner,      50 Hz       stamp, x, y, yaw, vx, vy, wz
-                                                               dashboard
-swervenav/<robot>/imu                  Imu         sim         policy, dashboard     50 Hz       stamp, ax, ay, wz
+swervenav/<robot>/points               ScanPoints  sim         policy, dashboard     10 Hz       stamp, points[[x, y]] (body frame)
+swervenav/<robot>/odom                 Odom        sim         policy, planner,      40 Hz       stamp, x, y, yaw, vx, vy, wz
+                                                               launcher, dashboard
+swervenav/<robot>/imu                  Imu         sim         policy, dashboard     40 Hz       stamp, ax, ay, wz
 swervenav/<robot>/goal                 Goal        dashboard,  planner, policy       on change   stamp, x, y, id
                                                    launcher
 swervenav/<robot>/path                 Path        planner     policy, dashboard     on replan   stamp, points[[x, y]], length
@@ -31,12 +32,21 @@ swervenav/<robot>/cmd_vel              CmdVel      policy      fuzzy, dashboard 
 swervenav/<robot>/teleop               CmdVel      dashboard   fuzzy                 10-20 Hz    stamp, vx, vy, wz, source="teleop"
 swervenav/<robot>/control              Control     dashboard   fuzzy                 on change   stamp, mode "auto"|"teleop"
 swervenav/<robot>/wheel_cmd            WheelCmd    fuzzy       sim, dashboard        50 Hz       stamp, steer[4], speed[4], mode, source
-swervenav/<robot>/wheel_state          WheelState  sim         fuzzy, dashboard      50 Hz       stamp, steer[4], speed[4]
-swervenav/<robot>/mode                 ModeMsg     fuzzy       dashboard, policy     50 Hz       stamp, mode, memberships{SM, OM, LM, RM}
-swervenav/<robot>/collision            Collision   sim         dashboard, launcher   on event    stamp, other
+swervenav/<robot>/wheel_state          WheelState  sim         fuzzy, dashboard      40 Hz       stamp, steer[4], speed[4]
+swervenav/<robot>/mode                 ModeMsg     fuzzy       dashboard, policy,    50 Hz       stamp, mode, memberships{SM, OM, LM, RM}
+                                                               launcher
+swervenav/<robot>/collision            Collision   sim         dashboard, launcher,  on event    stamp, other
+                                                               planner
+swervenav/<robot>/progress             Progress    planner     launcher, dashboard   10 Hz       stamp, goal_id, state, remaining, distance, replans,
+                                                                                                 detail
+swervenav/<robot>/estop                EStop       dashboard   fuzzy                 on change,  stamp, engaged, reason
+                                                                                     2 Hz
+swervenav/<robot>/cancel               Cancel      dashboard   planner, policy       on request  stamp, id (the goal's)
 swervenav/<robot>/status/<service>     Status      <service>   dashboard, launcher,  on query    stamp, service, state, counters, detail, params
                                        (queryable)             cli
 swervenav/world/obstacles              Obstacles   sim         planner, dashboard    on change   stamp, circles[[x, y, r]], boxes[[x, y, l, w, yaw]]
+swervenav/world/reset                  Reset       dashboard   sim, planner,         on request  stamp, scenario, robots, id
+                                                               launcher
 swervenav/alive/<service>/<robot>      liveliness  <service>   launcher, dashboard   -           (token, no payload)
 =====================================  ==========  ==========  ====================  ==========  ==================================================
 
@@ -44,7 +54,19 @@ Units: stamps [s] (wall clock or sim time, >= 0), positions [m], angles [rad] wr
 to [-pi, pi], linear speeds [m/s], yaw rates [rad/s], accelerations [m/s^2]. Body frame
 x forward, y left; wheel order fl, fr, rl, rr. Control: while ``control`` is
 ``teleop`` only fresh ``teleop`` commands drive the robot; while ``auto`` only fresh
-``cmd_vel`` commands do (see ``services/fuzzy/node.py``).
+``cmd_vel`` commands do (see ``services/fuzzy/node.py``). EStop: while the newest
+``estop`` says ``engaged`` the robot must not move whatever the control mode (the
+dashboard also holds it in ``teleop`` with zero commands); it is latched until an
+``EStop(engaged=False)``. Cancel: drop goal ``id`` (or any goal, ``id`` 0) and stop.
+Reset: restart the world as scenario ``scenario`` with ``robots`` robots.
+Progress: the planner's view of robot ``<robot>``'s goal ``goal_id``: ``idle`` (no goal,
+or cancelled), ``active`` (driving), ``reached`` (within the goal tolerance) or
+``failed`` (no path: ``detail`` says why). Scan: ``ranges[k]`` is the policy's sector
+``k`` (``services/sim/lidar.py``): the body-frame sector [-180 + 10 k, -170 + 10 k) deg,
+its smallest clearance c [m] from the footprint, log-normalised
+n = log(1 + c / c0) / log(1 + range_max / c0) with c0 = 0.5 m (``lidar.normalise``;
+``lidar.denormalise`` gives metres back); 1 = nothing within ``range_max``. ScanPoints:
+the raw LiDAR hit points [m] in the body frame (what DWA and TEB need).
 """
 
 from __future__ import annotations
@@ -63,11 +85,14 @@ import msgpack
 SCHEMA_VERSION = 1
 PREFIX = "swervenav"
 WORLD_OBSTACLES = f"{PREFIX}/world/obstacles"
+WORLD_RESET = f"{PREFIX}/world/reset"
+MAX_ROBOTS = 64  # robots one world may host
 
 N_WHEELS = 4
 SCAN_BEAMS = 36
 MAX_PAYLOAD = 1 << 20  # [bytes] larger payloads are rejected before unpacking
 MAX_PATH_POINTS = 20_000
+MAX_SCAN_POINTS = 4096
 MAX_OBSTACLES = 10_000
 MAX_STR = 4096  # [chars]
 MAX_MAP = 256  # entries in a counters / params map
@@ -268,11 +293,15 @@ def _stamp() -> Any:
 # ---- messages ------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Scan(Message):
-    """A 2-D lidar scan: 36 beams (10 deg apart, beam 0 straight ahead, counter-clockwise)."""
+    """The policy's 36 LiDAR sectors: sector k covers body angles [-180 + 10 k, -170 + 10 k) deg.
+
+    ``ranges[k]`` = n(c) = log(1 + c / c0) / log(1 + range_max / c0), c0 = 0.5 m, with c the
+    sector's smallest clearance [m] from the robot's footprint (``services.sim.lidar``).
+    """
 
     TYPE: ClassVar[str] = "scan"
     stamp: float = _stamp()
-    ranges: tuple[float, ...] = spec(0.0, 1.0, length=SCAN_BEAMS)  # range / range_max, 1 = nothing seen
+    ranges: tuple[float, ...] = spec(0.0, 1.0, length=SCAN_BEAMS)  # normalised clearance, 1 = nothing seen
     range_max: float = spec(lo=1e-6)  # [m] what 1.0 in ``ranges`` means
     min_clearance: float = spec(lo=0.0)  # [m] raw distance from the footprint to the nearest return
 
@@ -455,10 +484,70 @@ class Obstacles(Message):
                 raise BadMessage("range", f"obstacles.boxes[{i}] size {length} x {width} not > 0")
 
 
+@dataclass(frozen=True)
+class EStop(Message):
+    """Emergency stop of one robot: ``engaged`` latches a stop until an ``engaged=False``."""
+
+    TYPE: ClassVar[str] = "estop"
+    stamp: float = _stamp()
+    engaged: bool
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class Cancel(Message):
+    """Drop the current goal (``id`` the goal's id, 0: whatever goal) and stop."""
+
+    TYPE: ClassVar[str] = "cancel"
+    stamp: float = _stamp()
+    id: int = spec(lo=0)
+
+
+@dataclass(frozen=True)
+class Reset(Message):
+    """Restart the world: scenario ``scenario`` (a shipped name or a file) with ``robots`` robots."""
+
+    TYPE: ClassVar[str] = "reset"
+    stamp: float = _stamp()
+    scenario: str
+    robots: int = spec(1, MAX_ROBOTS)
+    id: int = spec(lo=0)  # a counter
+
+    def _validate(self) -> None:
+        if not self.scenario:
+            raise BadMessage("range", "reset.scenario is empty")
+
+
+@dataclass(frozen=True)
+class ScanPoints(Message):
+    """The LiDAR hit points of one scan in the body frame (beams that hit nothing left out)."""
+
+    TYPE: ClassVar[str] = "points"
+    stamp: float = _stamp()
+    points: tuple[tuple[float, float], ...] = spec(max_len=MAX_SCAN_POINTS)  # [m] (x, y) body frame
+
+
+ProgressState = Literal["idle", "active", "reached", "failed"]
+
+
+@dataclass(frozen=True)
+class Progress(Message):
+    """Where robot's goal ``goal_id`` stands (the planner's view; see the module docstring)."""
+
+    TYPE: ClassVar[str] = "progress"
+    stamp: float = _stamp()
+    goal_id: int = spec(lo=0)  # the Goal's id (0: none yet)
+    state: ProgressState
+    remaining: float = spec(lo=0.0)  # [m] path length left to the goal
+    distance: float = spec(lo=0.0)  # [m] straight-line distance to the goal
+    replans: int = spec(lo=0)  # plans made for this goal after the first
+    detail: str = ""  # why it failed, or what it is doing
+
+
 MESSAGES: dict[str, type[Message]] = {
     cls.TYPE: cls
     for cls in (Scan, Odom, Imu, Goal, Path, Waypoint, CmdVel, Control, WheelCmd, WheelState,
-                ModeMsg, Collision, Status, Obstacles)
+                ModeMsg, Collision, Status, Obstacles, EStop, Cancel, Reset, ScanPoints, Progress)
 }
 _M = typing.TypeVar("_M", bound=Message)
 
@@ -541,21 +630,26 @@ TOPICS: dict[str, Topic] = {
     t.name: t
     for t in (
         _robot_topic("scan", Scan, "sim", ("policy", "dashboard"), "10 Hz"),
-        _robot_topic("odom", Odom, "sim", ("policy", "planner", "dashboard"), "50 Hz"),
-        _robot_topic("imu", Imu, "sim", ("policy", "dashboard"), "50 Hz"),
-        _robot_topic("goal", Goal, "dashboard", ("planner", "policy"), "on change"),
+        _robot_topic("points", ScanPoints, "sim", ("policy", "dashboard"), "10 Hz"),
+        _robot_topic("odom", Odom, "sim", ("policy", "planner", "launcher", "dashboard"), "40 Hz"),
+        _robot_topic("imu", Imu, "sim", ("policy", "dashboard"), "40 Hz"),
+        _robot_topic("goal", Goal, "dashboard, launcher", ("planner", "policy"), "on change"),
         _robot_topic("path", Path, "planner", ("policy", "dashboard"), "on replan"),
         _robot_topic("waypoint", Waypoint, "planner", ("policy", "dashboard"), "10 Hz"),
         _robot_topic("cmd_vel", CmdVel, "policy", ("fuzzy", "dashboard"), "10 Hz"),
         _robot_topic("teleop", CmdVel, "dashboard", ("fuzzy",), "10-20 Hz"),
         _robot_topic("control", Control, "dashboard", ("fuzzy",), "on change"),
         _robot_topic("wheel_cmd", WheelCmd, "fuzzy", ("sim", "dashboard"), "50 Hz"),
-        _robot_topic("wheel_state", WheelState, "sim", ("fuzzy", "dashboard"), "50 Hz"),
-        _robot_topic("mode", ModeMsg, "fuzzy", ("dashboard", "policy"), "50 Hz"),
-        _robot_topic("collision", Collision, "sim", ("dashboard", "launcher"), "on event"),
+        _robot_topic("wheel_state", WheelState, "sim", ("fuzzy", "dashboard"), "40 Hz"),
+        _robot_topic("mode", ModeMsg, "fuzzy", ("dashboard", "policy", "launcher"), "50 Hz"),
+        _robot_topic("collision", Collision, "sim", ("dashboard", "launcher", "planner"), "on event"),
+        _robot_topic("progress", Progress, "planner", ("launcher", "dashboard"), "10 Hz"),
+        _robot_topic("estop", EStop, "dashboard", ("fuzzy",), "on change, 2 Hz"),
+        _robot_topic("cancel", Cancel, "dashboard", ("planner", "policy"), "on request"),
         Topic("status", f"{PREFIX}/{{robot}}/status/{{service}}", Status, "<service>",
               ("dashboard", "launcher", "cli"), "on query"),
         Topic("obstacles", WORLD_OBSTACLES, Obstacles, "sim", ("planner", "dashboard"), "on change"),
+        Topic("reset", WORLD_RESET, Reset, "dashboard", ("sim", "planner", "launcher"), "on request"),
         Topic("alive", f"{PREFIX}/alive/{{service}}/{{robot}}", None, "<service>",
               ("launcher", "dashboard"), "-"),
     )
@@ -593,6 +687,31 @@ def alive_key(service: str, robot: str = "*") -> str:
     robot = robot if robot == "*" else check_robot_id(robot)
     service = service if service == "*" else _check_service(service)
     return f"{PREFIX}/alive/{service}/{robot}"
+
+
+def any_robot_key(topic: str) -> str:
+    """Key expression of a per-robot topic for every robot: ``swervenav/*/<topic>``."""
+    if topic not in ROBOT_TOPICS:
+        raise ValueError(f"unknown per-robot topic {topic!r}; one of {', '.join(ROBOT_TOPICS)}")
+    return f"{PREFIX}/*/{topic}"
+
+
+def any_status_key(service: str = "*") -> str:
+    """Key expression of the status queryables of every robot: ``swervenav/*/status/<service>``."""
+    service = service if service == "*" else _check_service(service)
+    return f"{PREFIX}/*/status/{service}"
+
+
+def parse_key(key_expr: str) -> tuple[str, str]:
+    """(robot, topic) of a concrete per-robot key, e.g. ``("0", "odom")``; ``("world",
+    "obstacles")`` and ``("world", "reset")`` for the world keys; raise ValueError otherwise."""
+    parts = str(key_expr).split("/")
+    if len(parts) == 3 and parts[0] == PREFIX:
+        if parts[1] == "world" and parts[2] in ("obstacles", "reset"):
+            return "world", parts[2]
+        if parts[2] in ROBOT_TOPICS:
+            return check_robot_id(parts[1]), parts[2]
+    raise ValueError(f"{key_expr!r} is not a swervenav per-robot or world key")
 
 
 def message_of(topic: str) -> type[Message]:

@@ -226,24 +226,25 @@ def target_wheels_batch(selector: ModeSelector, cmd: np.ndarray) -> tuple[np.nda
 
 @dataclass
 class SupervisorSettings:
-    """Transition supervisor: wheels are not driven while misaligned."""
+    """Transition supervisor: a misaligned wheel is only driven as fast as it may scrub."""
 
-    align_full_deg: float = 2.0  # [deg] misalignment at or below which full speed is allowed
-    align_zero_deg: float = 8.0  # [deg] misalignment at or above which speeds are held at 0
+    slip_tol: float = 0.02  # [m/s] largest sideways scrub speed allowed on any wheel
 
 
 class TransitionSupervisor:
     """Rate-limits steering and holds wheel speeds back until the wheels are in place.
 
     It keeps an estimate d of the real steering angles (advanced at the steering rate,
-    or replaced by measurements), and for a target (d*, s*) commands
+    or replaced by measurements). A wheel rolling at s while pointing e_i off its
+    target scrubs sideways at about |s_i| sin(e_i); for a target (d*, s*) it commands
 
-        e     = max_i |d*_i - d_i|
-        scale = clip((e_zero - e) / (e_zero - e_full), 0, 1)
+        e_i   = min(|d*_i - d_i|, pi/2)
+        scale = min(1, slip_tol / max_i |s*_i| sin(e_i))
         s_cmd = scale * s*
 
-    so a wheel is only driven once every wheel points within a few degrees of its
-    target, and the drag |s_i| sin(e_i) stays small during mode changes.
+    so during a mode change the wheels are held (almost) still until they have steered
+    into place, the drag of every wheel stays below ``slip_tol``, and slow motion goes
+    on while the wheels re-steer by a few degrees.
     """
 
     def __init__(self, robot: RobotConfig, settings: SupervisorSettings = SupervisorSettings(), n: int | None = None):
@@ -264,9 +265,10 @@ class TransitionSupervisor:
         if measured_steer is not None:
             self.steer = np.array(measured_steer, dtype=float)
         d_t, s_t = kin.optimise_steering(target_steer, target_speed, self.steer, self.robot.steer_range)
-        err = np.abs(d_t - self.steer).max(axis=-1, keepdims=True)
-        lo, hi = np.radians(self.settings.align_full_deg), np.radians(self.settings.align_zero_deg)
-        speed = np.clip((hi - err) / (hi - lo), 0.0, 1.0) * s_t
+        err = np.minimum(np.abs(d_t - self.steer), np.pi / 2)
+        slip = np.max(np.abs(s_t) * np.sin(err), axis=-1, keepdims=True)
+        scale = np.where(slip > self.settings.slip_tol, self.settings.slip_tol / np.maximum(slip, 1e-12), 1.0)
+        speed = scale * s_t
         # The wheels move towards the target at the steering rate during this step.
         step = self.robot.steer_rate * dt
         self.steer = self.steer + np.clip(d_t - self.steer, -step, step)
@@ -277,10 +279,11 @@ class TransitionSupervisor:
 class ControllerSettings:
     """Stateful behaviour beyond the paper (``paper_exact`` turns it all off)."""
 
+    accel_limit: bool = True  # rate-limit the commanded twist to the robot's ax/ay/awz_max
     hysteresis: float = 0.15  # degree margin a new mode needs over the current one
     min_dwell: float = 0.5  # [s] minimum time in a mode before switching
     supervisor: SupervisorSettings = field(default_factory=SupervisorSettings)
-    paper_exact: bool = False  # no hysteresis, no dwell, no supervisor
+    paper_exact: bool = False  # no accel limit, no hysteresis, no dwell, no supervisor
 
 
 class FuzzyController:
@@ -295,10 +298,26 @@ class FuzzyController:
         self.mode = Mode.SM
         self._dwell = math.inf
         self.switches = 0
+        self.twist = (0.0, 0.0, 0.0)  # last (rate-limited) command
+        self._dv = (robot.ax_max, robot.ay_max, robot.awz_max)
 
     def reset(self, steer: np.ndarray | None = None) -> None:
         self.mode, self._dwell, self.switches = Mode.SM, math.inf, 0
+        self.twist = (0.0, 0.0, 0.0)
         self.supervisor.reset(steer)
+
+    def limit_accel(self, vx: float, vy: float, wz: float, dt: float) -> tuple[float, float, float]:
+        """v <- v_prev + clip(v - v_prev, -a_max dt, a_max dt), per component.
+
+        Random or jumpy commands (SAC exploration, a teleop stick) then become smooth
+        velocity profiles the wheels can follow without being held back.
+        """
+        out = []
+        for v, p, a in zip((vx, vy, wz), self.twist, self._dv):
+            step = a * dt
+            out.append(p + min(max(v - p, -step), step))
+        self.twist = (out[0], out[1], out[2])
+        return self.twist
 
     def _choose(self, deg: list[float], dt: float) -> Mode:
         best = Mode(max(range(_N_MODES), key=deg.__getitem__))
@@ -314,6 +333,8 @@ class FuzzyController:
              measured_steer: np.ndarray | None = None) -> WheelCommand:
         """One control step: the wheel command to send now."""
         check_command(vx, vy, wz)
+        if self.settings.accel_limit and not self.settings.paper_exact:
+            vx, vy, wz = self.limit_accel(vx, vy, wz, dt)
         deg = self.selector.degrees(vx, vy, wz)
         mode = self._choose(deg, dt)
         if mode != self.mode:
@@ -328,6 +349,7 @@ class FuzzyController:
     def stop(self) -> WheelCommand:
         """Protective stop: keep the wheel angles, zero every speed."""
         steer = self.supervisor.steer.tolist()
+        self.twist = (0.0, 0.0, 0.0)
         return WheelCommand(self.mode, dict.fromkeys(MODE_NAMES, 0.0), steer, [0.0] * 4, (0.0, 0.0, 0.0))
 
 
@@ -341,14 +363,21 @@ class BatchFuzzyController:
         self.supervisor = TransitionSupervisor(robot, settings.supervisor, n)
         self.mode = np.zeros(n, dtype=int)
         self._dwell = np.full(n, np.inf)
+        self.twist = np.zeros((n, 3))
+        self._dv = np.array([robot.ax_max, robot.ay_max, robot.awz_max])
 
     def reset(self, idx: np.ndarray) -> None:
         self.mode[idx] = int(Mode.SM)
         self._dwell[idx] = np.inf
+        self.twist[idx] = 0.0
         self.supervisor.steer[idx] = 0.0
 
     def step(self, cmd: np.ndarray, dt: float, measured_steer: np.ndarray | None = None):
         """Commands (N, 3) -> (modes (N,), degrees (N, 4), steer (N, 4), speed (N, 4))."""
+        if self.settings.accel_limit and not self.settings.paper_exact:
+            step = self._dv * dt
+            self.twist = self.twist + np.clip(np.asarray(cmd, dtype=float) - self.twist, -step, step)
+            cmd = self.twist
         deg = self.selector.degrees_batch(cmd)
         best = np.argmax(deg, axis=1)
         s = self.settings

@@ -33,12 +33,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from services.fuzzy.controller import ControllerSettings
 from services.policy.networks import Policy
 from services.policy.sac import SAC, ReplayBuffer, SACConfig
 from services.sim.env import FastVecNav, PoolConfig, layout_pool
 from services.sim.observation import TaskConfig
 
-METRIC_FIELDS = ("episode", "env_steps", "updates", "wall_s", "return", "success", "collision", "length",
+METRIC_FIELDS = ("episode", "env_steps", "updates", "wall_s", "level", "return", "success", "collision", "length",
                  "drag", "jerk", "q", "alpha", "entropy", "mode_SM", "mode_OM", "mode_LM", "mode_RM")
 
 
@@ -57,6 +58,12 @@ class TrainConfig:
     min_dist: float = 1.5  # [m] shortest start-goal distance
     max_dist: float = 5.0  # [m] longest start-goal distance
     difficulty: float = 1.0  # obstacle density of the random layouts in [0, 1]
+    paper_exact_fuzzy: bool = False  # train through the paper-exact fuzzy controller (no supervisor)
+    warmup_hold: int = 10  # random warm-up actions are held this many steps (temporally correlated)
+    curriculum: bool = True  # start with near goals, move them out as the success rate rises
+    curriculum_start: float = 0.8  # [m] farthest goal at level 0
+    curriculum_success: float = 0.7  # success rate (last 50 episodes) that raises the level
+    curriculum_step: float = 0.1  # level increment; at level 1 the pool's own tasks are used
     checkpoint_every: int = 200  # episodes between checkpoints
     time_limit_min: float = 0.0  # stop after this many minutes (0 = no limit)
     sac: SACConfig = field(default_factory=SACConfig)
@@ -82,7 +89,8 @@ class Trainer:
         self.task_cfg = TaskConfig(max_steps=cfg.max_steps)
         pool = layout_pool(_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
                                                          cfg.seed, cfg.difficulty), progress=progress)
-        self.env = FastVecNav(cfg.envs, cfg.mode, pool=pool, task_config=self.task_cfg, seed=cfg.seed)
+        self.env = FastVecNav(cfg.envs, cfg.mode, pool=pool, task_config=self.task_cfg, seed=cfg.seed,
+                              controller=ControllerSettings(paper_exact=cfg.paper_exact_fuzzy))
         self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac)
         self.buffer = ReplayBuffer(self.env.obs_dim, self.env.act_dim, cfg.sac.buffer_size)
         self.gen = torch.Generator().manual_seed(cfg.seed)
@@ -91,6 +99,8 @@ class Trainer:
         self.env_steps = 0
         self.wall0 = 0.0
         self.last_stats: dict[str, float] = {"q": math.nan, "alpha": cfg.sac.init_alpha, "entropy": math.nan}
+        self.level = 0.0 if cfg.curriculum else 1.0
+        self._level_hist: deque = deque(maxlen=50)
         if resume:
             self._load()
         (self.out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
@@ -105,7 +115,7 @@ class Trainer:
     def save(self) -> None:
         tmp = self.out / "checkpoint.pt.tmp"
         torch.save({"agent": self.agent.state_dict(), "buffer": self.buffer.state_dict(), "episode": self.episode,
-                    "env_steps": self.env_steps, "wall": self._wall()}, tmp)
+                    "env_steps": self.env_steps, "wall": self._wall(), "level": self.level}, tmp)
         tmp.replace(self.out / "checkpoint.pt")  # atomic: a Ctrl-C never leaves half a file
         self.policy().save(self.out)
 
@@ -117,6 +127,7 @@ class Trainer:
         self.agent.load_state_dict(d["agent"])
         self.buffer.load_state_dict(d["buffer"])
         self.episode, self.env_steps, self.wall0 = int(d["episode"]), int(d["env_steps"]), float(d["wall"])
+        self.level = float(d.get("level", 1.0))
 
     def _wall(self) -> float:
         return self.wall0 + time.perf_counter() - self._t0
@@ -139,6 +150,7 @@ class Trainer:
         prev_acc = np.zeros((n, 2))
         recent = deque(maxlen=100)
         bar = _progress(cfg.episodes, self.episode, self.progress)
+        self._apply_level()
         obs = self.env.reset()
         steps0 = self.env_steps
         interrupted = False
@@ -148,7 +160,10 @@ class Trainer:
                 if cfg.time_limit_min and self._wall() > cfg.time_limit_min * 60:
                     break
                 if len(self.buffer) < cfg.learning_starts:
-                    act = self.rng.uniform(-1, 1, (n, self.env.act_dim)).astype(np.float32)
+                    # Warm-up: uniform actions held for a few steps, so the robot really moves.
+                    if self.env_steps // n % max(cfg.warmup_hold, 1) == 0:
+                        warm = self.rng.uniform(-1, 1, (n, self.env.act_dim)).astype(np.float32)
+                    act = warm
                 else:
                     with torch.no_grad():
                         act = self.agent.actor.sample(torch.from_numpy(obs))[0].numpy()
@@ -175,6 +190,7 @@ class Trainer:
                     writer.writerow(row)
                     fcsv.flush()
                     recent.append(row["success"])
+                    self._curriculum(row["success"])
                     for k in ("return", "success", "drag", "jerk", "q", "alpha"):
                         tb.add_scalar(f"episode/{k}", row[k], self.episode)
                     ep_ret[i], ep_len[i], ep_drag[i], ep_jerk[i], ep_modes[i] = 0, 0, 0, 0, 0
@@ -202,11 +218,29 @@ class Trainer:
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
 
+    # ---- curriculum -----------------------------------------------------------------
+    def _apply_level(self) -> None:
+        """Level l in [0, 1): goals within [0.3, d0 + l (max_dist - d0)] m; l = 1: the pool's tasks."""
+        cfg = self.cfg
+        if self.level >= 1.0:
+            self.env.goal_range = None
+        else:
+            hi = cfg.curriculum_start + self.level * (cfg.max_dist - cfg.curriculum_start)
+            self.env.goal_range = (min(0.3 + self.level * (cfg.min_dist - 0.3), hi), hi)
+
+    def _curriculum(self, success: int) -> None:
+        self._level_hist.append(success)
+        if (self.level < 1.0 and len(self._level_hist) == self._level_hist.maxlen
+                and np.mean(self._level_hist) >= self.cfg.curriculum_success):
+            self.level = min(1.0, round(self.level + self.cfg.curriculum_step, 6))
+            self._level_hist.clear()
+            self._apply_level()
+
     def _row(self, i, ep_ret, ep_len, ep_drag, ep_jerk, ep_modes, info) -> dict:
         length = max(int(ep_len[i]), 1)
         shares = ep_modes[i] / length
         return {"episode": self.episode, "env_steps": self.env_steps, "updates": self.agent.updates,
-                "wall_s": round(self._wall(), 2), "return": float(ep_ret[i]), "success": int(info["is_success"][i]),
+                "wall_s": round(self._wall(), 2), "level": self.level, "return": float(ep_ret[i]), "success": int(info["is_success"][i]),
                 "collision": int(info["collision"][i]), "length": length, "drag": float(ep_drag[i] / length),
                 "jerk": float(ep_jerk[i] / length), "q": self.last_stats["q"], "alpha": self.last_stats["alpha"],
                 "entropy": self.last_stats["entropy"],

@@ -31,6 +31,7 @@ from services.common.robot import RobotConfig, default_robot
 from services.fuzzy.controller import BatchFuzzyController, ControllerSettings
 from services.sim.fast import FastSingle, FastWorld
 from services.sim.layouts import random_layout
+from services.sim.occupancy import distance_field
 from services.sim.lidar import LidarConfig, reduce_scan
 from services.sim.observation import OBS_DIM, TaskConfig, goal_polar, make_obs, obs_bounds, reward_terms
 from services.sim.scenario import Scenario, load_scenario
@@ -208,6 +209,7 @@ class FastVecNav:
         self.goal = np.zeros((n, 2))
         self.steps = np.zeros(n, dtype=int)
         self.d = np.zeros(n)
+        self.goal_range: tuple[float, float] | None = None  # curriculum: near goals around the start
         self._reset_idx(np.arange(n), rebuild=False)
 
     def _reset_idx(self, idx: np.ndarray, rebuild: bool = True) -> None:
@@ -218,12 +220,26 @@ class FastVecNav:
                 self.world.scenarios[i] = scn
             task = scn.tasks[int(self.rng.integers(len(scn.tasks)))]
             starts[k], self.goal[i] = task.start, task.goal
+            if self.goal_range is not None:
+                self.goal[i] = self._near_goal(scn, np.asarray(task.start[:2]), np.asarray(task.goal))
         if rebuild:
             self.world.set_scenarios(self.world.scenarios)
         self.world.reset(idx, starts)
         self.mapper.reset(idx)
         self.steps[idx] = 0
         self.d[idx] = goal_polar(self.world.pose[idx], self.goal[idx])[0]
+
+    def _near_goal(self, scn: Scenario, start: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+        """A free goal at a distance in ``goal_range`` from ``start`` with a clear straight line."""
+        lo, hi = self.goal_range
+        clear = self.robot.footprint_width / 2 + 0.1
+        for _ in range(12):
+            r, phi = self.rng.uniform(lo, hi), self.rng.uniform(-np.pi, np.pi)
+            g = start + r * np.array([np.cos(phi), np.sin(phi)])
+            line = start + np.linspace(0.0, 1.0, 8)[:, None] * (g - start)
+            if np.all(distance_field(scn, line) > clear):
+                return g
+        return fallback
 
     def observe(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         sectors, r_obs = reduce_scan(self.robot, self.lidar, self.world.scan_ranges())

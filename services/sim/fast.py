@@ -3,7 +3,8 @@
 The same world as :mod:`services.sim.world` (pybullet) without rigid-body dynamics:
 
 - **Wheels**: steering angles slew towards their targets at the steering rate,
-  rim speeds towards theirs at ``wheel_accel`` [m/s^2] (a motor torque limit).
+  rim speeds towards theirs at ``wheel_accel`` [m/s^2] (a motor torque limit;
+  default the robot's ax_max).
 - **Body**: the least-squares rigid twist of the actual wheel state,
   t = J(d) s (:func:`services.common.kinematics.forward`); any part no rigid twist
   explains is drag (wheels scrubbing), reported per wheel.
@@ -67,7 +68,7 @@ class FastWorld:
 
     def __init__(self, robot: RobotConfig, scenarios: Scenario | list[Scenario], n: int | None = None,
                  lidar: LidarConfig = LidarConfig(), seed: int | None = None, imu_noise: float = 0.02,
-                 wheel_accel: float = 1.5, substeps: int = 2):
+                 wheel_accel: float | None = None, substeps: int = 2):
         self.robot = robot
         self.lidar = lidar
         if isinstance(scenarios, Scenario):
@@ -76,7 +77,7 @@ class FastWorld:
         self.n = len(self.scenarios)
         self.rng = np.random.default_rng(seed)
         self.imu_noise = imu_noise
-        self.wheel_accel = wheel_accel
+        self.wheel_accel = robot.ax_max if wheel_accel is None else wheel_accel  # [m/s^2] rim
         self.substeps = substeps
         self._origins, self._dirs = beams_body(robot, lidar)
         self.pose = np.zeros((self.n, 3))

@@ -14,10 +14,16 @@ Reward (Wang et al.), per step:
     R_safety    = -l_s (r_safe - r_obs) if r_obs < r_safe   l_s  = 0.3
     R_stability = -l_st (ax^2 + ay^2 + |wz|)               l_st = 0.5
 
-with r_obs the smallest LiDAR clearance from the footprint. *Our reading* adds the
-terminal terms: +``r_goal`` when the goal is reached (within ``goal_tol``), ``r_collision``
-on a collision; a timeout adds nothing (it is a truncation). The stability term uses
-the true (noise-free) accelerations so that sensor noise is not punished.
+with r_obs the smallest LiDAR clearance from the footprint. *Our reading*:
+
+- terminal terms: +``r_goal`` when the goal is reached (within ``goal_tol``),
+  ``r_collision`` on a collision; a timeout adds nothing (it is a truncation);
+- ax, ay enter R_stability in the units the policy sees them, a / A with
+  A = ``accel_scale`` (the state's [38:40]); wz in rad/s. In raw m/s^2 a single
+  1 m/s^2 start costs more than 15 steps of full-speed progress, and SAC learns to
+  stand still (measured: 0 successes in 400 open-floor episodes);
+- the stability term uses the true (noise-free) accelerations, so that sensor noise
+  is not punished.
 """
 
 from __future__ import annotations
@@ -84,6 +90,7 @@ def reward_terms(task: TaskConfig, d_prev: np.ndarray, d: np.ndarray, r_obs: np.
     """Every reward term (N,) by name; their sum is the reward."""
     progress = task.w_progress * (d_prev - d)
     safety = -task.w_safety * np.maximum(task.r_safe - r_obs, 0.0)
-    stability = -task.w_stability * (accel[..., 0] ** 2 + accel[..., 1] ** 2 + np.abs(wz))
+    a = np.asarray(accel) / task.accel_scale
+    stability = -task.w_stability * (a[..., 0] ** 2 + a[..., 1] ** 2 + np.abs(wz))
     terminal = np.where(success, task.r_goal, 0.0) + np.where(collision, task.r_collision, 0.0)
     return {"progress": progress, "safety": safety, "stability": stability, "terminal": terminal}

@@ -1,0 +1,65 @@
+"""Simulator throughput: env steps per second, fast numpy backend vs pybullet.
+
+Each figure is full 10 Hz control steps of the navigation env (fuzzy controller,
+physics or kinematics, both LiDARs reduced to 36 sectors, IMU, reward): one env on
+each backend, and a batch of 64 envs on the fast backend (``FastVecNav``).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from benchmarks.common import table
+from services.sim.env import FastVecNav, NavEnv, PoolConfig, layout_pool
+from services.common.robot import default_robot
+
+
+def _env_rate(backend: str, steps: int) -> float:
+    env = NavEnv("S2", task=0, backend=backend, max_steps=10**6)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, (steps, 3)) * 0.3
+    for a in acts[:20]:
+        env.step(a)
+    t0 = time.perf_counter()
+    for a in acts:
+        _, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            env.reset()
+    rate = steps / (time.perf_counter() - t0)
+    env.close()
+    return rate
+
+
+def _batch_rate(n: int, steps: int) -> float:
+    pool = layout_pool(default_robot(), PoolConfig(layouts=16, tasks_per_layout=4))
+    env = FastVecNav(n, pool=pool, seed=0)
+    env.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        env.step(rng.uniform(-1, 1, (n, 3)))
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        env.step(rng.uniform(-1, 1, (n, 3)))
+    return n * steps / (time.perf_counter() - t0)
+
+
+def measure(quick: bool = False) -> dict:
+    k = 4 if quick else 1
+    fast = _env_rate("fast", 2000 // k)
+    pyb = _env_rate("pybullet", 1000 // k)
+    batch = _batch_rate(64, 100 // k)
+    return {"fast_steps_per_s": fast, "fast_batch_steps_per_s": batch, "pybullet_steps_per_s": pyb,
+            "fast_vs_pybullet": fast / pyb, "batch_vs_pybullet": batch / pyb}
+
+
+def render(f: dict) -> str:
+    rows = [
+        ("1 env [steps/s]", f"{f['fast_steps_per_s']:.0f} (fast)", f"{f['pybullet_steps_per_s']:.0f} (pybullet)",
+         f"{f['fast_vs_pybullet']:.1f}x"),
+        ("64 envs [steps/s]", f"{f['fast_batch_steps_per_s']:.0f} (fast)", f"{f['pybullet_steps_per_s']:.0f} (pybullet, 1 env)",
+         f"{f['batch_vs_pybullet']:.1f}x"),
+    ]
+    return table(rows, "swervenav bench sim (10 Hz control steps, LiDAR + IMU + fuzzy + reward)")
