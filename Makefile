@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test setup clean
+.PHONY: demo test setup browser clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -16,10 +16,15 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-demo: $(STAMP)
-	$(BIN)/swervenav demo
+# Debian chromium for the browser tests (playwright drives it; never `playwright install`).
+browser:
+	bash scripts/setup-browser.sh
 
-test: $(STAMP)
+# The main job: the whole stack on S1 with the shipped policy, driving robot 0 to task 0.
+demo: $(STAMP)
+	$(BIN)/swervenav up --scenario S1 --task 0
+
+test: $(STAMP) browser
 	$(BIN)/python -m pytest -q
 
 clean:

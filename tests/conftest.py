@@ -40,3 +40,88 @@ def zenoh_client(zenoh_router):
         yield session
     finally:
         session.close()
+
+
+# ---- real service processes (tests/test_services.py, tests/test_launcher.py) ----------------
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+class Processes:
+    """Subprocesses each in its own process group, all killed (group and all) by :meth:`stop`."""
+
+    def __init__(self, log_dir: Path):
+        self.log_dir = log_dir
+        self.started: list[tuple[subprocess.Popen, Path]] = []
+        self.extra_groups: list[int] = []  # more groups to kill (e.g. a launcher's children)
+
+    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
+        log = self.log_dir / f"{name}.log"
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "NO_COLOR": "1"}
+        with open(log, "ab") as out:
+            proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                    cwd=REPO, env=env, start_new_session=True)
+        self.started.append((proc, log))
+        return proc
+
+    def service(self, name: str, module: str, endpoint: str, *args: str) -> subprocess.Popen:
+        """``python -m <module> <args> --connect <endpoint>``."""
+        return self.start(name, [sys.executable, "-m", module, *args, "--connect", endpoint, "--log-level", "INFO"])
+
+    def log(self, proc: subprocess.Popen) -> str:
+        for p, path in self.started:
+            if p is proc:
+                return path.read_text(errors="replace")
+        return ""
+
+    def stop(self, grace: float = 5.0) -> None:
+        for proc, _ in self.started:
+            _signal_group(proc.pid, signal.SIGTERM)
+        end = time.monotonic() + grace
+        for proc, _ in self.started:
+            try:
+                proc.wait(max(end - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                pass
+        for pgid in [p.pid for p, _ in self.started] + self.extra_groups:
+            _signal_group(pgid, signal.SIGKILL)
+        for proc, _ in self.started:
+            try:
+                proc.wait(2.0)
+            except subprocess.TimeoutExpired:
+                pass
+
+
+def _signal_group(pgid: int, sig: int) -> None:
+    try:
+        os.killpg(pgid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+@pytest.fixture
+def processes(tmp_path):
+    """A :class:`Processes` for this test; every process group it started is killed after."""
+    procs = Processes(tmp_path)
+    try:
+        yield procs
+    finally:
+        procs.stop()
+
+
+def wait_for(pred, timeout: float, what: str, interval: float = 0.05):
+    """Poll ``pred()`` until it returns something truthy (returned), or fail after ``timeout`` s."""
+    end = time.monotonic() + timeout
+    while True:
+        value = pred()
+        if value:
+            return value
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+        time.sleep(interval)

@@ -24,13 +24,13 @@ swervenav/<robot>/points               ScanPoints  sim         policy, dashboard
 swervenav/<robot>/odom                 Odom        sim         policy, planner,      40 Hz       stamp, x, y, yaw, vx, vy, wz
                                                                launcher, dashboard
 swervenav/<robot>/imu                  Imu         sim         policy, dashboard     40 Hz       stamp, ax, ay, wz
-swervenav/<robot>/goal                 Goal        dashboard,  planner, policy       on change   stamp, x, y, id
-                                                   launcher
+swervenav/<robot>/goal                 Goal        dashboard,  planner, policy,      on change   stamp, x, y, id
+                                                   launcher    dashboard
 swervenav/<robot>/path                 Path        planner     policy, dashboard     on replan   stamp, points[[x, y]], length
 swervenav/<robot>/waypoint             Waypoint    planner     policy, dashboard     10 Hz       stamp, x, y, index
 swervenav/<robot>/cmd_vel              CmdVel      policy      fuzzy, dashboard      10 Hz       stamp, vx, vy, wz, source="policy"
-swervenav/<robot>/teleop               CmdVel      dashboard   fuzzy                 10-20 Hz    stamp, vx, vy, wz, source="teleop"
-swervenav/<robot>/control              Control     dashboard   fuzzy                 on change   stamp, mode "auto"|"teleop"
+swervenav/<robot>/teleop               CmdVel      dashboard   fuzzy, dashboard      10-20 Hz    stamp, vx, vy, wz, source="teleop"
+swervenav/<robot>/control              Control     dashboard   fuzzy, dashboard      on change   stamp, mode "auto"|"teleop"
 swervenav/<robot>/wheel_cmd            WheelCmd    fuzzy       sim, dashboard        50 Hz       stamp, steer[4], speed[4], mode, source
 swervenav/<robot>/wheel_state          WheelState  sim         fuzzy, dashboard      40 Hz       stamp, steer[4], speed[4]
 swervenav/<robot>/mode                 ModeMsg     fuzzy       dashboard, policy,    50 Hz       stamp, mode, memberships{SM, OM, LM, RM}
@@ -39,14 +39,16 @@ swervenav/<robot>/collision            Collision   sim         dashboard, launch
                                                                planner
 swervenav/<robot>/progress             Progress    planner     launcher, dashboard   10 Hz       stamp, goal_id, state, remaining, distance, replans,
                                                                                                  detail
-swervenav/<robot>/estop                EStop       dashboard   fuzzy                 on change,  stamp, engaged, reason
+swervenav/<robot>/estop                EStop       dashboard   fuzzy, dashboard      on change,  stamp, engaged, reason
                                                                                      2 Hz
-swervenav/<robot>/cancel               Cancel      dashboard   planner, policy       on request  stamp, id (the goal's)
+swervenav/<robot>/cancel               Cancel      dashboard   planner, policy,      on request  stamp, id (the goal's)
+                                                               dashboard
 swervenav/<robot>/status/<service>     Status      <service>   dashboard, launcher,  on query    stamp, service, state, counters, detail, params
                                        (queryable)             cli
 swervenav/world/obstacles              Obstacles   sim         planner, dashboard    on change   stamp, circles[[x, y, r]], boxes[[x, y, l, w, yaw]]
 swervenav/world/reset                  Reset       dashboard   sim, planner,         on request  stamp, scenario, robots, id
-                                                               launcher
+                                                               policy, launcher,
+                                                               dashboard
 swervenav/alive/<service>/<robot>      liveliness  <service>   launcher, dashboard   -           (token, no payload)
 =====================================  ==========  ==========  ====================  ==========  ==================================================
 
@@ -220,6 +222,11 @@ def _coerce(tp: Any, value: Any, where: str, meta: dict[str, Any]) -> Any:
             if n != len(args):
                 raise BadMessage("length", f"{where}: {n} values, expected {len(args)}")
         elem_meta = {"lo": meta.get("lo"), "hi": meta.get("hi")}
+        fast = _fast_floats(args, value, elem_meta)
+        if fast is None:
+            fast = _fast_float_rows(args, value, elem_meta)
+        if fast is not None:
+            return fast
         return tuple(_coerce(t, v, f"{where}[{i}]", elem_meta) for i, (t, v) in enumerate(zip(elem_types, value)))
     if origin is dict:
         key_t, val_t = typing.get_args(tp)
@@ -237,6 +244,38 @@ def _coerce(tp: Any, value: Any, where: str, meta: dict[str, Any]) -> Any:
             out[k] = _coerce(val_t, v, f"{where}[{k!r}]", elem_meta)
         return out
     raise TypeError(f"unsupported message field type {tp!r} at {where}")  # a schema bug
+
+
+def _fast_floats(args: tuple[Any, ...], value: list | tuple, meta: dict[str, Any]) -> tuple[float, ...] | None:
+    """The success case of a float tuple without a call per element: every element a
+    finite Python ``float`` within the range. None: take the element-wise path, which
+    gives the same result or the precise error (scans and paths are mostly floats)."""
+    if not all(t is float for t in args if t is not Ellipsis):
+        return None
+    if not all(type(v) is float for v in value) or not all(map(math.isfinite, value)):
+        return None
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if value and ((lo is not None and min(value) < lo) or (hi is not None and max(value) > hi)):
+        return None
+    return tuple(value)
+
+
+def _fast_float_rows(args: tuple[Any, ...], value: list | tuple, meta: dict[str, Any]) -> tuple | None:
+    """:func:`_fast_floats` for a variadic tuple of fixed-length float tuples (points)."""
+    if len(args) != 2 or args[1] is not Ellipsis or typing.get_origin(args[0]) is not tuple:
+        return None
+    inner = typing.get_args(args[0])
+    if Ellipsis in inner or not all(t is float for t in inner):
+        return None
+    k, rows = len(inner), []
+    for v in value:
+        if type(v) not in (list, tuple) or len(v) != k:
+            return None
+        row = _fast_floats(inner, v, meta)
+        if row is None:
+            return None
+        rows.append(row)
+    return tuple(rows)
 
 
 def _check_range(value: float, where: str, meta: dict[str, Any]) -> None:
@@ -633,23 +672,24 @@ TOPICS: dict[str, Topic] = {
         _robot_topic("points", ScanPoints, "sim", ("policy", "dashboard"), "10 Hz"),
         _robot_topic("odom", Odom, "sim", ("policy", "planner", "launcher", "dashboard"), "40 Hz"),
         _robot_topic("imu", Imu, "sim", ("policy", "dashboard"), "40 Hz"),
-        _robot_topic("goal", Goal, "dashboard, launcher", ("planner", "policy"), "on change"),
+        _robot_topic("goal", Goal, "dashboard, launcher", ("planner", "policy", "dashboard"), "on change"),
         _robot_topic("path", Path, "planner", ("policy", "dashboard"), "on replan"),
         _robot_topic("waypoint", Waypoint, "planner", ("policy", "dashboard"), "10 Hz"),
         _robot_topic("cmd_vel", CmdVel, "policy", ("fuzzy", "dashboard"), "10 Hz"),
-        _robot_topic("teleop", CmdVel, "dashboard", ("fuzzy",), "10-20 Hz"),
-        _robot_topic("control", Control, "dashboard", ("fuzzy",), "on change"),
+        _robot_topic("teleop", CmdVel, "dashboard", ("fuzzy", "dashboard"), "10-20 Hz"),
+        _robot_topic("control", Control, "dashboard", ("fuzzy", "dashboard"), "on change"),
         _robot_topic("wheel_cmd", WheelCmd, "fuzzy", ("sim", "dashboard"), "50 Hz"),
         _robot_topic("wheel_state", WheelState, "sim", ("fuzzy", "dashboard"), "40 Hz"),
         _robot_topic("mode", ModeMsg, "fuzzy", ("dashboard", "policy", "launcher"), "50 Hz"),
         _robot_topic("collision", Collision, "sim", ("dashboard", "launcher", "planner"), "on event"),
         _robot_topic("progress", Progress, "planner", ("launcher", "dashboard"), "10 Hz"),
-        _robot_topic("estop", EStop, "dashboard", ("fuzzy",), "on change, 2 Hz"),
-        _robot_topic("cancel", Cancel, "dashboard", ("planner", "policy"), "on request"),
+        _robot_topic("estop", EStop, "dashboard", ("fuzzy", "dashboard"), "on change, 2 Hz"),
+        _robot_topic("cancel", Cancel, "dashboard", ("planner", "policy", "dashboard"), "on request"),
         Topic("status", f"{PREFIX}/{{robot}}/status/{{service}}", Status, "<service>",
               ("dashboard", "launcher", "cli"), "on query"),
         Topic("obstacles", WORLD_OBSTACLES, Obstacles, "sim", ("planner", "dashboard"), "on change"),
-        Topic("reset", WORLD_RESET, Reset, "dashboard", ("sim", "planner", "launcher"), "on request"),
+        Topic("reset", WORLD_RESET, Reset, "dashboard", ("sim", "planner", "policy", "launcher", "dashboard"),
+              "on request"),
         Topic("alive", f"{PREFIX}/alive/{{service}}/{{robot}}", None, "<service>",
               ("launcher", "dashboard"), "-"),
     )

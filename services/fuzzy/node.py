@@ -86,8 +86,9 @@ class FuzzyNode:
     """Fuzzy controller + arbiter + watchdog + counters, driven by ``handle`` and ``tick``."""
 
     def __init__(self, robot: RobotConfig, deadline: float, rate_hz: float,
-                 settings: ControllerSettings = ControllerSettings()):
+                 settings: ControllerSettings = ControllerSettings(), time_scale: float = 1.0):
         self.robot = robot
+        self.time_scale = time_scale  # sim seconds per wall second (the sim's --rate)
         self.deadline = deadline  # [s]
         self.period = 1.0 / rate_hz  # [s]
         self.limits = Limits.from_robot(robot)
@@ -145,7 +146,7 @@ class FuzzyNode:
         if self._wheel_state is not None and now - self._wheel_state[1] <= self.deadline:
             measured = list(self._wheel_state[0].steer)
         switches = self.controller.switches
-        out = self.controller.step(cmd.vx, cmd.vy, cmd.wz, dt, measured)
+        out = self.controller.step(cmd.vx, cmd.vy, cmd.wz, dt * self.time_scale, measured)
         self.counters.add("mode_switches", self.controller.switches - switches)
         self.counters.add("ticks")
         self.stopped, self.active_source = False, cmd.source

@@ -55,6 +55,7 @@ class FuzzyServiceConfig:
     rate_hz: float = 50.0  # [Hz] control loop and publishing rate
     robot: str | None = None  # robot config file (YAML/TOML); None: the shipped robot
     bus: BusConfig = field(default_factory=BusConfig)
+    time_scale: float = 1.0  # sim seconds per wall second (the sim's --rate), for the ramps
 
 
 def _positive(text: str) -> float:
@@ -85,6 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"robot id in the key expressions (default: {d.robot_id})")
     p.add_argument("--deadline-ms", type=_positive, default=d.deadline_ms,
                    help=f"[ms] command freshness deadline before the protective stop (default: {d.deadline_ms:g})")
+    p.add_argument("--time-scale", type=_positive, default=d.time_scale,
+                   help="sim seconds per wall second, i.e. the sim's --rate (default: 1)")
     p.add_argument("--rate-hz", type=_positive, default=d.rate_hz,
                    help=f"[Hz] control loop rate (default: {d.rate_hz:g})")
     p.add_argument("--robot", default=None, metavar="FILE",
@@ -95,7 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args: argparse.Namespace) -> FuzzyServiceConfig:
-    return FuzzyServiceConfig(args.robot_id, args.deadline_ms, args.rate_hz, args.robot, bus_from_args(args))
+    return FuzzyServiceConfig(args.robot_id, args.deadline_ms, args.rate_hz, args.robot, bus_from_args(args),
+                              args.time_scale)
 
 
 class FuzzyService:
@@ -104,7 +108,7 @@ class FuzzyService:
     def __init__(self, config: FuzzyServiceConfig, robot: RobotConfig):
         self.config = config
         self.robot = robot
-        self.node = FuzzyNode(robot, config.deadline_ms / 1e3, config.rate_hz)
+        self.node = FuzzyNode(robot, config.deadline_ms / 1e3, config.rate_hz, time_scale=config.time_scale)
         self.inbox: queue.Queue[tuple[str, bytes, float]] = queue.Queue(INBOX_SIZE)
         self.state: ServiceState = "starting"
         self.params: dict[str, bool | int | float | str] = {

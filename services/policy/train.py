@@ -39,7 +39,7 @@ from services.policy.sac import SAC, ReplayBuffer, SACConfig
 from services.sim.env import FastVecNav, PoolConfig, layout_pool
 from services.sim.observation import TaskConfig
 
-METRIC_FIELDS = ("episode", "env_steps", "updates", "wall_s", "level", "return", "success", "collision", "length",
+METRIC_FIELDS = ("episode", "env_steps", "updates", "wall_s", "level", "demo", "return", "success", "collision", "length",
                  "drag", "jerk", "q", "alpha", "entropy", "mode_SM", "mode_OM", "mode_LM", "mode_RM")
 
 
@@ -49,17 +49,23 @@ class TrainConfig:
     episodes: int = 2000  # episodes to train for
     seed: int = 0  # seed of everything
     envs: int = 8  # parallel episodes on the fast backend
-    updates_per_step: int = 2  # gradient updates per vectorised env step
-    learning_starts: int = 4000  # random-action transitions before learning
+    updates_per_step: int = 1  # gradient updates per vectorised env step (UTD = 1 / envs)
+    learning_starts: int = 4000  # warm-up transitions (demonstrator) before learning
     max_steps: int = 100  # steps per episode (10 Hz)
-    threads: int = 2  # torch threads
-    layouts: int = 256  # random layouts in the training pool
+    threads: int = 1  # torch threads (1: no oversubscription when the env shares the 2 cores)
+    layouts: int = 128  # random layouts in the training pool
     tasks_per_layout: int = 8  # tasks per layout
     min_dist: float = 1.5  # [m] shortest start-goal distance
     max_dist: float = 5.0  # [m] longest start-goal distance
     difficulty: float = 1.0  # obstacle density of the random layouts in [0, 1]
     paper_exact_fuzzy: bool = False  # train through the paper-exact fuzzy controller (no supervisor)
+    warmup: str = "demo"  # warm-up actions: "demo" (goal-seeking heuristic + noise) or "random"
+    warmup_noise: float = 0.3  # std of the Gaussian noise on the demonstrator's actions
     warmup_hold: int = 10  # random warm-up actions are held this many steps (temporally correlated)
+    bc_steps: int = 0  # behaviour-cloning steps of the actor on the warm-up demonstrations (0 = off)
+    critic_warmup: int = 0  # updates of the critics alone right after warm-up (actor frozen)
+    demo_envs: int = 2  # envs that keep running the demonstrator after warm-up (0 = none)
+    demo_until: float = 0.4  # ... until this fraction of the episodes; their episodes are logged apart
     curriculum: bool = True  # start with near goals, move them out as the success rate rises
     curriculum_start: float = 0.8  # [m] farthest goal at level 0
     curriculum_success: float = 0.7  # success rate (last 50 episodes) that raises the level
@@ -100,6 +106,7 @@ class Trainer:
         self.wall0 = 0.0
         self.last_stats: dict[str, float] = {"q": math.nan, "alpha": cfg.sac.init_alpha, "entropy": math.nan}
         self.level = 0.0 if cfg.curriculum else 1.0
+        self._pretrained = resume
         self._level_hist: deque = deque(maxlen=50)
         if resume:
             self._load()
@@ -154,12 +161,23 @@ class Trainer:
         obs = self.env.reset()
         steps0 = self.env_steps
         interrupted = False
+
+        def demo_on() -> bool:
+            return cfg.demo_envs > 0 and self.episode < cfg.demo_until * cfg.episodes
+
+        def is_demo(i: int) -> bool:
+            warm = len(self.buffer) < cfg.learning_starts and cfg.warmup == "demo"
+            return warm or (demo_on() and i < cfg.demo_envs)
+
+        ep_demo = np.array([is_demo(i) for i in range(n)])
         old_handler = signal.getsignal(signal.SIGINT)
         try:
             while self.episode < cfg.episodes:
                 if cfg.time_limit_min and self._wall() > cfg.time_limit_min * 60:
                     break
-                if len(self.buffer) < cfg.learning_starts:
+                if len(self.buffer) < cfg.learning_starts and cfg.warmup == "demo":
+                    act = demo_action(self.env, obs, self.rng, cfg.warmup_noise)
+                elif len(self.buffer) < cfg.learning_starts:
                     # Warm-up: uniform actions held for a few steps, so the robot really moves.
                     if self.env_steps // n % max(cfg.warmup_hold, 1) == 0:
                         warm = self.rng.uniform(-1, 1, (n, self.env.act_dim)).astype(np.float32)
@@ -167,6 +185,9 @@ class Trainer:
                 else:
                     with torch.no_grad():
                         act = self.agent.actor.sample(torch.from_numpy(obs))[0].numpy()
+                    if demo_on():
+                        k = cfg.demo_envs
+                        act[:k] = demo_action(self.env, obs, self.rng, cfg.warmup_noise)[:k]
                 next_obs, rew, term, trunc, info = self.env.step(act)
                 done = term | trunc
                 real_next = np.where(done[:, None], info["final_obs"], next_obs)
@@ -182,22 +203,27 @@ class Trainer:
                 ok = modes >= 0
                 ep_modes[ok, modes[ok]] += 1
                 if len(self.buffer) >= cfg.learning_starts:
+                    if not self._pretrained:
+                        self._pretrain()
                     for _ in range(cfg.updates_per_step):
                         self.last_stats = self.agent.update(self.buffer.sample(cfg.sac.batch_size, self.gen))
                 for i in np.flatnonzero(done):
                     self.episode += 1
                     row = self._row(i, ep_ret, ep_len, ep_drag, ep_jerk, ep_modes, info)
+                    row["demo"] = int(ep_demo[i])
                     writer.writerow(row)
                     fcsv.flush()
-                    recent.append(row["success"])
-                    self._curriculum(row["success"])
-                    for k in ("return", "success", "drag", "jerk", "q", "alpha"):
-                        tb.add_scalar(f"episode/{k}", row[k], self.episode)
+                    ep_demo[i] = is_demo(i)  # what drives env i's next episode
+                    if not row["demo"]:  # the demonstrator's episodes neither count nor raise the level
+                        recent.append(row["success"])
+                        self._curriculum(row["success"])
+                        for k in ("return", "success", "drag", "jerk", "q", "alpha"):
+                            tb.add_scalar(f"episode/{k}", row[k], self.episode)
                     ep_ret[i], ep_len[i], ep_drag[i], ep_jerk[i], ep_modes[i] = 0, 0, 0, 0, 0
                     bar.update(1)
                     elapsed = max(time.perf_counter() - self._t0, 1e-9)
-                    bar.set_postfix(ret=f"{row['return']:.1f}", sr100=f"{np.mean(recent):.2f}",
-                                    sps=f"{(self.env_steps - steps0) / elapsed:.0f}")
+                    bar.set_postfix(ret=f"{row['return']:.1f}", sr100=f"{np.mean(recent) if recent else 0:.2f}",
+                                    level=f"{self.level:.1f}", sps=f"{(self.env_steps - steps0) / elapsed:.0f}")
                     if self.episode % cfg.checkpoint_every == 0:
                         self.save()
                     if self.episode >= cfg.episodes:
@@ -217,6 +243,36 @@ class Trainer:
                    "interrupted": interrupted}
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
+
+    def _pretrain(self) -> None:
+        """Optional: clone the demonstrator into the actor, then fit the critics to it.
+
+        BC minimises |tanh(m(s)) - a_demo|^2 over the warm-up buffer (all demonstrator
+        actions); the critic warm-up then runs full SAC critic updates with the actor
+        frozen, so the first actor updates follow a Q that already knows the demos.
+        """
+        self._pretrained = True
+        cfg = self.cfg
+        if cfg.bc_steps > 0:
+            opt = torch.optim.Adam(self.agent.actor.parameters(), lr=cfg.sac.lr_actor)
+            for _ in range(cfg.bc_steps):
+                obs, act, *_ = self.buffer.sample(cfg.sac.batch_size, self.gen)
+                loss = ((torch.tanh(self.agent.actor(obs)[0]) - act) ** 2).mean()
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+        if cfg.critic_warmup > 0:
+            from services.policy.sac import critic_loss, soft_update
+
+            a = self.agent
+            for _ in range(cfg.critic_warmup):
+                lq, _ = critic_loss(a.q1, a.q2, a.q1_t, a.q2_t, a.actor, a.alpha, cfg.sac.gamma,
+                                    *self.buffer.sample(cfg.sac.batch_size, self.gen))
+                a.opt_critic.zero_grad(set_to_none=True)
+                lq.backward()
+                a.opt_critic.step()
+                soft_update(a.q1_t, a.q1, cfg.sac.tau)
+                soft_update(a.q2_t, a.q2, cfg.sac.tau)
 
     # ---- curriculum -----------------------------------------------------------------
     def _apply_level(self) -> None:
@@ -245,6 +301,35 @@ class Trainer:
                 "jerk": float(ep_jerk[i] / length), "q": self.last_stats["q"], "alpha": self.last_stats["alpha"],
                 "entropy": self.last_stats["entropy"],
                 **{f"mode_{m}": float(s) for m, s in zip(("SM", "OM", "LM", "RM"), shares)}}
+
+
+def demo_action(env: FastVecNav, obs: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarray:
+    """Warm-up demonstrator: drive straight at the goal (no obstacle avoidance), plus noise.
+
+    Body velocity towards the goal bearing b at a speed that falls off near the goal,
+    v = s (cos b, sin b) with s = v_max min(1, max(d, 0.15)), scaled down so that vy
+    stays within its limit (keeping the direction). Hierarchical actions are that twist
+    over the limits; pure actions are the fuzzy controller's wheel commands for it over
+    the wheel ranges, so both variants start from the same demonstrations.
+    """
+    robot = env.robot
+    b = obs[:, 37] * np.pi
+    d = obs[:, 36] * env.cfg.goal_scale
+    s = robot.vx_max * np.clip(d, 0.15, 1.0)
+    vx, vy = np.cos(b) * s, np.sin(b) * s
+    k = np.maximum(1.0, np.abs(vy) / robot.vy_max)
+    twist = np.stack([vx / k, vy / k, np.zeros_like(vx)], axis=1)
+    if env.act_dim == 3:
+        act = twist / robot.limits
+    else:
+        from services.common import kinematics as kin
+        from services.fuzzy.controller import target_wheels_batch
+
+        _, _, steer, speed, _ = target_wheels_batch(env.mapper.fuzzy.selector, twist)
+        steer, speed = kin.optimise_steering(steer, speed, env.world.steer, robot.steer_range)
+        act = np.concatenate([steer / robot.steer_range, speed / robot.wheel_speed_max], axis=1)
+    act = act + rng.normal(0.0, noise, act.shape)
+    return np.clip(act, -1.0, 1.0).astype(np.float32)
 
 
 def _robot():

@@ -1,0 +1,484 @@
+"""`python -m services.policy`: the local planner (SAC policy, DWA or TEB) as a bus service.
+
+Inference only: the SAC actor is loaded with :meth:`services.policy.networks.Policy.load`
+(the training code is never imported). A thin process around :class:`PolicyNode`:
+
+==============  ===================================  ==========================================
+subscribes      swervenav/<robot>/scan               Scan: the 36 sectors of the state
+                swervenav/<robot>/points             ScanPoints: obstacles for DWA / TEB
+                swervenav/<robot>/imu                Imu: the state's last three values
+                swervenav/<robot>/odom               Odom: pose (goal polar) and twist
+                swervenav/<robot>/waypoint           Waypoint: the local goal (planner)
+                swervenav/<robot>/cancel             Cancel: forget the waypoint at once
+                swervenav/world/reset                Reset: the robots served
+publishes       swervenav/<robot>/cmd_vel            CmdVel (source policy), every tick
+queryable       swervenav/<robot>/status/policy      Status: counters, parameters
+liveliness      swervenav/alive/policy/<robot>       for every robot served
+==============  ===================================  ==========================================
+
+Every tick (``--control-hz`` in sim time, x ``--rate`` on the wall clock) each robot
+with a fresh waypoint gets a command:
+
+- ``proposed``: the 41-value state of :func:`services.sim.observation.make_obs` (the
+  scan's sectors back in metres with :func:`services.sim.lidar.denormalise`, the goal
+  polar of the waypoint from the odometry, the IMU), one batched ``Policy.act`` for all
+  robots, twist = action x (vx_max, vy_max, wz_max);
+- ``dwa`` / ``teb``: :func:`services.planner.local.make_local_planner` on the waypoint
+  and the hit points in the body frame, one planner per robot.
+
+SAFETY: no command at all (so the fuzzy watchdog stops the robot) while an input the
+method needs is stale - older than ``--deadline-ms`` (local receive time) - counted as
+``stale.<topic>``; nor without an active waypoint (none yet, older than
+``--waypoint-timeout-ms``, or cancelled), counted as ``idle``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from services.common import msgs
+from services.common.bus import BusConfig, BusConfigError, add_bus_args, bus_from_args, open_session
+from services.common.msgs import (
+    BadMessage,
+    Cancel,
+    CmdVel,
+    Counters,
+    DropCounter,
+    Imu,
+    Message,
+    Odom,
+    Reset,
+    Scan,
+    ScanPoints,
+    ServiceState,
+    Status,
+    Waypoint,
+    alive_key,
+    encode,
+    key,
+    status_key,
+)
+from services.common.robot import ConfigError, RobotConfig
+from services.planner.local import LocalContext, make_local_planner, to_body
+from services.sim.lidar import LidarConfig, denormalise
+from services.sim.observation import TaskConfig, goal_polar, make_obs
+
+log = logging.getLogger(__name__)
+
+SERVICE = "policy"
+METHODS = ("proposed", "dwa", "teb")
+SUBSCRIBES = ("scan", "points", "imu", "odom", "waypoint", "cancel", "reset")
+PUBLISHES = ("cmd_vel",)
+INPUTS = ("scan", "points", "imu", "odom", "waypoint")  # per-robot data kept with its receive time
+NEEDS = {"proposed": ("scan", "imu", "odom"), "dwa": ("scan", "points", "odom"), "teb": ("scan", "points", "odom")}
+DEFAULT_POLICY = Path(__file__).with_name("trained")
+INBOX_SIZE = 1024
+
+
+@dataclass(frozen=True)
+class PolicyServiceConfig:
+    """Options of the policy service (``--help`` lists them with units)."""
+
+    method: str = "proposed"  # proposed (SAC) | dwa | teb
+    policy: str = str(DEFAULT_POLICY)  # proposed: the policy directory (policy.pt + policy.json)
+    robots: int = 1  # robots "0" .. "N-1"
+    rate: float = 1.0  # the sim's time scale (sim seconds per wall second)
+    control_hz: float = 10.0  # [Hz sim] command rate (the method's 10 Hz)
+    deadline_ms: float = 300.0  # [ms wall] inputs older than this are stale: no command
+    waypoint_timeout_ms: float = 500.0  # [ms wall] no waypoint for this long: idle
+    robot: str | None = None  # robot config file; None: the shipped robot
+    bus: BusConfig = field(default_factory=BusConfig)
+
+
+# ---- the core, no bus ------------------------------------------------------------------
+@dataclass
+class RobotInputs:
+    """The newest message of every input topic of one robot, with its monotonic receive time."""
+
+    id: str
+    latest: dict[str, tuple[Message, float]] = field(default_factory=dict)
+    planner: object | None = None  # DWA / TEB instance of this robot
+    driving: bool = False
+    why: str = "no waypoint yet"
+
+    def fresh(self, topic: str, now: float, limit: float) -> Message | None:
+        hit = self.latest.get(topic)
+        if hit is None or now - hit[1] > limit:
+            return None
+        return hit[0]
+
+
+class PolicyNode:
+    """Inputs -> body twist commands for every robot, by the chosen method (no Zenoh here)."""
+
+    def __init__(self, config: PolicyServiceConfig, robot: RobotConfig, policy=None,
+                 lidar: LidarConfig = LidarConfig(), task: TaskConfig = TaskConfig()):
+        if config.method not in METHODS:
+            raise ConfigError(f"unknown method {config.method!r}; one of {', '.join(METHODS)}")
+        self.config = config
+        self.robot = robot
+        self.lidar = lidar
+        self.task = task
+        self.limits = msgs.Limits.from_robot(robot)
+        self.deadline = config.deadline_ms / 1e3  # [s]
+        self.waypoint_timeout = config.waypoint_timeout_ms / 1e3  # [s]
+        self.dt = 1.0 / config.control_hz  # [s sim] control period
+        self.counters = Counters()
+        self.drops = DropCounter()
+        self._lock = threading.Lock()
+        self.policy = policy
+        if config.method == "proposed" and policy is None:
+            self.policy = load_policy(config.policy)
+        self.reset_id = -1
+        self.robots: dict[str, RobotInputs] = {}
+        self._set_robots(config.robots)
+
+    def _set_robots(self, n: int) -> None:
+        with self._lock:
+            self.robots = {str(i): self.robots.get(str(i)) or self._new_robot(str(i)) for i in range(n)}
+
+    def _new_robot(self, rid: str) -> RobotInputs:
+        r = RobotInputs(rid)
+        if self.config.method in ("dwa", "teb"):
+            r.planner = make_local_planner(self.config.method, self.robot)
+            r.planner.reset()
+        return r
+
+    def robot_ids(self) -> list[str]:
+        with self._lock:
+            return list(self.robots)
+
+    # ---- inputs ----------------------------------------------------------------------
+    def handle(self, key_expr: str, payload: bytes, received: float) -> Message | None:
+        """Validate and take one input sample; return the message, or None if dropped."""
+        try:
+            robot_id, topic = msgs.parse_key(key_expr)
+        except ValueError:
+            self.drops.drop("key")
+            return None
+        if topic not in SUBSCRIBES:
+            self.drops.drop("key")
+            return None
+        try:
+            msg = msgs.decode(msgs.message_of(topic), payload, limits=self.limits)
+        except BadMessage as exc:
+            first = self.drops.get(exc.reason) == 0
+            self.drops.drop(exc)
+            (log.warning if first else log.debug)("dropped a %s message: %s", topic, exc)
+            return None
+        self.counters.add(f"received.{topic}")
+        if isinstance(msg, Reset):
+            if msg.id != self.reset_id:
+                self.reset_id = msg.id
+                self._set_robots(msg.robots)
+                for r in self.robots.values():
+                    r.latest.clear()
+            return msg
+        r = self.robots.get(robot_id)
+        if r is None:
+            self.drops.drop("robot")
+            return None
+        if isinstance(msg, Cancel):
+            r.latest.pop("waypoint", None)
+        else:
+            if topic == "waypoint" and r.fresh("waypoint", received, self.waypoint_timeout) is None \
+                    and r.planner is not None:
+                r.planner.reset()  # a new stream of waypoints: a fresh local planner
+            r.latest[topic] = (msg, received)
+        return msg
+
+    # ---- one tick --------------------------------------------------------------------
+    def tick(self, now: float, stamp: float) -> list[tuple[str, CmdVel]]:
+        """Commands for every robot that has a fresh waypoint and fresh inputs."""
+        self.counters.add("ticks")
+        ready: list[tuple[RobotInputs, dict[str, Message]]] = []
+        for r in list(self.robots.values()):
+            wp = r.fresh("waypoint", now, self.waypoint_timeout)
+            if wp is None:
+                self._set(r, False, "no active waypoint")
+                self.counters.add("idle")
+                continue
+            inputs: dict[str, Message] = {"waypoint": wp}
+            for topic in NEEDS[self.config.method]:
+                msg = r.fresh(topic, now, self.deadline)
+                if msg is None:
+                    self.counters.add(f"stale.{topic}")
+                    self._set(r, False, f"stale {topic}")
+                    break
+                inputs[topic] = msg
+            else:
+                ready.append((r, inputs))
+        if not ready:
+            return []
+        try:
+            twists = self._act(ready)
+        except Exception as exc:  # a method bug must not take the service down: no command
+            self.counters.add("errors.act")
+            log.exception("the %s method failed: %s", self.config.method, exc)
+            for r, _ in ready:
+                self._set(r, False, f"method error: {type(exc).__name__}")
+            return []
+        out: list[tuple[str, CmdVel]] = []
+        for (r, _), twist in zip(ready, twists):
+            if not np.all(np.isfinite(twist)):
+                self.counters.add("errors.nonfinite")
+                self._set(r, False, "non-finite command")
+                continue
+            v = np.clip(twist, -self.robot.limits, self.robot.limits)
+            out.append((key(r.id, "cmd_vel"), CmdVel(stamp, float(v[0]), float(v[1]), float(v[2]), "policy")))
+            self._set(r, True, "driving")
+        self.counters.add("commands", len(out))
+        return out
+
+    def _set(self, r: RobotInputs, driving: bool, why: str) -> None:
+        if driving != r.driving:
+            log.info("robot %s: %s", r.id, why)
+        r.driving, r.why = driving, why
+
+    def observation(self, inputs: dict[str, Message]) -> np.ndarray:
+        """The policy's 41-value state (1, 41) from the bus messages."""
+        scan: Scan = inputs["scan"]  # type: ignore[assignment]
+        odom: Odom = inputs["odom"]  # type: ignore[assignment]
+        imu: Imu = inputs["imu"]  # type: ignore[assignment]
+        wp: Waypoint = inputs["waypoint"]  # type: ignore[assignment]
+        lidar = LidarConfig(max_range=scan.range_max, c0=self.lidar.c0)
+        sectors = denormalise(np.asarray(scan.ranges), lidar)
+        d, b = goal_polar(np.array([odom.x, odom.y, odom.yaw]), np.array([wp.x, wp.y]))
+        return make_obs(self.robot, lidar, self.task, sectors[None], np.atleast_1d(d), np.atleast_1d(b),
+                        np.array([[imu.ax, imu.ay, imu.wz]]))
+
+    def _act(self, ready: list[tuple[RobotInputs, dict[str, Message]]]) -> np.ndarray:
+        if self.config.method == "proposed":
+            obs = np.concatenate([self.observation(inputs) for _, inputs in ready])
+            action = np.asarray(self.policy.act(obs), dtype=float).reshape(len(ready), -1)
+            return action * self.robot.limits
+        out = []
+        for r, inputs in ready:
+            odom: Odom = inputs["odom"]  # type: ignore[assignment]
+            wp: Waypoint = inputs["waypoint"]  # type: ignore[assignment]
+            pts: ScanPoints = inputs["points"]  # type: ignore[assignment]
+            pose = (odom.x, odom.y, odom.yaw)
+            ctx = LocalContext(to_body(pose, [(wp.x, wp.y)])[0], np.array([odom.vx, odom.vy, odom.wz]),
+                               np.asarray(pts.points, dtype=float).reshape(-1, 2), None, self.dt)
+            out.append(np.asarray(r.planner.act(ctx), dtype=float)[:3])
+        return np.asarray(out)
+
+    # ---- health ----------------------------------------------------------------------
+    def status(self, robot_id: str, stamp: float, state: ServiceState,
+               params: dict[str, bool | int | float | str]) -> Status:
+        counters = self.counters.snapshot()
+        drops = self.drops.snapshot()
+        counters.update({f"dropped.{k}": v for k, v in drops.items()})
+        counters["dropped"] = sum(drops.values())
+        r = self.robots.get(robot_id)
+        if r is None:
+            return Status(stamp, SERVICE, "error", counters, f"robot {robot_id} is not served", params)
+        if state == "running" and not r.driving:
+            state = "protective_stop"
+        return Status(stamp, SERVICE, state, counters, f"method={self.config.method} {r.why}", params)
+
+
+def load_policy(directory: str | Path):
+    """The deployed SAC actor of ``directory``; ConfigError if missing, corrupt or not 41 -> 3."""
+    from services.policy.networks import Policy, PolicyError  # torch: only for the proposed method
+
+    path = Path(directory)
+    if not path.exists():
+        raise ConfigError(f"{path}: no trained policy here (train one with `swervenav train`, "
+                          f"pass --policy DIR, or use --method dwa|teb)")
+    try:
+        policy = Policy.load(path)
+    except PolicyError as exc:
+        raise ConfigError(str(exc)) from exc
+    act_dim = int(policy.meta.get("act_dim", -1))
+    if policy.obs_dim != 41 or act_dim != 3 or policy.action_mode != "hierarchical":
+        raise ConfigError(f"{path}: policy maps {policy.obs_dim} -> {act_dim} ({policy.action_mode}); "
+                          f"the service needs the hierarchical 41 -> 3 policy")
+    return policy
+
+
+# ---- the process -----------------------------------------------------------------------
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0 or not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return value
+
+
+def _robots(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not 1 <= value <= msgs.MAX_ROBOTS:
+        raise argparse.ArgumentTypeError(f"must be in [1, {msgs.MAX_ROBOTS}], got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = PolicyServiceConfig()
+    p = argparse.ArgumentParser(
+        prog="python -m services.policy",
+        description="Local planner service: scan, imu, odom and waypoint in; cmd_vel out at 10 Hz "
+        "(the SAC policy, DWA or TEB). No command on stale inputs.",
+    )
+    p.add_argument("--method", choices=METHODS, default=d.method, help=f"local planner (default: {d.method})")
+    p.add_argument("--policy", default=d.policy, metavar="DIR",
+                   help="proposed: policy directory with policy.pt and policy.json (default: services/policy/trained)")
+    p.add_argument("--robots", type=_robots, default=d.robots, help=f"robots 0..N-1 (default: {d.robots})")
+    p.add_argument("--rate", type=_positive, default=d.rate,
+                   help=f"the sim's time scale, sim s per wall s (default: {d.rate:g})")
+    p.add_argument("--control-hz", type=_positive, default=d.control_hz,
+                   help=f"[Hz sim] command rate (default: {d.control_hz:g})")
+    p.add_argument("--deadline-ms", type=_positive, default=d.deadline_ms,
+                   help=f"[ms] inputs older than this are stale: no command (default: {d.deadline_ms:g})")
+    p.add_argument("--waypoint-timeout-ms", type=_positive, default=d.waypoint_timeout_ms,
+                   help=f"[ms] no waypoint for this long: idle (default: {d.waypoint_timeout_ms:g})")
+    p.add_argument("--robot", default=None, metavar="FILE", help="robot config file (default: the shipped robot)")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_bus_args(p)
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> PolicyServiceConfig:
+    return PolicyServiceConfig(args.method, args.policy, args.robots, args.rate, args.control_hz,
+                               args.deadline_ms, args.waypoint_timeout_ms, args.robot, bus_from_args(args))
+
+
+class PolicyService:
+    """The node, its inbox and the bus handles of one running policy service."""
+
+    def __init__(self, config: PolicyServiceConfig, node: PolicyNode):
+        self.config = config
+        self.node = node
+        self.inbox: queue.Queue[tuple[str, bytes, float]] = queue.Queue(INBOX_SIZE)
+        self.state: ServiceState = "starting"
+        self.params: dict[str, bool | int | float | str] = {
+            "method": config.method, "robots": config.robots, "rate": float(config.rate),
+            "control_hz": float(config.control_hz), "deadline_ms": float(config.deadline_ms),
+            "waypoint_timeout_ms": float(config.waypoint_timeout_ms), "robot": node.robot.name,
+            "inbox_size": INBOX_SIZE,
+        }
+        if config.method == "proposed":
+            self.params["policy"] = str(config.policy)[: msgs.MAX_STR]
+        self._tokens: dict[str, object] = {}
+        self._publishers: dict[str, zenoh.Publisher] = {}
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+        except queue.Full:
+            self.node.drops.drop("queue_full")
+
+    def on_query(self, query: zenoh.Query) -> None:
+        stamp = time.time()
+        params = {**self.params, "robots": len(self.node.robot_ids())}
+        for rid in self.node.robot_ids():
+            k = status_key(rid, SERVICE)
+            if zenoh.KeyExpr(k).intersects(query.key_expr):
+                query.reply(k, encode(self.node.status(rid, stamp, self.state, params)))
+
+    def drain(self) -> None:
+        for _ in range(INBOX_SIZE):
+            try:
+                key_expr, payload, received = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+            self.node.handle(key_expr, payload, received)
+
+    def _sync_tokens(self, session: zenoh.Session) -> None:
+        ids = set(self.node.robot_ids())
+        for rid in list(self._tokens):
+            if rid not in ids:
+                self._tokens.pop(rid).undeclare()
+        for rid in sorted(ids - set(self._tokens)):
+            self._tokens[rid] = session.liveliness().declare_token(alive_key(SERVICE, rid))
+
+    def serve(self, session: zenoh.Session, stop_event: threading.Event) -> None:
+        handles: list[object] = [
+            session.declare_subscriber(msgs.any_robot_key(t), self.on_sample)
+            for t in SUBSCRIBES if t in msgs.ROBOT_TOPICS
+        ]
+        handles += [session.declare_subscriber(msgs.WORLD_RESET, self.on_sample),
+                    session.declare_queryable(msgs.any_status_key(SERVICE), self.on_query)]
+        self._sync_tokens(session)
+        self.state = "running"
+        log.info("policy: method %s, robot(s) %s, %g Hz x%g", self.config.method,
+                 ", ".join(self.node.robot_ids()), self.config.control_hz, self.config.rate)
+        period = 1.0 / (self.config.control_hz * self.config.rate)  # [s wall]
+        next_tick = time.monotonic()
+        try:
+            while not stop_event.is_set():
+                reset_before = self.node.reset_id
+                self.drain()
+                if self.node.reset_id != reset_before:
+                    self._sync_tokens(session)
+                for k, msg in self.node.tick(time.monotonic(), time.time()):
+                    pub = self._publishers.get(k)
+                    if pub is None:
+                        pub = self._publishers[k] = session.declare_publisher(k)
+                    pub.put(encode(msg))
+                    self.node.counters.add("published.cmd_vel")
+                next_tick += period
+                now = time.monotonic()
+                if next_tick < now:
+                    next_tick = now
+                stop_event.wait(next_tick - now)
+        finally:
+            self.state = "stopping"
+            for token in self._tokens.values():
+                token.undeclare()
+            self._tokens.clear()
+            log.info("policy stopped: %s", self.node.counters.snapshot())
+
+
+def run(config: PolicyServiceConfig, stop_event: threading.Event) -> None:
+    """Load the method, open the session and serve until ``stop_event`` is set."""
+    robot = RobotConfig.load(config.robot)
+    node = PolicyNode(config, robot)
+    with open_session(config.bus) as session:
+        PolicyService(config, node).serve(session, stop_event)
+
+
+def main(argv: list[str] | None = None, stop_event: threading.Event | None = None) -> int:
+    """Run the service; set ``stop_event`` (or SIGINT/SIGTERM) to stop it."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        config = config_from_args(args)
+    except BusConfigError as exc:
+        parser.error(str(exc))
+    stop_event = stop_event if stop_event is not None else threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop_event.set())
+    log.debug("config: %s", asdict(config))
+    try:
+        run(config, stop_event)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except zenoh.ZError as exc:
+        print(f"error: zenoh: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,562 @@
+"""`python -m services.sim`: the pybullet world as a bus service, one or more robots.
+
+A thin process around :class:`SimNode` (bus-free: worlds, commands, watchdog, outputs),
+which runs :class:`services.sim.world.PybulletWorld` for a scenario:
+
+==============  ===================================  ==========================================
+subscribes      swervenav/<robot>/wheel_cmd          WheelCmd, applied at the next step
+                swervenav/world/reset                Reset: rebuild / restart the world
+publishes       swervenav/<robot>/odom               Odom, every step (``--dt``, 40 Hz sim)
+                swervenav/<robot>/imu                Imu, every step
+                swervenav/<robot>/wheel_state        WheelState (measured), every step
+                swervenav/<robot>/scan               Scan (36 sectors), every ``--scan-every``
+                swervenav/<robot>/points             ScanPoints (hit points), with the scan
+                swervenav/<robot>/collision          Collision, when a new contact starts
+                swervenav/world/obstacles            Obstacles (static + movers), 1 Hz sim,
+                                                     or with every scan when movers exist
+queryable       swervenav/<robot>/status/sim         Status: counters, sim time, parameters
+liveliness      swervenav/alive/sim/<robot>          while the robot is in the world
+==============  ===================================  ==========================================
+
+Robots are named ``0`` .. ``N-1``; robot i starts at task (``--task`` + i) of the
+scenario. The world backend holds one robot, so N robots are N independent
+:class:`PybulletWorld` instances of the same scenario, stepped together: *robots do not
+see or touch each other yet* (each sees only the scenario's obstacles).
+
+Timing: one step advances every world by ``--dt`` (default 1/40 s = 3 physics substeps
+at 120 Hz). Real time: a step every dt / ``--rate`` wall seconds (``--rate 4``: four
+times faster than real time; an overrun is counted and skipped, never burst).
+``--lockstep``: a step only once every robot has a new wheel command, or after
+``--tick-ms`` without one (tests). Stamps are wall-clock times; the status carries
+each robot's sim time (``sim_time_ms``).
+
+WATCHDOG: a wheel command is applied while it is fresh (received within
+``--deadline-ms``, local monotonic time); after that every wheel speed is 0 (the
+steering angles stay where they were commanded) until a fresh command arrives.
+
+Zenoh callbacks only copy the payload into a bounded queue (full: ``dropped.queue_full``);
+the loop validates (bad payloads are counted by reason, never applied) and steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import zenoh
+
+from services.common import msgs
+from services.common.bus import BusConfig, BusConfigError, add_bus_args, bus_from_args, open_session
+from services.common.kinematics import wrap_angle
+from services.common.msgs import (
+    BadMessage,
+    Collision,
+    Counters,
+    DropCounter,
+    Imu,
+    Limits,
+    Message,
+    Obstacles,
+    Odom,
+    Reset,
+    Scan,
+    ScanPoints,
+    ServiceState,
+    Status,
+    WheelCmd,
+    WheelState,
+    alive_key,
+    encode,
+    key,
+    status_key,
+)
+from services.common.robot import ConfigError, RobotConfig
+from services.sim.lidar import LidarConfig, beams_body, normalise, reduce_scan
+from services.sim.scenario import Scenario, load_scenario
+
+log = logging.getLogger(__name__)
+
+SERVICE = "sim"
+SUBSCRIBES = ("wheel_cmd", "reset")
+PUBLISHES = ("odom", "imu", "wheel_state", "scan", "points", "collision", "obstacles")
+INBOX_SIZE = 1024  # queued input samples between two steps
+OBSTACLES_PERIOD = 1.0  # [s sim] static-only worlds re-announce their obstacles this often
+
+
+@dataclass(frozen=True)
+class SimServiceConfig:
+    """Options of the sim service (``--help`` lists them with units)."""
+
+    scenario: str = "S1"  # shipped name (S1, S2, S3) or a scenario YAML
+    robots: int = 1  # robots "0" .. "N-1"
+    task: int = 0  # robot i starts at task (task + i) mod the scenario's task count
+    rate: float = 1.0  # sim seconds per wall second (1: real time)
+    lockstep: bool = False  # step on wheel commands (or every tick_ms) instead of the clock
+    tick_ms: float = 100.0  # [ms] lockstep: step anyway after this long without commands
+    dt: float = 1.0 / 40.0  # [s] sim time per step
+    scan_every: int = 4  # steps per scan (10 Hz at the default dt)
+    deadline_ms: float = 300.0  # [ms] a wheel command older than this is stale: wheels stop
+    physics_hz: float = 120.0  # [Hz] pybullet substep rate
+    seed: int = 0  # sensor noise seed (robot i uses seed + i)
+    robot: str | None = None  # robot config file; None: the shipped robot
+    bus: BusConfig = field(default_factory=BusConfig)
+
+
+# ---- the core, no bus ------------------------------------------------------------------
+class RobotSlot:
+    """One robot: its world, its newest wheel command, its watchdog and event state."""
+
+    def __init__(self, robot_id: str, world, task: int, start: tuple[float, float, float]):
+        self.id = robot_id
+        self.world = world
+        self.task = task
+        self.start = start
+        self.cmd: WheelCmd | None = None
+        self.cmd_received = -math.inf  # [s] monotonic receive time of ``cmd``
+        self.new_cmd = False  # a command arrived since the last step (lockstep)
+        self.steer = np.zeros(4)  # [rad] last commanded steering, kept through a watchdog stop
+        self.fresh = False  # the last step applied a fresh command
+        self.touching: str | None = None  # obstacle in contact at the last step
+
+    def reset(self) -> None:
+        self.world.reset(self.start)
+        self.cmd, self.cmd_received, self.new_cmd, self.fresh = None, -math.inf, False, False
+        self.steer = np.zeros(4)
+        self.touching = None
+
+
+class SimNode:
+    """Worlds, wheel commands, the watchdog and the outputs of one sim (no Zenoh here).
+
+    :meth:`handle` takes one input payload, :meth:`step` advances every world by ``dt``
+    and returns the ``(key, message)`` pairs to publish. Thread-safe where the service
+    needs it: :meth:`status` and :meth:`robot_ids` may be called from Zenoh's threads.
+    """
+
+    def __init__(self, config: SimServiceConfig, robot: RobotConfig, lidar: LidarConfig = LidarConfig()):
+        if not 1 <= config.robots <= msgs.MAX_ROBOTS:
+            raise ConfigError(f"--robots must be in [1, {msgs.MAX_ROBOTS}], got {config.robots}")
+        self.config = config
+        self.robot = robot
+        self.lidar = lidar
+        self.limits = Limits.from_robot(robot)
+        self.deadline = config.deadline_ms / 1e3  # [s]
+        self.counters = Counters()
+        self.drops = DropCounter()
+        self._lock = threading.Lock()
+        self._origins, self._dirs = beams_body(robot, lidar)
+        self.steps = 0
+        self.last_step = -math.inf  # [s] monotonic time of the last step
+        self.reset_id = -1
+        self.scenario: Scenario = load_scenario(config.scenario)
+        self.scenario_name = config.scenario
+        self.slots: dict[str, RobotSlot] = {}
+        self._build(self.scenario, config.robots)
+
+    # ---- worlds ----------------------------------------------------------------------
+    def _build(self, scenario: Scenario, robots: int) -> None:
+        """(Re)create one world per robot, each at its task start."""
+        from services.sim.world import PybulletWorld
+
+        if not scenario.tasks:
+            raise ConfigError(f"{scenario.source}: the scenario has no tasks (no start poses)")
+        old = self.slots
+        slots: dict[str, RobotSlot] = {}
+        try:
+            for i in range(robots):
+                task = (self.config.task + i) % len(scenario.tasks)
+                start = tuple(float(v) for v in scenario.tasks[task].start)
+                world = PybulletWorld(self.robot, scenario, self.lidar, self.config.physics_hz,
+                                      seed=self.config.seed + i)
+                slot = RobotSlot(str(i), world, task, start)
+                slot.reset()
+                slots[slot.id] = slot
+        except BaseException:
+            for s in slots.values():
+                s.world.close()
+            raise
+        with self._lock:
+            self.slots = slots
+            self.scenario = scenario
+        for s in old.values():
+            s.world.close()
+        self._static = _static_obstacles(scenario)
+        self._next_obstacles = 0.0  # [s sim] announce at the next step
+
+    def robot_ids(self) -> list[str]:
+        with self._lock:
+            return list(self.slots)
+
+    def close(self) -> None:
+        with self._lock:
+            slots, self.slots = self.slots, {}
+        for s in slots.values():
+            s.world.close()
+
+    def apply_reset(self, msg: Reset) -> None:
+        """Restart every robot at its task start; a new scenario or robot count rebuilds."""
+        if msg.scenario == self.scenario_name and msg.robots == len(self.slots):
+            for s in self.slots.values():
+                s.reset()
+            self._next_obstacles = 0.0
+        else:
+            scenario = load_scenario(msg.scenario)  # ConfigError: the caller drops the message
+            self._build(scenario, msg.robots)
+            self.scenario_name = msg.scenario
+        self.reset_id = msg.id
+        self.counters.add("resets")
+        log.info("world reset %d: scenario %s, %d robot(s)", msg.id, self.scenario_name, len(self.slots))
+
+    # ---- inputs ----------------------------------------------------------------------
+    def handle(self, key_expr: str, payload: bytes, received: float) -> Message | None:
+        """Validate and take one input sample; return the message, or None if dropped."""
+        try:
+            robot_id, topic = msgs.parse_key(key_expr)
+        except ValueError:
+            self.drops.drop("key")
+            return None
+        if topic == "reset":
+            try:
+                reset = msgs.decode(Reset, payload)
+                if reset.id == self.reset_id:
+                    self.counters.add("duplicate.reset")
+                    return reset
+                self.apply_reset(reset)
+            except BadMessage as exc:
+                self._drop(topic, exc)
+                return None
+            except ConfigError as exc:
+                self._drop(topic, BadMessage("scenario", str(exc)))
+                return None
+            self.counters.add("received.reset")
+            return reset
+        if topic != "wheel_cmd":
+            self.drops.drop("key")
+            return None
+        slot = self.slots.get(robot_id)
+        try:
+            cmd = msgs.decode(WheelCmd, payload, limits=self.limits)
+        except BadMessage as exc:
+            self._drop(topic, exc)
+            return None
+        if slot is None:
+            self.drops.drop("robot")
+            return None
+        slot.cmd, slot.cmd_received, slot.new_cmd = cmd, received, True
+        self.counters.add("received.wheel_cmd")
+        return cmd
+
+    def _drop(self, topic: str, exc: BadMessage) -> None:
+        first = self.drops.get(exc.reason) == 0
+        self.drops.drop(exc)
+        (log.warning if first else log.debug)("dropped a %s message: %s", topic, exc)
+
+    def due(self, now: float) -> bool:
+        """Lockstep: every robot has a new command, or ``tick_ms`` passed since the last step."""
+        if now - self.last_step >= self.config.tick_ms / 1e3:
+            return True
+        return all(s.new_cmd for s in self.slots.values())
+
+    # ---- one step --------------------------------------------------------------------
+    def step(self, now: float, stamp: float) -> list[tuple[str, Message]]:
+        """Advance every world by ``dt`` at monotonic time ``now``; the messages to publish."""
+        self.last_step = now
+        self.steps += 1
+        self.counters.add("steps")
+        out: list[tuple[str, Message]] = []
+        scan_due = (self.steps - 1) % self.config.scan_every == 0
+        for slot in self.slots.values():
+            fresh = slot.cmd is not None and now - slot.cmd_received <= self.deadline
+            if fresh:
+                slot.steer = np.asarray(slot.cmd.steer, dtype=float)
+                speed = np.asarray(slot.cmd.speed, dtype=float)
+            else:
+                speed = np.zeros(4)
+                if slot.fresh:
+                    self.counters.add("watchdog_stops")
+                    log.warning("robot %s: no fresh wheel command for %.0f ms, wheels stopped",
+                                slot.id, self.deadline * 1e3)
+            slot.fresh, slot.new_cmd = fresh, False
+            state = slot.world.step(slot.steer, speed, self.config.dt)
+            try:
+                out += self._robot_outputs(slot, state, stamp, scan_due)
+            except BadMessage as exc:  # a non-finite physics state: nothing is published
+                self.counters.add("errors.state")
+                log.error("robot %s: invalid state, not published: %s", slot.id, exc)
+        world_time = next(iter(self.slots.values())).world.time if self.slots else 0.0
+        if world_time >= self._next_obstacles or (self.scenario.dynamic and scan_due):
+            out.append((msgs.WORLD_OBSTACLES, self.obstacles(stamp)))
+            self._next_obstacles = world_time + OBSTACLES_PERIOD
+        return out
+
+    def _robot_outputs(self, slot: RobotSlot, state, stamp: float, scan_due: bool) -> list[tuple[str, Message]]:
+        rid = slot.id
+        out: list[tuple[str, Message]] = [
+            (key(rid, "odom"), Odom(stamp, state.x, state.y, float(wrap_angle(state.yaw)),
+                                    state.vx, state.vy, state.wz)),
+            (key(rid, "imu"), Imu(stamp, *map(float, slot.world.imu()))),
+            (key(rid, "wheel_state"), WheelState(stamp, state.steer, state.speed)),
+        ]
+        if state.collision is not None and state.collision != slot.touching:
+            out.append((key(rid, "collision"), Collision(stamp, state.collision)))
+            self.counters.add("collisions")
+            log.warning("robot %s: collision with %s", rid, state.collision)
+        slot.touching = state.collision
+        if scan_due:
+            ranges = slot.world.scan_ranges()
+            sectors, min_clear = reduce_scan(self.robot, self.lidar, ranges)
+            out.append((key(rid, "scan"), Scan(stamp, normalise(sectors, self.lidar), self.lidar.max_range,
+                                               float(min_clear))))
+            hit = ranges < self.lidar.max_range - 1e-6
+            pts = self._origins[hit] + ranges[hit, None] * self._dirs[hit]
+            out.append((key(rid, "points"), ScanPoints(stamp, pts)))
+        return out
+
+    def obstacles(self, stamp: float) -> Obstacles:
+        """Every obstacle now: the static ones (walls included) and the movers at their poses."""
+        circles, boxes = list(self._static[0]), list(self._static[1])
+        slot = next(iter(self.slots.values()), None)
+        if slot is not None:
+            for d, (_, x, y, yaw) in zip(self.scenario.dynamic, slot.world.dynamic_poses()):
+                if d.type == "worker":
+                    circles.append((x, y, d.radius))
+                else:
+                    boxes.append((x, y, d.size[0], d.size[1], float(wrap_angle(yaw))))
+        return Obstacles(stamp, circles, boxes)
+
+    # ---- health ----------------------------------------------------------------------
+    def status(self, robot_id: str, stamp: float, state: ServiceState,
+               params: dict[str, bool | int | float | str]) -> Status:
+        counters = self.counters.snapshot()
+        drops = self.drops.snapshot()
+        counters.update({f"dropped.{k}": v for k, v in drops.items()})
+        counters["dropped"] = sum(drops.values())
+        with self._lock:
+            slot = self.slots.get(robot_id)
+        if slot is None:
+            return Status(stamp, SERVICE, "error", counters, f"robot {robot_id} is not in the world", params)
+        counters["sim_time_ms"] = int(round(slot.world.time * 1e3))
+        if state == "running" and not slot.fresh:
+            state = "protective_stop"
+        s = slot.world.state
+        commands = "fresh" if slot.fresh else "stale: wheels stopped"
+        detail = (f"scenario={self.scenario_name} task={slot.task} t={slot.world.time:.2f}s "
+                  f"pose=({s.x:.2f}, {s.y:.2f}, {s.yaw:.2f}) wheel_cmd={commands}")
+        return Status(stamp, SERVICE, state, counters, detail, {**params, "task": slot.task})
+
+
+def _static_obstacles(scn: Scenario) -> tuple[list[tuple[float, float, float]], list[tuple[float, ...]]]:
+    circles = [(float(c.center[0]), float(c.center[1]), float(c.radius)) for c in scn.cylinders()]
+    boxes = [(float(b.center[0]), float(b.center[1]), float(b.size[0]), float(b.size[1]),
+              float(wrap_angle(b.yaw))) for b in scn.boxes()]
+    return circles, boxes
+
+
+# ---- the process -----------------------------------------------------------------------
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0 or not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return value
+
+
+def _count(lo: int, hi: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {value}")
+        return value
+    return parse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = SimServiceConfig()
+    p = argparse.ArgumentParser(
+        prog="python -m services.sim",
+        description="Simulator service: pybullet world(s), wheel_cmd in; odom, imu, wheel_state, "
+        "scan, points, collisions and obstacles out, with a stale-command watchdog.",
+    )
+    p.add_argument("--scenario", default=d.scenario, help=f"shipped name or scenario YAML (default: {d.scenario})")
+    p.add_argument("--robots", type=_count(1, msgs.MAX_ROBOTS), default=d.robots,
+                   help=f"robots 0..N-1, each in its own world (default: {d.robots})")
+    p.add_argument("--task", type=_count(0, 1_000_000), default=d.task,
+                   help=f"robot i starts at task (TASK + i) of the scenario (default: {d.task})")
+    p.add_argument("--rate", type=_positive, default=d.rate,
+                   help=f"sim seconds per wall second, 1 = real time (default: {d.rate:g})")
+    p.add_argument("--lockstep", action="store_true",
+                   help="step only when every robot has a new wheel command (or every --tick-ms)")
+    p.add_argument("--tick-ms", type=_positive, default=d.tick_ms,
+                   help=f"[ms] lockstep: step anyway after this long (default: {d.tick_ms:g})")
+    p.add_argument("--dt", type=_positive, default=d.dt, help=f"[s] sim time per step (default: {d.dt:g})")
+    p.add_argument("--scan-every", type=_count(1, 1000), default=d.scan_every,
+                   help=f"steps per scan (default: {d.scan_every})")
+    p.add_argument("--deadline-ms", type=_positive, default=d.deadline_ms,
+                   help=f"[ms] wheel commands older than this stop the wheels (default: {d.deadline_ms:g})")
+    p.add_argument("--physics-hz", type=_positive, default=d.physics_hz,
+                   help=f"[Hz] physics substep rate (default: {d.physics_hz:g})")
+    p.add_argument("--seed", type=int, default=d.seed, help=f"sensor noise seed (default: {d.seed})")
+    p.add_argument("--robot", default=None, metavar="FILE", help="robot config file (default: the shipped robot)")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_bus_args(p)
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> SimServiceConfig:
+    return SimServiceConfig(args.scenario, args.robots, args.task, args.rate, args.lockstep, args.tick_ms,
+                            args.dt, args.scan_every, args.deadline_ms, args.physics_hz, args.seed,
+                            args.robot, bus_from_args(args))
+
+
+class SimService:
+    """The node, its inbox and the bus handles of one running sim."""
+
+    def __init__(self, config: SimServiceConfig, node: SimNode):
+        self.config = config
+        self.node = node
+        self.inbox: queue.Queue[tuple[str, bytes, float]] = queue.Queue(INBOX_SIZE)
+        self.wake = threading.Event()  # lockstep: a command arrived
+        self.state: ServiceState = "starting"
+        self.params: dict[str, bool | int | float | str] = {
+            "scenario": config.scenario, "robots": config.robots, "rate": float(config.rate),
+            "lockstep": config.lockstep, "dt": float(config.dt), "scan_every": config.scan_every,
+            "deadline_ms": float(config.deadline_ms), "physics_hz": float(config.physics_hz),
+            "robot": node.robot.name, "inbox_size": INBOX_SIZE,
+        }
+        self._tokens: dict[str, object] = {}
+        self._publishers: dict[str, zenoh.Publisher] = {}
+
+    # ---- Zenoh callbacks (Zenoh's threads: copy and return) ---------------------------
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+        except queue.Full:
+            self.node.drops.drop("queue_full")
+        self.wake.set()
+
+    def on_query(self, query: zenoh.Query) -> None:
+        stamp = time.time()
+        params = {**self.params, "scenario": self.node.scenario_name, "robots": len(self.node.robot_ids())}
+        for rid in self.node.robot_ids():
+            k = status_key(rid, SERVICE)
+            if zenoh.KeyExpr(k).intersects(query.key_expr):
+                query.reply(k, encode(self.node.status(rid, stamp, self.state, params)))
+
+    # ---- loop ------------------------------------------------------------------------
+    def drain(self) -> None:
+        for _ in range(INBOX_SIZE):
+            try:
+                key_expr, payload, received = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+            self.node.handle(key_expr, payload, received)
+
+    def _sync_tokens(self, session: zenoh.Session) -> None:
+        """One liveliness token per robot in the world (after a reset changed them)."""
+        ids = set(self.node.robot_ids())
+        for rid in list(self._tokens):
+            if rid not in ids:
+                self._tokens.pop(rid).undeclare()
+        for rid in sorted(ids - set(self._tokens)):
+            self._tokens[rid] = session.liveliness().declare_token(alive_key(SERVICE, rid))
+
+    def publish(self, session: zenoh.Session, out: list[tuple[str, Message]]) -> None:
+        for k, msg in out:
+            pub = self._publishers.get(k)
+            if pub is None:
+                pub = self._publishers[k] = session.declare_publisher(k)
+            pub.put(encode(msg))
+            self.node.counters.add(f"published.{msgs.parse_key(k)[1]}")
+
+    def serve(self, session: zenoh.Session, stop_event: threading.Event) -> None:
+        handles: list[object] = [
+            session.declare_subscriber(msgs.any_robot_key("wheel_cmd"), self.on_sample),
+            session.declare_subscriber(msgs.WORLD_RESET, self.on_sample),
+            session.declare_queryable(msgs.any_status_key(SERVICE), self.on_query),
+        ]
+        self._sync_tokens(session)
+        self.state = "running"
+        log.info("sim: %s, robot(s) %s, %s", self.node.scenario_name, ", ".join(self.node.robot_ids()),
+                 "lockstep" if self.config.lockstep else f"rate x{self.config.rate:g}")
+        period = self.config.dt / self.config.rate  # [s wall]
+        next_tick = time.monotonic()
+        try:
+            while not stop_event.is_set():
+                reset_before = self.node.reset_id
+                self.drain()
+                if self.node.reset_id != reset_before:
+                    self._sync_tokens(session)
+                now = time.monotonic()
+                if self.config.lockstep:
+                    if self.node.due(now):
+                        self.publish(session, self.node.step(now, time.time()))
+                    self.wake.clear()
+                    self.wake.wait(max(self.config.tick_ms / 1e3 - (time.monotonic() - self.node.last_step), 0.0))
+                    continue
+                self.publish(session, self.node.step(now, time.time()))
+                next_tick += period
+                now = time.monotonic()
+                if next_tick < now:  # overran: skip the missed steps, do not burst
+                    if now - next_tick > period:
+                        self.node.counters.add("overruns")
+                    next_tick = now
+                stop_event.wait(next_tick - now)
+        finally:
+            self.state = "stopping"
+            for token in self._tokens.values():
+                token.undeclare()
+            self._tokens.clear()
+            log.info("sim stopped: %s", self.node.counters.snapshot())
+
+
+def run(config: SimServiceConfig, stop_event: threading.Event) -> None:
+    """Build the worlds, open the session and serve until ``stop_event`` is set."""
+    robot = RobotConfig.load(config.robot)
+    node = SimNode(config, robot)
+    try:
+        with open_session(config.bus) as session:
+            SimService(config, node).serve(session, stop_event)
+    finally:
+        node.close()
+
+
+def main(argv: list[str] | None = None, stop_event: threading.Event | None = None) -> int:
+    """Run the service; set ``stop_event`` (or SIGINT/SIGTERM) to stop it."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        config = config_from_args(args)
+    except BusConfigError as exc:
+        parser.error(str(exc))
+    stop_event = stop_event if stop_event is not None else threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop_event.set())
+    log.debug("config: %s", asdict(config))
+    try:
+        run(config, stop_event)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except zenoh.ZError as exc:
+        print(f"error: zenoh: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

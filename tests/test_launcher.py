@@ -1,0 +1,183 @@
+"""`swervenav up` / `down`: options checked before anything starts; the real stack on a free
+loopback port drives robot 0 to a goal and exits 0, restarts a killed policy (the robot
+stops within the deadline meanwhile, then resumes); `down` stops everything, no orphans."""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from conftest import REPO, free_loopback_port, wait_for
+
+from services import cli
+from services.common import msgs
+from services.common.robot import ConfigError
+from services.launcher import GoalRun, Launcher, Output, Stack, _alive, read_run_state
+
+GOAL = "4.5,17.0"  # 4 m along the open north corridor from S1 task 0's start (see test_services.py)
+DEADLINE = 0.3  # [s] the fuzzy watchdog's default
+RATE = 4.0
+
+
+def up_argv(port: int, run_dir: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "services.cli", "up", "--no-dashboard", "--method", "dwa", "--port", str(port),
+            "--run-dir", str(run_dir), "--color", "never", *extra]
+
+
+def launcher(*argv: str) -> Launcher:
+    args = cli.build_parser().parse_args(["up", *argv])
+    return Launcher(args, Stack.load(), threading.Event(), Output(io.StringIO(), colour=False))
+
+
+# ---- before anything starts --------------------------------------------------------------
+@pytest.mark.parametrize("argv, message", [
+    (["--task", "999"], "has tasks 0..29"),
+    (["--goal", "100,1", "--method", "dwa"], "outside"),
+    (["--method", "proposed", "--policy", "/nonexistent/policy"], "no trained policy"),
+    (["--scenario", "S9", "--method", "dwa"], "scenario not found"),
+])
+def test_bad_options_are_refused_before_anything_starts(argv, message):
+    with pytest.raises(ConfigError, match=message):
+        launcher(*argv).preflight()
+
+
+def test_task_gives_the_start_and_the_goal_and_goal_overrides_it():
+    task3_goal = (23.457024183923945, 16.798444599691603)
+    assert launcher("--task", "3", "--method", "dwa").preflight() == pytest.approx(task3_goal)
+    assert launcher("--task", "3", "--goal", "5,6", "--method", "dwa").preflight() == (5.0, 6.0)
+    one = launcher("--task", "3", "--method", "dwa", "--rate", "2", "--robots", "2")
+    assert one.values["task"] == "3" and one.values["fuzzy_hz"] == "100" and one.robots == 2
+    assert launcher("--method", "dwa").preflight() is None  # plain `up`: keeps running
+
+
+def test_output_prefixes_every_line():
+    out = io.StringIO()
+    o = Output(out, colour=False)
+    o.line("sim", "hello\n")
+    o.line("fuzzy.0", "world")
+    o.say("ready")
+    assert out.getvalue().splitlines() == ["sim       | hello", "fuzzy.0   | world", "up        | ready"]
+    coloured = io.StringIO()
+    Output(coloured, colour=True).line("sim", "x")
+    assert coloured.getvalue().startswith("\x1b[36m")
+
+
+def test_goal_run_outcome_and_summary_parts():
+    class Sample:
+        def __init__(self, msg):
+            self.payload = type("P", (), {"to_bytes": lambda _self, m=msg: msgs.encode(m)})()
+
+    run = GoalRun(4.5, 17.0)
+    run.on_odom(Sample(msgs.Odom(1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)))
+    run.on_progress(Sample(msgs.Progress(1.0, 7, "active", 9.0, 9.0, 0, "")))  # another goal: ignored
+    assert not run.taken
+    run.on_progress(Sample(msgs.Progress(1.0, 1, "active", 4.0, 4.0, 0, "")))
+    run.on_odom(Sample(msgs.Odom(1.0, 3.0, 4.0, 0.0, 0.0, 0.0, 0.0)))
+    for mode in ("OM", "OM", "OM", "SM"):
+        run.on_mode(Sample(msgs.ModeMsg(1.0, mode, {"SM": 0.0, "OM": 1.0, "LM": 0.0, "RM": 0.0})))
+    assert run.outcome() is None and run.travelled == pytest.approx(5.0) and run.planned == 4.0
+    assert run.modes_text() == "OM 75% SM 25%"
+    run.on_progress(Sample(msgs.Progress(1.0, 1, "reached", 0.0, 0.1, 0, "within 0.10 m")))
+    assert run.outcome() == ("reached", "within 0.10 m")
+    run.on_collision(Sample(msgs.Collision(1.0, "pillar_0")))
+    assert run.outcome() == ("collision", "collision with pillar_0")
+
+
+# ---- the real stack ----------------------------------------------------------------------
+def children(run_dir: Path) -> dict[str, int]:
+    state = read_run_state(run_dir)
+    return {n: s["pid"] for n, s in (state or {}).get("services", {}).items() if s.get("pid")}
+
+
+@pytest.mark.slow
+def test_up_then_down_stops_every_process(processes, tmp_path):
+    port = free_loopback_port()
+    run_dir = tmp_path / "run"
+    up = processes.start("up", up_argv(port, run_dir, "--rate", "2"))
+    state = wait_for(lambda: (s := read_run_state(run_dir)) and len(s["alive"]) == 4 and s, 40.0,
+                     "the stack to come up")
+    pids = children(run_dir)
+    processes.extra_groups += list(pids.values())
+    assert set(pids) == {"sim", "fuzzy.0", "planner", "policy"} and state["port"] == port
+    assert state["alive"] == ["fuzzy/0", "planner/0", "policy/0", "sim/0"]
+    again = subprocess.run(up_argv(free_loopback_port(), run_dir), capture_output=True, text=True, timeout=60,
+                           cwd=REPO)
+    assert again.returncode == 2 and "already running" in again.stderr
+    down = subprocess.run([sys.executable, "-m", "services.cli", "down", "--run-dir", str(run_dir)],
+                          capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert down.returncode == 0 and "stopped" in down.stdout
+    assert up.wait(20) == 0
+    assert not any(_alive(pid) for pid in pids.values()), "a service outlived `swervenav down`"
+    assert not (run_dir / "up.json").exists() and not (run_dir / "up.pid").exists()
+    log = processes.log(up)
+    assert "all 4 services up" in log and "stopped 4 services" in log
+
+
+@pytest.mark.slow
+def test_up_task_survives_a_killed_policy_and_exits_0_on_arrival(processes, tmp_path):
+    from services.common.bus import open_session
+
+    port = free_loopback_port()
+    run_dir = tmp_path / "run"
+    up = processes.start("up", up_argv(port, run_dir, "--task", "0", "--goal", GOAL, "--rate", str(RATE)))
+    wait_for(lambda: read_run_state(run_dir), 30.0, "the launcher's router")  # up.json: the router is up
+    session = open_session(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+    lock = threading.Lock()
+    wheels: list[tuple[float, float]] = []  # (monotonic receive time, max |rim speed|)
+    odom: list[msgs.Odom] = []
+
+    def on_wheels(sample):
+        w = msgs.decode(msgs.WheelState, sample.payload.to_bytes())
+        with lock:
+            wheels.append((time.monotonic(), max(map(abs, w.speed))))
+
+    def on_odom(sample):
+        with lock:
+            odom.append(msgs.decode(msgs.Odom, sample.payload.to_bytes()))
+
+    try:
+        handles = [session.declare_subscriber(msgs.key("0", "wheel_state"), on_wheels),
+                   session.declare_subscriber(msgs.key("0", "odom"), on_odom)]
+
+        def speed_since(t0: float, pred) -> float | None:
+            with lock:
+                return next((t for t, s in wheels if t > t0 and pred(s)), None)
+
+        def moved() -> float:
+            with lock:
+                return math.dist((odom[0].x, odom[0].y), (odom[-1].x, odom[-1].y)) if odom else 0.0
+
+        wait_for(lambda: moved() > 0.5 and speed_since(time.monotonic() - 0.2, lambda s: s > 0.1), 60.0,
+                 "robot 0 to drive off")
+        pids = children(run_dir)
+        processes.extra_groups += list(pids.values())
+        t_kill = time.monotonic()
+        os.kill(pids["policy"], signal.SIGKILL)
+        t_stop = wait_for(lambda: speed_since(t_kill, lambda s: s < 0.02), 5.0, "the wheels to stop")
+        stopped_after = t_stop - t_kill
+        # The fuzzy watchdog's deadline, then the wheels brake (at rate 4 that takes < 0.15 s) + bus latency.
+        assert stopped_after < DEADLINE + 0.45, f"the wheels stopped {stopped_after:.2f} s after the kill"
+        new = wait_for(lambda: (p := children(run_dir).get("policy")) not in (None, pids["policy"]) and p,
+                       10.0, "the launcher to restart the policy")
+        processes.extra_groups.append(new)
+        t_resume = wait_for(lambda: speed_since(t_stop, lambda s: s > 0.1), 20.0, "robot 0 to resume")
+        rc = up.wait(60)
+        out = processes.log(up)
+        assert rc == 0, out[-3000:]
+        summary = [line for line in out.splitlines() if line.startswith("REACHED")]
+        assert summary and "restarts 1" in summary[0] and "travelled" in summary[0] and "modes" in summary[0]
+        assert "policy exited (signal SIGKILL)" in out
+        print(f"wheels stopped {stopped_after:.2f} s after the kill, resumed {t_resume - t_stop:.2f} s later; "
+              f"{summary[0]}")
+        assert not any(_alive(pid) for pid in [*pids.values(), new])
+        handles.clear()
+    finally:
+        session.close()

@@ -1,0 +1,423 @@
+"""The sim, planner and policy services: their bus-free cores with a fake clock, then the
+real processes (sim + fuzzy + planner + policy) on a loopback Zenoh router: a goal sent on
+the bus is reached in S1, garbage on every subscribed key is survived and counted."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from conftest import Processes, free_loopback_port, wait_for
+
+from services.common import msgs
+from services.common.msgs import (
+    Cancel,
+    Goal,
+    Imu,
+    Odom,
+    Progress,
+    Reset,
+    Scan,
+    ScanPoints,
+    Status,
+    Waypoint,
+    WheelCmd,
+    WheelState,
+    encode,
+    key,
+)
+from services.common.robot import default_robot
+from services.launcher import Stack
+from services.planner.service import PlannerNode, PlannerServiceConfig
+from services.policy.service import PolicyNode, PolicyServiceConfig
+from services.sim.lidar import LidarConfig, normalise
+from services.sim.observation import TaskConfig, goal_polar, make_obs
+from services.sim.service import SimNode, SimServiceConfig
+
+ROBOT = default_robot()
+START = (8.492780527785992, 16.845978771654917, 0.8778688504940382)  # S1 task 0's start
+GOAL = (4.5, 17.0)  # 4 m west of it along the open north corridor, a straight path
+BLOCKED_GOAL = (6.0, 3.6)  # inside shelf_0_0
+GARBAGE = [b"", b"\x00garbage", b"\xc1", msgpack.packb([1, 2]), msgpack.packb({"v": 99, "type": "odom"}),
+           encode(msgs.Collision(1.0, "x"))]  # a valid message of the wrong type on every key but collision's
+
+
+def drops(status: Status) -> int:
+    return status.counters.get("dropped", 0)
+
+
+# ---- the sim core ----------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sim_node():
+    node = SimNode(SimServiceConfig(robots=2, task=0), ROBOT)
+    yield node
+    node.close()
+
+
+def wheel_cmd(speed: float, steer: float = 0.0, stamp: float = 1.0) -> bytes:
+    return encode(WheelCmd(stamp, [steer] * 4, [speed] * 4, "SM", "policy"))
+
+
+def test_sim_publishes_every_topic_per_robot_and_scans_every_fourth_step(sim_node):
+    out = sim_node.step(0.0, 1.0)
+    keys = {k for k, _ in out}
+    for rid in ("0", "1"):
+        assert {key(rid, t) for t in ("odom", "imu", "wheel_state", "scan", "points")} <= keys
+    assert msgs.WORLD_OBSTACLES in keys
+    odom = dict(out)[key("0", "odom")]
+    assert (odom.x, odom.y) == pytest.approx(START[:2], abs=0.05)
+    scan = dict(out)[key("0", "scan")]
+    assert isinstance(scan, Scan) and len(scan.ranges) == 36 and 0 < scan.min_clearance < 10
+    assert isinstance(dict(out)[key("0", "points")], ScanPoints)
+    later = [{k for k, _ in sim_node.step(0.025 * i, 1.0)} for i in range(1, 5)]
+    assert [key("0", "scan") in ks for ks in later] == [False, False, False, True]
+    obstacles = dict(out)[msgs.WORLD_OBSTACLES]
+    assert len(obstacles.circles) == 2 and len(obstacles.boxes) == 12 + 4  # shelves + boundary walls
+
+
+def test_sim_watchdog_stops_stale_wheel_commands(sim_node):
+    t = 10.0
+    sim_node.handle(key("0", "wheel_cmd"), wheel_cmd(0.6), received=t)
+    for i in range(11):  # fresh for 0.3 s (a fake monotonic clock)
+        out = dict(sim_node.step(t + 0.025 * i, 1.0))
+    out = dict(sim_node.step(t + 0.28, 1.0))
+    assert min(out[key("0", "wheel_state")].speed) > 0.3
+    assert max(map(abs, out[key("1", "wheel_state")].speed)) < 1e-3  # robot 1 has no command
+    stops = sim_node.counters.get("watchdog_stops")
+    for i in range(40):  # from 0.31 s on the command is stale: wheel speeds 0
+        out = dict(sim_node.step(t + 0.31 + 0.025 * i, 1.0))
+    assert sim_node.counters.get("watchdog_stops") == stops + 1
+    assert max(map(abs, out[key("0", "wheel_state")].speed)) < 0.02
+    assert sim_node.status("0", 1.0, "running", {}).state == "protective_stop"
+
+
+def test_sim_drops_garbage_and_out_of_range_commands(sim_node):
+    before = sim_node.drops.total()
+    for payload in [*GARBAGE, wheel_cmd(50.0), encode(WheelCmd(1.0, [0.0] * 4, [math.pi] * 4, "SM"))]:
+        assert sim_node.handle(key("0", "wheel_cmd"), payload, 0.0) is None
+    assert sim_node.handle("swervenav/7/wheel_cmd", wheel_cmd(0.1), 0.0) is None  # no robot 7
+    assert sim_node.handle(msgs.WORLD_RESET, encode(Reset(1.0, "no_such_scenario", 1, 5)), 0.0) is None
+    assert sim_node.drops.total() - before == len(GARBAGE) + 4
+    snap = sim_node.drops.snapshot()
+    assert snap["range"] >= 2 and snap["robot"] >= 1 and snap["scenario"] >= 1
+
+
+def test_sim_reset_rebuilds_and_restarts():
+    node = SimNode(SimServiceConfig(robots=1, task=3), ROBOT)
+    try:
+        node.handle(key("0", "wheel_cmd"), wheel_cmd(0.5), 0.0)
+        for i in range(10):
+            node.step(0.025 * i, 1.0)
+        node.handle(msgs.WORLD_RESET, encode(Reset(1.0, "S1", 3, 1)), 1.0)
+        assert node.robot_ids() == ["0", "1", "2"]
+        out = dict(node.step(1.0, 1.0))
+        tasks = node.scenario.tasks
+        for i in range(3):
+            o = out[key(str(i), "odom")]
+            assert (o.x, o.y) == pytest.approx(tasks[3 + i].start[:2], abs=0.05)
+        assert node.status("2", 1.0, "running", {}).counters["sim_time_ms"] == 25
+    finally:
+        node.close()
+
+
+def test_sim_lockstep_steps_on_every_robots_command_or_the_tick():
+    node = SimNode(SimServiceConfig(robots=2, lockstep=True, tick_ms=200.0), ROBOT)
+    try:
+        node.step(0.0, 1.0)
+        assert not node.due(0.05)
+        node.handle(key("0", "wheel_cmd"), wheel_cmd(0.2), 0.05)
+        assert not node.due(0.06)  # robot 1 has not answered yet
+        node.handle(key("1", "wheel_cmd"), wheel_cmd(0.2), 0.07)
+        assert node.due(0.07)
+        node.step(0.07, 1.0)
+        assert not node.due(0.1) and node.due(0.27)  # no command for tick_ms: step anyway
+    finally:
+        node.close()
+
+
+def test_planner_takes_the_movers_the_sim_announces():
+    sim = SimNode(SimServiceConfig(scenario="S3"), ROBOT)
+    try:
+        announced = sim.obstacles(1.0)
+        moving = len(sim.scenario.dynamic)
+    finally:
+        sim.close()
+    planner = PlannerNode(PlannerServiceConfig(scenario="S3"), ROBOT)
+    assert moving > 0 and planner.handle(msgs.WORLD_OBSTACLES, encode(announced), 0.0) is not None
+    assert len(planner.movers) == moving  # the static obstacles are not movers
+
+
+# ---- the planner core ------------------------------------------------------------------
+def odom(x: float, y: float, yaw: float = 0.0) -> bytes:
+    return encode(Odom(1.0, x, y, yaw, 0.0, 0.0, 0.0))
+
+
+@pytest.fixture
+def planner():
+    return PlannerNode(PlannerServiceConfig(robots=2), ROBOT)
+
+
+def outputs(node, now: float) -> dict[str, msgs.Message]:
+    return dict(node.tick(now, 1.0))
+
+
+def test_planner_plans_publishes_waypoints_and_reaches(planner):
+    planner.handle(key("0", "odom"), odom(*START), 0.0)
+    planner.handle(key("0", "goal"), encode(Goal(1.0, *GOAL, 1)), 0.0)
+    out = outputs(planner, 0.1)
+    path, wp, prog = out[key("0", "path")], out[key("0", "waypoint")], out[key("0", "progress")]
+    assert path.points[0] == pytest.approx(START[:2]) and path.points[-1] == pytest.approx(GOAL)
+    assert prog.state == "active" and prog.goal_id == 1 and prog.remaining == pytest.approx(path.length, abs=0.01)
+    assert math.dist((wp.x, wp.y), START[:2]) == pytest.approx(3.0, abs=0.05)  # lookahead 3 m
+    assert out[key("1", "progress")].state == "idle" and key("1", "waypoint") not in out
+    planner.handle(key("0", "odom"), odom(4.6, 17.05), 0.2)
+    out = outputs(planner, 0.3)
+    assert out[key("0", "progress")].state == "reached" and key("0", "waypoint") not in out
+    planner.handle(key("0", "goal"), encode(Goal(1.0, *GOAL, 1)), 0.3)  # the same goal again: ignored
+    assert outputs(planner, 0.4)[key("0", "progress")].state == "reached"
+
+
+def test_planner_reports_planning_errors_without_crashing(planner):
+    planner.handle(key("0", "odom"), odom(*START), 0.0)
+    planner.handle(key("0", "goal"), encode(Goal(1.0, *BLOCKED_GOAL, 4)), 0.0)
+    prog = outputs(planner, 0.1)[key("0", "progress")]
+    assert prog.state == "failed" and "shelf_0_0" in prog.detail and prog.goal_id == 4
+    assert "failed" in planner.status("0", 1.0, "running", {}).detail
+    planner.handle(key("0", "goal"), encode(Goal(1.0, 50.0, 50.0, 5)), 0.1)  # off the map
+    prog = outputs(planner, 0.2)[key("0", "progress")]
+    assert prog.state == "failed" and "outside" in prog.detail
+    assert planner.counters.get("planning_errors") == 2
+
+
+def test_planner_cancel_stale_odometry_and_replanning(planner):
+    planner.handle(key("0", "odom"), odom(*START), 0.0)
+    planner.handle(key("0", "goal"), encode(Goal(1.0, 23.0, 16.5, 2)), 0.0)
+    assert key("0", "waypoint") in outputs(planner, 0.1)
+    assert key("0", "waypoint") not in outputs(planner, 1.0)  # odometry 1 s old: no waypoint
+    for i in range(planner.stuck_ticks + 2):  # standing still for --stuck-s: re-plan
+        planner.handle(key("0", "odom"), odom(*START), 1.0 + 0.1 * i)
+        outputs(planner, 1.0 + 0.1 * i)
+    assert planner.robots["0"].replans == 1 and planner.counters.get("replans") == 1
+    planner.handle(key("0", "collision"), encode(msgs.Collision(1.0, "pillar_0")), 3.0)
+    planner.handle(key("0", "odom"), odom(*START), 3.0)
+    outputs(planner, 3.0)
+    assert planner.robots["0"].replans == 2 and "collision" in planner.robots["0"].detail
+    planner.handle(key("0", "cancel"), encode(Cancel(1.0, 2)), 3.1)
+    prog = outputs(planner, 3.1)[key("0", "progress")]
+    assert prog.state == "idle" and prog.detail == "cancelled"
+
+
+def test_planner_drops_garbage(planner):
+    for topic in ("goal", "cancel", "odom", "collision"):
+        for payload in GARBAGE:
+            planner.handle(key("0", topic), payload, 0.0)
+    for payload in GARBAGE:
+        planner.handle(msgs.WORLD_OBSTACLES, payload, 0.0)
+        planner.handle(msgs.WORLD_RESET, payload, 0.0)
+    # The Collision sample is valid on the collision key: 6 topics x 6 payloads - 1.
+    assert planner.drops.total() == 6 * len(GARBAGE) - 1
+    assert outputs(planner, 0.0)[key("0", "progress")].state == "idle"
+
+
+# ---- the policy core -------------------------------------------------------------------
+def policy_inputs(node: PolicyNode, rid: str, t: float, wp=(10.5, 18.5), skip: tuple[str, ...] = ()) -> None:
+    sectors = np.full(36, 5.0)
+    sectors[18] = 1.2  # an obstacle 1.2 m ahead
+    lidar = LidarConfig()
+    payloads = {
+        "scan": encode(Scan(1.0, normalise(sectors, lidar), lidar.max_range, 1.2)),
+        "points": encode(ScanPoints(1.0, [(2.4, 0.0), (2.4, 0.3)])),
+        "imu": encode(Imu(1.0, 0.1, -0.1, 0.02)),
+        "odom": odom(*START),
+        "waypoint": encode(Waypoint(1.0, wp[0], wp[1], 1)),
+    }
+    for topic, payload in payloads.items():
+        if topic not in skip:
+            assert node.handle(key(rid, topic), payload, t) is not None
+
+
+def test_policy_dwa_commands_only_on_fresh_inputs():
+    node = PolicyNode(PolicyServiceConfig(method="dwa", robots=2), ROBOT)
+    assert node.tick(0.0, 1.0) == [] and node.counters.get("idle") == 2  # no waypoint yet
+    policy_inputs(node, "0", 0.0)
+    out = node.tick(0.05, 1.0)
+    assert [k for k, _ in out] == [key("0", "cmd_vel")]
+    cmd = out[0][1]
+    assert cmd.source == "policy"
+    assert all(abs(v) <= lim + 1e-9 for v, lim in zip((cmd.vx, cmd.vy, cmd.wz), ROBOT.limits))
+    assert node.tick(0.35, 1.0) == [] and node.counters.get("stale.scan") == 1  # 350 ms old: stale
+    policy_inputs(node, "0", 1.0, skip=("odom",))
+    assert node.tick(1.05, 1.0) == [] and node.counters.get("stale.odom") == 1
+    policy_inputs(node, "0", 2.0)
+    node.handle(key("0", "cancel"), encode(Cancel(1.0, 0)), 2.0)
+    assert node.tick(2.05, 1.0) == []  # cancelled: no waypoint
+    assert node.status("0", 1.0, "running", {}).state == "protective_stop"
+
+
+@pytest.fixture(scope="module")
+def random_policy(tmp_path_factory) -> Path:
+    """A random-weights hierarchical policy directory (until a trained one ships)."""
+    from services.policy.networks import Actor, Policy
+
+    import torch
+
+    torch.manual_seed(0)
+    meta = {"obs_dim": 41, "act_dim": 3, "hidden": 64, "action_mode": "hierarchical"}
+    path = tmp_path_factory.mktemp("policy")
+    Policy(Actor(41, 3, 64), meta).save(path)
+    return path
+
+
+def test_policy_proposed_batches_robots_and_builds_the_state(random_policy):
+    from services.policy.networks import Policy
+
+    node = PolicyNode(PolicyServiceConfig(method="proposed", policy=str(random_policy), robots=2), ROBOT)
+    policy_inputs(node, "0", 0.0)
+    policy_inputs(node, "1", 0.0, wp=(8.5, 14.0))
+    calls = []
+    act = node.policy.act
+    node.policy.act = lambda obs: calls.append(obs.shape) or act(obs)
+    out = dict(node.tick(0.05, 1.0))
+    assert calls == [(2, 41)] and set(out) == {key("0", "cmd_vel"), key("1", "cmd_vel")}
+    # The state is make_obs's on the sim's sectors (normalise -> wire -> denormalise -> normalise).
+    inputs = {t: m for t, (m, _) in node.robots["0"].latest.items()}
+    sectors = np.full(36, 5.0)
+    sectors[18] = 1.2
+    d, b = goal_polar(np.array(START), np.array([10.5, 18.5]))
+    expected = make_obs(ROBOT, LidarConfig(), TaskConfig(), sectors[None], np.atleast_1d(d), np.atleast_1d(b),
+                        np.array([[0.1, -0.1, 0.02]]))
+    assert node.observation(inputs) == pytest.approx(expected, abs=1e-5)
+    a = Policy.load(random_policy).act(expected)[0]
+    c = out[key("0", "cmd_vel")]
+    assert (c.vx, c.vy, c.wz) == pytest.approx(a * ROBOT.limits, abs=1e-4)
+
+
+# ---- the real processes on a loopback router --------------------------------------------
+RATE = 4.0  # sim speed: 4 x real time
+
+
+class Bus:
+    """The test's client session: newest message per key, and everything of some keys."""
+
+    def __init__(self, session):
+        self.session = session
+        self._lock = threading.Lock()
+        self.latest: dict[str, msgs.Message] = {}
+        self.history: dict[str, list[tuple[float, msgs.Message]]] = {}
+        self._handles = []
+        self._pubs: dict[str, object] = {}
+
+    def watch(self, k: str, cls: type) -> None:
+        def cb(sample, k=k, cls=cls):
+            msg = msgs.decode(cls, sample.payload.to_bytes())
+            with self._lock:
+                self.latest[k] = msg
+                self.history.setdefault(k, []).append((time.monotonic(), msg))
+        self._handles.append(self.session.declare_subscriber(k, cb))
+
+    def get(self, k: str):
+        with self._lock:
+            return self.latest.get(k)
+
+    def since(self, k: str, t0: float) -> list:
+        with self._lock:
+            return [m for t, m in self.history.get(k, []) if t > t0]
+
+    def put(self, k: str, payload: bytes | msgs.Message) -> None:
+        pub = self._pubs.get(k) or self._pubs.setdefault(k, self.session.declare_publisher(k))
+        pub.put(payload if isinstance(payload, bytes) else encode(payload))
+
+    def status(self, service: str, robot: str = "0") -> Status:
+        replies = [r.ok for r in self.session.get(msgs.status_key(robot, service), timeout=2.0) if r.ok]
+        assert len(replies) == 1, f"{service}: {len(replies)} status replies"
+        return msgs.decode(Status, replies[0].payload.to_bytes())
+
+    def alive(self) -> set[str]:
+        replies = self.session.liveliness().get(f"{msgs.PREFIX}/alive/**", timeout=1.0)
+        return {"/".join(str(r.ok.key_expr).split("/")[2:]) for r in replies if r.ok is not None}
+
+
+SERVICES = ("sim", "fuzzy", "planner", "policy")
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    """Router (in the test process) + sim, fuzzy, planner (DWA) and policy processes."""
+    from services.common.bus import open_router, open_session
+
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    router = open_router(endpoint)
+    procs = Processes(tmp_path_factory.mktemp("stack"))
+    session = None
+    try:
+        r = str(RATE)
+        procs.service("sim", "services.sim", endpoint, "--scenario", "S1", "--task", "0", "--rate", r)
+        procs.service("fuzzy", "services.fuzzy", endpoint, "--robot-id", "0", "--rate-hz", str(50 * RATE))
+        procs.service("planner", "services.planner", endpoint, "--scenario", "S1", "--rate", r)
+        procs.service("policy", "services.policy", endpoint, "--method", "dwa", "--rate", r)
+        session = open_session(mode="client", connect=(endpoint,))
+        bus = Bus(session)
+        for t, cls in (("progress", Progress), ("odom", Odom), ("wheel_state", WheelState)):
+            bus.watch(key("0", t), cls)
+        wait_for(lambda: {f"{s}/0" for s in SERVICES} <= bus.alive(), 40.0, "every service's liveliness token")
+        yield bus, procs
+    finally:
+        if session is not None:
+            session.close()
+        procs.stop()
+        router.close()
+
+
+def _garbage_for(topic: str) -> list[bytes]:
+    # A valid Collision is garbage everywhere but on the collision key.
+    return GARBAGE[:-1] if topic == "collision" else GARBAGE
+
+
+@pytest.mark.slow
+def test_garbage_on_every_subscribed_key_is_survived_and_counted(stack):
+    bus, procs = stack
+    graph = Stack.load()
+    before = {s: drops(bus.status(s)) for s in SERVICES}
+    topics = {t for s in SERVICES for t in graph.services[s].subscribes}
+    for topic in sorted(topics):
+        k = {"obstacles": msgs.WORLD_OBSTACLES, "reset": msgs.WORLD_RESET}.get(topic) or key("0", topic)
+        for payload in _garbage_for(topic):
+            bus.put(k, payload)
+    # Every service drops every payload on every key it subscribes.
+    expected = {s: sum(len(_garbage_for(t)) for t in graph.services[s].subscribes) for s in SERVICES}
+    for s in SERVICES:
+        wait_for(lambda s=s: drops(bus.status(s)) - before[s] >= expected[s], 10.0,
+                 f"{s} to count {expected[s]} dropped payloads")
+    assert all(p.poll() is None for p, _ in procs.started), "a service died"
+    assert {f"{s}/0" for s in SERVICES} <= bus.alive()
+    sim = bus.status("sim")
+    assert sim.state in ("running", "protective_stop") and sim.counters["dropped.garbage"] >= 4
+
+
+@pytest.mark.slow
+def test_a_goal_on_the_bus_is_reached_then_the_robot_stops(stack):
+    bus, _ = stack
+    t0 = time.monotonic()
+    bus.put(key("0", "goal"), Goal(time.time(), *GOAL, 1))
+    p = wait_for(lambda: (p := bus.get(key("0", "progress"))) is not None and p.goal_id == 1
+                 and p.state in ("reached", "failed") and p, 20.0 + 40.0 / RATE, "the goal to be reached")
+    took = time.monotonic() - t0
+    assert p.state == "reached", p.detail
+    o = bus.get(key("0", "odom"))
+    assert math.dist((o.x, o.y), GOAL) < 0.3
+    print(f"goal {GOAL} reached in {took:.1f} s wall at rate {RATE:g} ({bus.status('sim').detail})")
+    # No more waypoints: the policy goes quiet, the fuzzy watchdog stops the wheels.
+    t1 = time.monotonic()
+    wait_for(lambda: any(max(map(abs, w.speed)) < 0.01 for w in bus.since(key("0", "wheel_state"), t1)),
+             3.0, "the wheels to stop after arrival")
+    # A goal inside a shelf fails with a reason; the planner lives on.
+    bus.put(key("0", "goal"), Goal(time.time(), *BLOCKED_GOAL, 2))
+    p = wait_for(lambda: (p := bus.get(key("0", "progress"))) is not None and p.goal_id == 2 and p, 5.0,
+                 "the blocked goal's progress")
+    assert p.state == "failed" and "shelf_0_0" in p.detail
+    assert "failed" in bus.status("planner").detail
