@@ -58,7 +58,7 @@ class DWAParams:
     clearance_saturation: float = 1.0  # [m] clearance beyond which the clearance cost is 0
     voxel: float = 0.05  # [m] LiDAR points are thinned to one per voxel
     w_goal: float = 1.0  # [1/m] goal distance at the trajectory end
-    w_heading: float = 0.3  # [1/rad] heading error towards the goal at the trajectory end
+    w_heading: float = 0.8  # [1/rad] heading error towards the goal at the trajectory end
     heading_dist: float = 1.0  # [m] the heading term fades out inside this goal distance
     w_clearance: float = 0.4  # [-] (c_sat - c_min) / c_sat
     w_velocity: float = 0.6  # [s/m] |v_desired - v_towards_goal|

@@ -10,7 +10,7 @@ safety_margin: 0.1         # [m] least footprint clearance of an admissible traj
 clearance_saturation: 1.0  # [m] clearance cost is 0 beyond this
 voxel: 0.05                # [m] LiDAR points thinned to one per voxel
 w_goal: 1.0                # [1/m] goal distance at the trajectory end
-w_heading: 0.3             # [1/rad] heading error towards the goal at the trajectory end
+w_heading: 0.8             # [1/rad] heading error towards the goal at the trajectory end
 heading_dist: 1.0          # [m] heading term fades out inside this goal distance
 w_clearance: 0.4           # [-] (c_sat - c_min) / c_sat
 w_velocity: 0.6            # [s/m] |v_desired - v_towards_goal|

@@ -28,7 +28,8 @@ the previous band is warm-started: moved into the new body frame by the robot's 
 its passed poses pruned, its end moved onto the new goal; it is re-initialised when the
 goal jumps. Like TEB's homotopy-class planning (in a light form) a blocked band is
 re-planned from several initial bands - straight, and along an A* route around the
-LiDAR points on a small local grid - and the collision-free one of least cost wins. The command is the
+LiDAR points on a small local grid - and the collision-free one of least cost wins
+(when none is, the re-plan waits ``explore_cooldown`` steps). The command is the
 twist from s_0 to s_1 clipped to the velocity limits and the dynamic window.
 
 Parameters: ``teb.yaml`` beside this file, loaded into :class:`TEBParams`.
@@ -80,6 +81,7 @@ class TEBParams:
     outer_iterations: int = 2  # resize + optimise rounds per control step
     inner_iterations: int = 4  # Levenberg-Marquardt steps per round
     explore_outer_iterations: int = 3  # rounds for each candidate band when re-planning
+    explore_cooldown: int = 5  # control steps between re-plans while no collision-free band is found
     lm_lambda: float = 1e-2  # [-] initial Levenberg-Marquardt damping
     goal_reinit_dist: float = 1.0  # [m] re-initialise the band when the goal jumps farther
     stop_dist: float = 0.03  # [m] inside this goal distance the robot only brakes
@@ -448,16 +450,14 @@ class TEBPlanner:
         # while one optimisation round moves the band by less than a metre
         self.cull_dist = robot.footprint_length / 2 + circle + p.inflation_dist + 1.0  # [m]
         self.band: Band | None = None
-        self.last_cmd = np.zeros(3)
-        self.lam = self.params.lm_lambda
-        self.explore_next = False
+        self.lam = self.params.lm_lambda  # Levenberg-Marquardt damping, kept between steps
+        self.cooldown = 0  # control steps before a blocked band may be re-planned again
         self.last: dict[str, Any] = {}
 
     def reset(self) -> None:
         self.band = None
-        self.last_cmd = np.zeros(3)
         self.lam = self.params.lm_lambda
-        self.explore_next = False
+        self.cooldown = 0
         self.last = {}
 
     # ---- one control step ------------------------------------------------------------
@@ -471,19 +471,22 @@ class TEBPlanner:
         points = thin_points(ctx.points, p.voxel, p.point_range)
 
         band = self._warm_start(goal, twist, ctx.dt)
-        explore = band is None or self.explore_next
         candidates = []
         if band is not None:
             candidates.append(self._optimise(band, points, twist, p.outer_iterations))
-        if explore or (candidates and not candidates[0][2]):
+        self.cooldown = max(self.cooldown - 1, 0)
+        explore = band is None or (not candidates[0][2] and self.cooldown == 0)
+        if explore:
             for init in self._initial_bands(goal, points):
                 candidates.append(self._optimise(init, points, twist, p.explore_outer_iterations))
         # a collision-free band first, then the least cost
         best_band, best_cost, free = min(candidates, key=lambda c: (not c[2], c[1]))
         self.band = best_band
-        self.explore_next = not free
+        if explore and not free:  # nothing better found: keep the band a while before re-planning
+            self.cooldown = p.explore_cooldown
         safe = band_clearance(best_band, points, self.half, until=p.check_horizon) > 0.0
         if not safe:  # the near part of the band collides: brake, re-plan next step
+            log.debug("TEB: band collides within %.1f s, braking", p.check_horizon)
             self.band = None
             cmd = np.zeros(3)
         else:
@@ -493,9 +496,8 @@ class TEBPlanner:
         return self._send(cmd, twist, ctx.dt)
 
     def _send(self, cmd: np.ndarray, twist: np.ndarray, dt: float) -> np.ndarray:
-        out = clip_twist(self.robot, cmd, twist, dt)
-        self.last_cmd = out
-        return out.copy()
+        """The command clipped to the velocity limits and the dynamic window."""
+        return clip_twist(self.robot, cmd, twist, dt)
 
     @staticmethod
     def _first_twist(band: Band) -> np.ndarray:

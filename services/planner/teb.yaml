@@ -20,6 +20,7 @@ w_backward: 2.0              # [s/m] reverse vx
 outer_iterations: 2          # resize + optimise rounds per control step
 inner_iterations: 4          # Levenberg-Marquardt steps per round
 explore_outer_iterations: 3  # rounds per candidate band when re-planning
+explore_cooldown: 5          # control steps between re-plans while no collision-free band is found
 lm_lambda: 0.01              # [-] initial Levenberg-Marquardt damping
 goal_reinit_dist: 1.0        # [m] re-initialise the band when the goal jumps farther
 stop_dist: 0.03              # [m] inside this goal distance the robot only brakes

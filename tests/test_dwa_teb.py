@@ -1,0 +1,268 @@
+"""DWA and TEB local planners: closed-loop goal reaching and wall avoidance, limits, internals."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.common.robot import ConfigError, default_robot
+from services.planner import dwa, teb
+from services.planner.local import (
+    LocalContext,
+    LocalPlanner,
+    integrate_twist,
+    load_params,
+    make_local_planner,
+    to_body,
+    to_world,
+)
+from services.sim.lidar import footprint_clearance
+
+ROBOT = default_robot()
+DT = 0.1  # [s] control period
+ACC = np.array([ROBOT.ax_max, ROBOT.ay_max, ROBOT.awz_max])  # [m/s^2, m/s^2, rad/s^2]
+
+
+# ---- a tiny kinematic world ------------------------------------------------------------
+def wall_points(segments, step: float = 0.05) -> np.ndarray:
+    """World points every ``step`` [m] along wall segments ((x0, y0), (x1, y1)), ends included."""
+    out = [np.zeros((0, 2))]
+    for a, b in segments:
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        n = max(2, int(math.ceil(np.linalg.norm(b - a) / step)) + 1)
+        out.append(a + np.linspace(0.0, 1.0, n)[:, None] * (b - a))
+    return np.vstack(out)
+
+
+def footprint_hits_segment(pose, a, b) -> bool:
+    """Exact test: does the footprint rectangle at ``pose`` intersect the segment a-b?"""
+    hx, hy = ROBOT.footprint_length / 2, ROBOT.footprint_width / 2
+    p, q = to_body(pose, np.array([a, b]))
+    d = q - p
+    t0, t1 = 0.0, 1.0  # Liang-Barsky clipping against |x| <= hx, |y| <= hy
+    for k, h in ((0, hx), (1, hy)):
+        for sign in (1.0, -1.0):
+            num, den = h - sign * p[k], sign * d[k]
+            if abs(den) < 1e-12:
+                if num < 0:
+                    return False
+            elif den > 0:
+                t1 = min(t1, num / den)
+            else:
+                t0 = max(t0, num / den)
+            if t0 > t1:
+                return False
+    return True
+
+
+def closed_loop(planner: LocalPlanner, goal, segments=(), t_max: float = 40.0, tol: float = 0.2):
+    """Integrate the body twist (xdot = vx cos th - vy sin th, ...) until the goal is reached."""
+    planner.reset()
+    pose, twist = np.zeros(3), np.zeros(3)
+    wall = wall_points(segments)
+    cmds, poses = [np.zeros(3)], [pose.copy()]
+    for _ in range(int(t_max / DT)):
+        pts = to_body(pose, wall)
+        pts = pts[np.hypot(pts[:, 0], pts[:, 1]) <= 10.0]  # LiDAR range
+        ctx = LocalContext(goal=to_body(pose, [goal])[0], twist=twist.copy(), points=pts, dt=DT)
+        cmd = np.asarray(planner.act(ctx), dtype=float)
+        assert cmd.shape == (3,) and np.all(np.isfinite(cmd))
+        twist = cmd
+        pose = integrate_twist(pose, twist, DT)
+        cmds.append(cmd)
+        poses.append(pose.copy())
+        if math.dist(pose[:2], goal) < tol:
+            break
+    return np.array(poses), np.array(cmds)
+
+
+def assert_limits(cmds: np.ndarray) -> None:
+    assert np.all(np.abs(cmds) <= ROBOT.limits + 1e-9)
+    acc = np.abs(np.diff(cmds, axis=0)) / DT
+    assert np.all(acc <= ACC * 1.001 + 1e-6), acc.max(axis=0)
+
+
+def assert_no_contact(poses: np.ndarray, segments) -> None:
+    for pose in poses:
+        for a, b in segments:
+            assert not footprint_hits_segment(pose, a, b), pose
+
+
+PLANNERS = ["dwa", "teb"]
+# a wall across the way with a 2.6 m gap offset 1.3 m to the left of the straight line
+GAP_WALL = [((4.0, -10.0), (4.0, 0.0)), ((4.0, 2.6), (4.0, 10.0))]
+# a 3 m wall across the straight line, to be driven around
+SHORT_WALL = [((4.0, -1.5), (4.0, 1.5))]
+
+
+# ---- closed loop -----------------------------------------------------------------------
+@pytest.mark.parametrize("name", PLANNERS)
+def test_reaches_a_goal_in_an_open_field(name):
+    planner = make_local_planner(name, ROBOT)
+    goal = (6.0, 0.0)
+    poses, cmds = closed_loop(planner, goal, t_max=30.0)
+    assert math.dist(poses[-1, :2], goal) < 0.2
+    assert_limits(cmds)
+    assert cmds[:, 0].max() > 0.6  # it drives at speed, not crawling
+
+
+@pytest.mark.parametrize("name", PLANNERS)
+def test_passes_a_gap_in_a_wall_without_touching_it(name):
+    planner = make_local_planner(name, ROBOT)
+    goal = (8.0, 0.0)
+    poses, cmds = closed_loop(planner, goal, GAP_WALL, t_max=45.0)
+    assert math.dist(poses[-1, :2], goal) < 0.2
+    assert_no_contact(poses, GAP_WALL)
+    assert_limits(cmds)
+    assert poses[:, 1].max() > 0.5  # it went through the offset gap
+
+
+def test_teb_drives_around_a_wall():
+    poses, cmds = closed_loop(make_local_planner("teb", ROBOT), (8.0, 0.0), SHORT_WALL, t_max=45.0)
+    assert math.dist(poses[-1, :2], (8.0, 0.0)) < 0.2
+    assert_no_contact(poses, SHORT_WALL)
+    assert_limits(cmds)
+    assert np.abs(poses[:, 1]).max() > 1.5  # around an end of the wall
+
+
+def test_dwa_stays_clear_of_a_wall_it_cannot_get_around():
+    """Pure DWA has no memory: facing a symmetric wall straight on it stops (a local
+    minimum, which the global path's carrot resolves in use) - but never touches it."""
+    poses, cmds = closed_loop(make_local_planner("dwa", ROBOT), (8.0, 0.0), SHORT_WALL, t_max=20.0)
+    assert_no_contact(poses, SHORT_WALL)
+    assert_limits(cmds)
+    assert np.abs(cmds[-1]).max() < 0.05
+
+
+# ---- the interface ---------------------------------------------------------------------
+@pytest.mark.parametrize("name", PLANNERS)
+def test_local_planner_interface(name):
+    planner = make_local_planner(name, ROBOT)
+    assert isinstance(planner, LocalPlanner)
+    ctx = LocalContext(goal=np.array([3.0, 0.0]), twist=np.zeros(3), points=np.zeros((0, 2)))
+    cmd = planner.act(ctx)
+    assert cmd.shape == (3,) and cmd[0] > 0
+    assert np.all(np.abs(cmd) <= ACC * DT + 1e-9)  # one step from rest
+    planner.reset()
+    at_goal = planner.act(LocalContext(goal=np.array([0.01, 0.0]), twist=np.array([0.05, 0.0, 0.0]),
+                                       points=np.zeros((0, 2))))
+    assert np.all(np.abs(at_goal) < 0.06)  # brakes on the goal
+    with pytest.raises(ValueError, match="unknown local planner"):
+        make_local_planner("nope", ROBOT)
+
+
+def test_parameter_files_load_and_reject_unknown_keys(tmp_path):
+    assert dwa.DWAParams.load() == dwa.DWAParams()  # the YAML holds the documented defaults
+    assert teb.TEBParams.load() == teb.TEBParams()
+    assert dwa.DWAParams.load(horizon=3.0).horizon == 3.0
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("horizon: 2.0\nhorizn: 3.0\n")
+    with pytest.raises(ConfigError, match="horizn"):
+        load_params(dwa.DWAParams, bad)
+    bad.write_text("n_vx: 2.5\n")
+    with pytest.raises(ConfigError, match="n_vx"):
+        load_params(dwa.DWAParams, bad)
+
+
+def test_frames_round_trip_and_integration():
+    pose = np.array([1.0, -2.0, 0.7])
+    pts = np.random.default_rng(0).normal(size=(5, 2))
+    assert np.allclose(to_world(pose, to_body(pose, pts)), pts)
+    # a constant twist for 10 x 0.1 s equals one exact 1 s step
+    twist = np.array([0.5, 0.2, 0.3])
+    p = pose.copy()
+    for _ in range(10):
+        p = integrate_twist(p, twist, 0.1)
+    assert np.allclose(p, integrate_twist(pose, twist, 1.0))
+    fine = pose.copy()
+    for _ in range(10000):  # Euler on the pose equations converges to the same pose
+        th = fine[2]
+        fine = fine + 1e-4 * np.array([twist[0] * math.cos(th) - twist[1] * math.sin(th),
+                                       twist[0] * math.sin(th) + twist[1] * math.cos(th), twist[2]])
+    assert np.allclose(p, fine, atol=1e-3)
+
+
+# ---- DWA internals ---------------------------------------------------------------------
+def test_dwa_window_respects_limits_and_accelerations():
+    p = dwa.DWAParams.load()
+    twist = np.array([0.7, -0.3, 0.3])
+    w = dwa.dynamic_window(ROBOT, p, twist, DT)
+    assert np.all(np.abs(w - twist) <= ACC * DT + 1e-12)
+    assert np.all(w[:, 0] <= ROBOT.vx_max) and np.all(np.abs(w[:, 1:]) <= ROBOT.limits[1:] + 1e-12)
+    assert w[:, 0].min() >= p.vx_min
+
+
+def test_dwa_footprint_clearance_matches_the_lidar_model():
+    rng = np.random.default_rng(1)
+    poses = np.column_stack([rng.normal(size=(7, 2)), rng.uniform(-np.pi, np.pi, 7)]).reshape(7, 1, 3)
+    pts = rng.uniform(-4, 4, size=(200, 2))
+    got = dwa.footprint_clearance(poses, pts, ROBOT.footprint_length / 2, ROBOT.footprint_width / 2)
+    for k in range(7):
+        ref = footprint_clearance(ROBOT, to_body(poses[k, 0], pts))
+        if ref.min() > 0:
+            assert got[k, 0] == pytest.approx(ref.min(), abs=1e-5)
+        else:
+            assert got[k, 0] <= 0
+    traj = dwa.predict_trajectories(np.array([[0.5, 0.1, 0.2], [0.3, 0.0, 0.0]]), np.array([1.0, 2.0]))
+    assert np.allclose(traj[0, 1], integrate_twist(np.zeros(3), [0.5, 0.1, 0.2], 2.0))
+    assert np.allclose(traj[1, 0], [0.3, 0.0, 0.0])
+
+
+# ---- TEB internals ---------------------------------------------------------------------
+def test_teb_jacobian_matches_finite_differences():
+    p = teb.TEBParams.load()
+    rng = np.random.default_rng(2)
+    band = teb.init_band(ROBOT, p, np.array([4.0, 1.0]))
+    band.poses[1:] += rng.normal(0, 0.1, band.poses[1:].shape)
+    band.dts *= rng.uniform(0.3, 1.5, band.dts.shape)
+    pts = rng.uniform([-1, -2], [6, 2], (60, 2))
+    prob = teb._Problem(ROBOT, p, band.n, pts, np.array([0.3, 0.1, -0.1]))
+    z = prob.pack(band)
+    r, blocks = prob.residuals(z)
+    free = prob.free
+    colmap = np.full(prob.n_full, -1)
+    colmap[free] = np.arange(len(free))
+    _, g = teb._normal_equations(blocks, r, colmap, np.ones(len(free)), len(free))
+
+    def cost(v):
+        rr = prob.residuals(v, want_jac=False)[0]
+        return 0.5 * rr @ rr
+
+    num = np.zeros(len(free))
+    for k, col in enumerate(free):
+        e = np.zeros_like(z)
+        e[col] = 1e-6
+        num[k] = (cost(z + e) - cost(z - e)) / 2e-6
+    assert np.max(np.abs(g - num)) <= 1e-6 * np.max(np.abs(num))
+
+
+def test_teb_band_respects_limits_after_optimisation():
+    planner = teb.TEBPlanner(ROBOT)
+    planner.act(LocalContext(goal=np.array([3.0, 1.0]), twist=np.zeros(3), points=np.zeros((0, 2))))
+    band = planner.last["band"]
+    d = np.diff(band.poses, axis=0)
+    c, s = np.cos(band.poses[:-1, 2]), np.sin(band.poses[:-1, 2])
+    vx = (c * d[:, 0] + s * d[:, 1]) / band.dts
+    vy = (-s * d[:, 0] + c * d[:, 1]) / band.dts
+    wz = d[:, 2] / band.dts
+    assert np.abs(vx).max() <= ROBOT.vx_max * 1.05  # soft (hinge) constraints
+    assert np.abs(vy).max() <= ROBOT.vy_max * 1.05
+    assert np.abs(wz).max() <= ROBOT.wz_max * 1.05
+    assert np.allclose(band.poses[0], 0.0) and np.allclose(band.poses[-1, :2], [3.0, 1.0])
+    assert band.dts.sum() < 3.2 / ROBOT.vx_max * 1.6  # near time-optimal
+
+
+def test_teb_warm_start_keeps_the_band_in_the_world():
+    band = teb.Band(np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.1], [0.6, 0.1, 0.2], [0.9, 0.2, 0.3]]),
+                    np.array([0.3, 0.3, 0.3]))
+    motion = np.array([0.05, 0.0, 0.02])
+    moved = teb.shift_band(band, motion, elapsed=0.1)
+    world_before = to_world(np.zeros(3), band.poses[1:, :2])
+    world_after = to_world(motion, moved.poses[1:, :2])
+    assert np.allclose(world_before, world_after)
+    assert np.allclose(moved.poses[0], 0.0)
+    assert moved.dts[0] == pytest.approx(0.2) and np.allclose(moved.dts[1:], 0.3)
+    passed = teb.shift_band(band, np.array([0.35, 0.0, 0.1]), elapsed=0.35)  # beyond pose 1
+    assert passed.n == 3 and passed.dts[0] == pytest.approx(0.25)
