@@ -318,8 +318,17 @@ def plot_trials(trials: list[Trial], out_dir: Path, all_results: dict[str, dict[
         plt.close(fig)
 
 
+def _finite(x):
+    """NaN (a metric with no successful trial) -> null, so the file is strict JSON."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
 def save_json(results: dict, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(results, indent=2))
+    Path(path).write_text(json.dumps(_finite(results), indent=2, allow_nan=False))
 
 
 def trials_json(trials: list[Trial]) -> list[dict]:

@@ -110,7 +110,10 @@ def test_reaches_a_goal_in_an_open_field(name):
 
 @pytest.mark.parametrize("name", PLANNERS)
 def test_passes_a_gap_in_a_wall_without_touching_it(name):
-    planner = make_local_planner(name, ROBOT)
+    # DWA over the full (vx, vy, wz) window: this loop tracks any twist perfectly. In the
+    # stack it samples only mode-realisable twists (test below), which trades this
+    # sideways squeeze for predictions that match what the wheels do.
+    planner = make_local_planner(name, ROBOT, **({"realisable": False} if name == "dwa" else {}))
     goal = (8.0, 0.0)
     poses, cmds = closed_loop(planner, goal, GAP_WALL, t_max=45.0)
     assert math.dist(poses[-1, :2], goal) < 0.2
@@ -266,3 +269,14 @@ def test_teb_warm_start_keeps_the_band_in_the_world():
     assert moved.dts[0] == pytest.approx(0.2) and np.allclose(moved.dts[1:], 0.3)
     passed = teb.shift_band(band, np.array([0.35, 0.0, 0.1]), elapsed=0.35)  # beyond pose 1
     assert passed.n == 3 and passed.dts[0] == pytest.approx(0.25)
+
+
+def test_dwa_realisable_samples_survive_the_fuzzy_projection():
+    """Every twist DWA scores is one the fuzzy controller executes unchanged."""
+    from services.fuzzy.controller import target_wheels_batch
+
+    planner = make_local_planner("dwa", ROBOT)
+    poses, cmds = closed_loop(planner, (6.0, 1.0), [], t_max=5.0)
+    samples = planner.last["samples"]
+    realised = target_wheels_batch(planner.selector, samples)[4]
+    np.testing.assert_allclose(realised, samples, atol=1e-5)

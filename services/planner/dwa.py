@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from services.common.robot import RobotConfig
+from services.fuzzy.controller import ModeSelector, target_wheels_batch
 from services.planner.local import LocalContext, load_params
 
 log = logging.getLogger(__name__)
@@ -66,6 +67,7 @@ class DWAParams:
     w_wz: float = 0.05  # [s/rad] |wz| usage
     brake_gain: float = 0.8  # [-] v_desired = min(vx_max, gain sqrt(2 ax_max d_goal))
     stop_dist: float = 0.03  # [m] goal distance below which the robot only brakes
+    realisable: bool = True  # roll out each sample as the fuzzy controller will execute it
 
     @classmethod
     def load(cls, path: str | Path | None = None, **overrides: Any) -> "DWAParams":
@@ -158,6 +160,7 @@ class DWAPlanner:
         self.half = (robot.footprint_length / 2, robot.footprint_width / 2)  # [m]
         circum = math.hypot(*self.half)
         self.reach = max(robot.vx_max, robot.vy_max) * p.horizon + circum + p.clearance_saturation  # [m]
+        self.selector = ModeSelector(robot)
         self.last: dict[str, Any] = {}
 
     def reset(self) -> None:
@@ -168,6 +171,10 @@ class DWAPlanner:
         twist = np.asarray(ctx.twist, dtype=float)[:3]
         goal = np.asarray(ctx.goal, dtype=float)[:2]
         samples = dynamic_window(robot, p, twist, ctx.dt)
+        if p.realisable:
+            # The low level projects every command onto one motion mode (SM drops vy, OM
+            # drops wz, ...): score the twist that will really be driven, not the request.
+            samples = np.unique(target_wheels_batch(self.selector, samples)[4].round(6), axis=0)
         if math.hypot(*goal) < p.stop_dist:
             samples = samples[np.argmin(np.abs(samples).sum(axis=1))][None]  # brake as hard as allowed
         poses = predict_trajectories(samples, self.times)

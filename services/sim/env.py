@@ -132,6 +132,12 @@ class NavEnv(gym.Env):
             idx = int(self.np_random.integers(len(scenario.tasks)))
         task = scenario.tasks[idx]
         self._make_world(scenario)
+        # Sensor noise from the episode's seed, so reset(seed=s) always gives the same episode.
+        rng = np.random.default_rng(int(self.np_random.integers(2**31)))
+        if self.backend == "fast":
+            self.world.world.rng = rng
+        else:
+            self.world.rng = rng
         self.goal = np.asarray(options.get("goal", task.goal), dtype=float)
         start = np.asarray(options.get("start", task.start), dtype=float)
         state = self._state = self.world.reset(tuple(start))

@@ -1,0 +1,272 @@
+"""The viser dashboard in a real browser: Debian chromium driven by playwright.
+
+A loopback Zenoh router, the real stack (``services.sim``, ``services.fuzzy``,
+``services.planner``, ``services.policy --method dwa``: one robot in S1, real time) or,
+where those services are not installed, the real fuzzy service in :class:`FakeStack` (a
+kinematic sim, planner and policy around it), a real ``python -m dashboard`` process, and
+headless chromium (SwiftShader WebGL, no GPU). The test checks, through the page:
+
+- the page loads and the 3-D canvas renders (a screenshot that is not blank);
+- the mode label follows the robot's mode (teleop sideways: LM, spin: RM);
+- the teleop keys and sliders publish teleop commands through the fuzzy (the robot moves);
+- a click on the floor publishes a goal and the robot drives towards it;
+- the e-stop publishes EStop and zero teleop commands, and the robot stops;
+- a second browser sees the same fleet.
+
+Screenshots go to ``test-artifacts/``. The browser is /usr/bin/chromium (installed by
+``scripts/setup-browser.sh``; never ``playwright install``).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import io
+import math
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import httpx
+import pytest
+
+from services.common import msgs
+from services.common.bus import open_session
+from services.common.msgs import CmdVel, EStop, Goal
+
+from conftest import Processes
+from dashboard_harness import AUTH, ROOT, FakeStack, Recorder, start_dashboard, stop_process, wait_for
+
+pytestmark = pytest.mark.slow
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+ARTIFACTS = ROOT / "test-artifacts"
+VIEWPORT = {"width": 1024, "height": 700}  # SwiftShader stays interactive at this size
+SERVICES = ("sim", "fuzzy", "planner", "policy")
+REAL_STACK = all(importlib.util.find_spec(f"services.{s}.service") is not None for s in SERVICES)
+
+playwright_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install '.[test]')")
+if not CHROMIUM.exists():
+    pytest.skip(f"{CHROMIUM} is missing: run scripts/setup-browser.sh (apt-get install chromium)",
+                allow_module_level=True)
+
+
+@contextmanager
+def robot_stack(endpoint: str, tmp: Path):
+    """The real services for robot 0 in S1 (task 0, real time), or the fake stand-in."""
+    if not REAL_STACK:
+        with FakeStack(endpoint, start=(8.5, 16.85, 0.88)) as fake:  # S1 task 0's start
+            yield "fake"
+        return
+    procs = Processes(tmp)
+    try:
+        procs.service("sim", "services.sim", endpoint, "--scenario", "S1", "--task", "0")
+        procs.service("fuzzy", "services.fuzzy", endpoint, "--robot-id", "0")
+        procs.service("planner", "services.planner", endpoint, "--scenario", "S1")
+        procs.service("policy", "services.policy", endpoint, "--method", "dwa")
+        yield "real"
+    finally:
+        procs.stop()
+
+
+@pytest.fixture(scope="module")
+def world(zenoh_router, tmp_path_factory):
+    """(api url, ui url, recorder of robot 0's keys) with the stack and the dashboard running."""
+    tmp = tmp_path_factory.mktemp("browser")
+    with robot_stack(zenoh_router, tmp):
+        proc, api, ui = start_dashboard(zenoh_router, tmp, robots=1, extra=("--no-shadows", "--rate-hz", "4"))
+        session = open_session(mode="client", connect=(zenoh_router,))
+        rec = Recorder(session, "swervenav/0/*")
+        try:
+            wait_for(lambda: {"sim", "fuzzy"} <= {a["service"] for a in health(api)["alive"]}
+                     and robot(api)["pose"], timeout=40.0)
+            yield api, ui, rec
+        finally:
+            rec.close()
+            session.close()
+            stop_process(proc)
+
+
+def health(api: str) -> dict:
+    return httpx.get(f"{api}/health", timeout=5.0).json()
+
+
+def robot(api: str) -> dict:
+    return httpx.get(f"{api}/robots/0", timeout=5.0).json()
+
+
+def canvas_is_rendered(png: bytes, box: dict) -> tuple[bool, str]:
+    """The scene part (``box``) of a page screenshot is not blank: many colours and real
+    contrast (a blank WebGL canvas is one colour)."""
+    from PIL import Image
+
+    img = Image.open(io.BytesIO(png)).convert("RGB")
+    img = img.crop((int(box["x"]), int(box["y"]), int(box["x"] + box["width"]), int(box["y"] + box["height"])))
+    img = img.resize((200, 130))
+    colours = len(set(img.tobytes()[i:i + 3] for i in range(0, 3 * 200 * 130, 3)))
+    lo, hi = zip(*img.getextrema())
+    contrast = max(h - lo_ for lo_, h in zip(lo, hi))
+    return colours > 40 and contrast > 80, f"{colours} colours, contrast {contrast}"
+
+
+def mode_of(page) -> str:
+    return page.locator("#swervenav-mode").get_attribute("data-mode") or ""
+
+
+def scene_box(page, full: bool = False) -> dict:
+    """The largest canvas (the 3-D scene); without ``full`` only the part left of the GUI panel."""
+    box = page.evaluate("""() => {
+        const c = [...document.querySelectorAll('canvas')].sort((a, b) => b.width * b.height - a.width * a.height)[0];
+        const r = c.getBoundingClientRect();
+        return {x: r.x, y: r.y, width: r.width, height: r.height};
+    }""")
+    if not full:
+        box["width"] *= 0.6  # the GUI panel floats over the right of the canvas
+    return box
+
+
+def slider_row(page, label: str):
+    """The GUI row of a viser slider: its label, Mantine slider and number input."""
+    return page.locator(f"xpath=//label[normalize-space()='{label}']/ancestor::div"
+                        f"[contains(@class,'mantine-Flex-root')][1]")
+
+
+TIMES: list[tuple[str, float]] = []  # (step, seconds since the browser started)
+
+
+def close_notifications(page) -> None:
+    """Close viser's notifications (the software-WebGL warning) so they do not cover the scene."""
+    for button in page.locator(".mantine-Notification-root button").all():
+        try:
+            button.click(timeout=2_000)
+        except playwright_api.Error:
+            pass
+
+
+def mark(name: str, t0: float) -> None:
+    TIMES.append((name, round(time.monotonic() - t0, 1)))
+
+
+def shot(page, name: str, t0: float) -> bytes:
+    png = page.screenshot(path=str(ARTIFACTS / f"dashboard-{name}.png"))
+    mark(name, t0)
+    return png
+
+
+def test_dashboard_in_chromium(world):
+    api, ui, rec = world
+    ARTIFACTS.mkdir(exist_ok=True)
+    t_start = time.monotonic()
+    teleop, estop = msgs.key("0", "teleop"), msgs.key("0", "estop")
+    with playwright_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport=VIEWPORT)
+            page.goto(ui)
+            page.wait_for_selector("#swervenav-mode", timeout=30_000)
+            TIMES.append(("page", round(time.monotonic() - t_start, 1)))
+            wait_for(lambda: mode_of(page) in msgs.MODE_NAMES, timeout=15.0)  # the fuzzy's mode arrived
+            close_notifications(page)
+            mark("mode", t_start)
+            time.sleep(1.0)  # let the first frames of the scene land
+            mark("sleep", t_start)
+            png = shot(page, "1-loaded", t_start)
+            ok, why = canvas_is_rendered(png, scene_box(page))
+            assert ok, f"the 3-D canvas looks blank: {why}"
+
+            # Teleop with the keyboard: J J (vy +0.14 m/s) through the fuzzy: lateral mode, the robot moves.
+            pose0 = robot(api)["pose"]
+            rec.clear()
+            page.keyboard.press("j")
+            page.keyboard.press("j")
+            cmd = wait_for(lambda: [m for m in rec.of(teleop, CmdVel) if m.vy > 0.1], timeout=5.0)[-1]
+            assert cmd.source == "teleop" and cmd.vx == 0.0 and cmd.vy == pytest.approx(0.14, abs=0.01)
+            wait_for(lambda: mode_of(page) == "LM", timeout=10.0)
+            wait_for(lambda: math.dist((pose0["x"], pose0["y"]), (robot(api)["pose"]["x"], robot(api)["pose"]["y"]))
+                     > 0.05, timeout=8.0)
+            shot(page, "2-teleop-lateral", t_start)
+
+            # Teleop with a slider: K (zero), then wz to its limit (End on the slider): rotation mode.
+            page.keyboard.press("k")
+            rec.clear()
+            thumb = slider_row(page, "wz [rad/s]").locator("[role=slider]")
+            thumb.focus()
+            thumb.press("End")
+            cmd = wait_for(lambda: [m for m in rec.of(teleop, CmdVel) if m.wz > 0.3], timeout=5.0)[-1]
+            assert (cmd.vx, cmd.vy) == (0.0, 0.0) and cmd.wz == pytest.approx(0.32)
+            wait_for(lambda: mode_of(page) == "RM", timeout=10.0)
+            yaw0 = robot(api)["pose"]["yaw"]
+            wait_for(lambda: abs(math.remainder(robot(api)["pose"]["yaw"] - yaw0, math.tau)) > 0.1, timeout=8.0)
+            shot(page, "3-teleop-spin", t_start)
+            page.locator("body").click(position={"x": 5, "y": 5})  # leave the slider, keys go to the page
+            page.keyboard.press("k")
+
+            # A click on the floor sets a goal and the robot drives to it. The camera follows the
+            # robot (north-up, the robot at the canvas centre; the GUI panel covers the right),
+            # so a click left of the centre lands west of it, along its aisle.
+            page.get_by_role("tab", name="World").click()
+            page.get_by_text("Camera follows the robot").click()
+            mark("follow", t_start)
+            time.sleep(1.5)
+            rec.clear()
+            box = scene_box(page, full=True)
+            cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+            goal = None
+            for dx, dy in ((-0.2, 0.0), (-0.25, 0.0), (-0.15, 0.0), (-0.2, -0.04), (-0.2, 0.04), (-0.3, 0.0)):
+                page.mouse.click(cx + dx * box["width"], cy + dy * box["height"])
+                try:
+                    goal = wait_for(lambda: rec.of(msgs.key("0", "goal"), Goal), timeout=1.0)[-1]
+                except AssertionError:
+                    continue
+                if math.dist((goal.x, goal.y), (robot(api)["pose"]["x"], robot(api)["pose"]["y"])) > 1.5:
+                    break
+            assert goal is not None, "no click on the floor produced a goal"
+            mark("clicked", t_start)
+            status = wait_for(lambda: (r := robot(api))["goal"] and r["progress"] and r)
+            assert status["goal"]["id"] == goal.id and status["operator"]["control"] == "auto"
+            d0 = status["progress"]["distance_to_goal"]
+            mark("status", t_start)
+            wait_for(lambda: robot(api)["progress"]["distance_to_goal"] < d0 - 0.3, timeout=20.0)
+            shot(page, "4-goal", t_start)
+
+            # A second browser sees the same fleet.
+            other = browser.new_page(viewport={"width": 480, "height": 360})
+            other.goto(ui)
+            mark("other-goto", t_start)
+            other.wait_for_selector("#swervenav-mode", timeout=30_000)
+            mark("other-loaded", t_start)
+            wait_for(lambda: mode_of(other) in msgs.MODE_NAMES, timeout=10.0)
+            assert other.locator("#swervenav-mode").get_attribute("data-robot") == "0"
+            other.close()
+            TIMES.append(("second-browser", round(time.monotonic() - t_start, 1)))
+
+            # E-stop: EStop engaged, zero teleop commands only, and the robot stops.
+            page.get_by_role("tab", name="Drive").click()
+            rec.clear()
+            page.get_by_role("button", name="E-STOP (space)").click()
+            mark("estop-click", t_start)
+            assert wait_for(lambda: rec.of(estop, EStop))[0].engaged
+            page.wait_for_selector("#swervenav-estop", timeout=5_000)
+            mark("estop-banner", t_start)
+            time.sleep(0.3)
+            rec.clear()
+            wait_for(lambda: sum(map(abs, robot(api)["twist"].values())) < 0.02, timeout=5.0)
+            mark("stopped", t_start)
+            pose_a = robot(api)["pose"]
+            time.sleep(0.6)
+            pose_b = robot(api)["pose"]
+            assert math.dist((pose_a["x"], pose_a["y"]), (pose_b["x"], pose_b["y"])) < 0.01
+            zeros = rec.of(teleop, CmdVel)
+            assert len(zeros) >= 10 and all((m.vx, m.vy, m.wz) == (0.0, 0.0, 0.0) for m in zeros)
+            refused = httpx.post(f"{api}/robots/0/goal", json={"x": 3.0, "y": 1.8}, headers=AUTH, timeout=5.0)
+            mark("refused", t_start)
+            assert refused.status_code == 409
+            shot(page, "5-estop", t_start)
+            page.get_by_role("button", name="Release e-stop").click()
+            wait_for(lambda: [m for m in rec.of(estop, EStop) if not m.engaged], timeout=5.0)
+        finally:
+            browser.close()
+    steps = " ".join(f"{n}={t}" for n, t in TIMES)
+    print(f"browser steps [s]: {steps}")
+    assert time.monotonic() - t_start < 90.0, steps

@@ -1,0 +1,105 @@
+"""The Gymnasium env: API, spaces, reward terms, modes, seeding, SB3 compatibility."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import services.sim  # noqa: F401  (registers swervenav/Nav-v0)
+from services.sim.env import FastVecNav, NavEnv, PoolConfig, layout_pool
+from services.sim.observation import OBS_DIM, TaskConfig, reward_terms
+
+
+@pytest.mark.parametrize("backend", ["fast", "pybullet"])
+@pytest.mark.parametrize("action_mode", ["hierarchical", "pure"])
+def test_check_env(backend, action_mode):
+    env = gym.make("swervenav/Nav-v0", scenario="S1", backend=backend, action_mode=action_mode)
+    check_env(env.unwrapped, skip_render_check=True)
+    assert env.observation_space.shape == (OBS_DIM,) and env.observation_space.dtype == np.float32
+    assert env.action_space.shape == ({"hierarchical": 3, "pure": 8}[action_mode],)
+    env.close()
+
+
+def test_step_info_and_bounds():
+    env = NavEnv("S2", task=1)
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    total = 0.0
+    for _ in range(30):
+        obs, r, term, trunc, info = env.step(np.array([0.8, 0.0, 0.0], dtype=np.float32))
+        assert env.observation_space.contains(obs)
+        assert r == pytest.approx(info["progress"] + info["safety"] + info["stability"] + info["terminal"])
+        assert info["mode"] in ("SM", "OM", "LM", "RM") and "is_success" in info and "drag" in info
+        total += info["progress"]
+        if term or trunc:
+            break
+    assert total != 0.0  # driving changes the goal distance
+
+
+def test_timeout_is_truncation_not_termination():
+    env = NavEnv("S2", task=0, max_steps=5)
+    env.reset(seed=0)
+    for k in range(5):
+        _, _, term, trunc, _ = env.step(np.zeros(3, dtype=np.float32))
+    assert trunc and not term
+
+
+def test_seeding_is_reproducible():
+    def rollout(seed):
+        env = NavEnv("random")
+        obs, _ = env.reset(seed=seed)
+        out = [obs]
+        for a in np.random.default_rng(1).uniform(-1, 1, (20, 3)):
+            out.append(env.step(a.astype(np.float32))[0])
+        return np.array(out)
+
+    np.testing.assert_array_equal(rollout(3), rollout(3))
+    assert not np.array_equal(rollout(3), rollout(4))
+
+
+def test_collision_terminates_with_penalty():
+    env = NavEnv("S1", task=0)
+    env.reset(seed=0)
+    cfg = env.cfg
+    for _ in range(400):
+        _, r, term, trunc, info = env.step(np.array([1.0, 0.0, 0.0], dtype=np.float32))
+        if term or trunc:
+            break
+    if info["collision"] is None:
+        pytest.skip("drove straight without hitting anything")
+    assert term and info["terminal"] == cfg.r_collision and not info["is_success"]
+
+
+def test_reward_terms_by_hand():
+    cfg = TaskConfig()
+    t = reward_terms(cfg, np.array([2.0]), np.array([1.9]), np.array([0.3]), np.array([[3.0, 0.0]]),
+                     np.array([0.2]), np.array([False]), np.array([False]))
+    assert t["progress"][0] == pytest.approx(0.5 * 0.1)
+    assert t["safety"][0] == pytest.approx(-0.3 * (0.5 - 0.3))
+    assert t["stability"][0] == pytest.approx(-0.5 * ((3.0 / cfg.accel_scale) ** 2 + 0.2))
+    done = reward_terms(cfg, np.array([0.3]), np.array([0.1]), np.array([2.0]), np.zeros((1, 2)), np.zeros(1),
+                        np.array([True]), np.array([False]))
+    assert done["terminal"][0] == cfg.r_goal and done["safety"][0] == 0.0
+
+
+def test_vector_env_resets_finished_episodes():
+    from services.common.robot import default_robot
+
+    pool = layout_pool(default_robot(), PoolConfig(layouts=4, tasks_per_layout=2))
+    env = FastVecNav(4, pool=pool, task_config=TaskConfig(max_steps=10))
+    obs = env.reset()
+    assert obs.shape == (4, OBS_DIM)
+    for k in range(10):
+        obs, r, term, trunc, info = env.step(np.zeros((4, 3)))
+    assert trunc.all() and (env.steps == 0).all()  # all truncated at 10 and reset
+    assert info["final_obs"].shape == (4, OBS_DIM)
+
+
+def test_stable_baselines3_sac_trains_unchanged():
+    sb3 = pytest.importorskip("stable_baselines3")
+    env = NavEnv("random")
+    model = sb3.SAC("MlpPolicy", env, learning_starts=100, batch_size=64, buffer_size=2000,
+                    policy_kwargs={"net_arch": [64, 64]}, seed=0, device="cpu")
+    model.learn(total_timesteps=300)
+    a, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
+    assert env.action_space.contains(a)

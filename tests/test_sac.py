@@ -1,0 +1,145 @@
+"""SAC: loss terms on hand-computable cases, target updates, scaling, checkpoints, learning."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from services.policy.networks import Actor, Policy, PolicyError, squash
+from services.policy.sac import SAC, ReplayBuffer, SACConfig, actor_loss, alpha_loss, critic_loss, soft_update
+
+
+class ConstQ(nn.Module):
+    def __init__(self, value):
+        super().__init__()
+        self.value = value
+        self.w = nn.Parameter(torch.zeros(()))
+
+    def forward(self, obs, act):
+        return torch.full((obs.shape[0],), float(self.value)) + 0.0 * self.w
+
+
+class FixedActor(Actor):
+    """An actor whose sample is fixed: a = 0, log pi = lp."""
+
+    def __init__(self, lp):
+        super().__init__(2, 1, 4)
+        self.lp = lp
+
+    def sample(self, obs):
+        return torch.zeros(obs.shape[0], 1), torch.full((obs.shape[0],), float(self.lp))
+
+
+def test_critic_target_by_hand():
+    # y = r + gamma (1 - done) (min(Q1', Q2') - alpha log pi) = 1 + 0.9 * (2 - 0.5 * (-1)) = 3.25
+    q1, q2, q1t, q2t = ConstQ(3.0), ConstQ(5.0), ConstQ(2.0), ConstQ(4.0)
+    obs = torch.zeros(2, 2)
+    act = torch.zeros(2, 1)
+    loss, q_mean = critic_loss(q1, q2, q1t, q2t, FixedActor(-1.0), torch.tensor(0.5), 0.9, obs, act,
+                               torch.ones(2), obs, torch.tensor([0.0, 1.0]))
+    y = torch.tensor([3.25, 1.0])  # the second transition is terminal: y = r
+    expected = ((3.0 - y) ** 2).mean() + ((5.0 - y) ** 2).mean()
+    assert float(loss) == pytest.approx(float(expected))
+    assert float(q_mean) == pytest.approx(3.0)
+
+
+def test_actor_and_alpha_loss_by_hand():
+    q1, q2 = ConstQ(3.0), ConstQ(1.0)
+    loss, logp = actor_loss(q1, q2, FixedActor(-2.0), torch.tensor(0.1), torch.zeros(3, 2))
+    assert float(loss) == pytest.approx(0.1 * -2.0 - 1.0)  # alpha log pi - min Q
+    la = alpha_loss(torch.tensor(math.log(0.1)), logp, target_entropy=-1.0)
+    assert float(la) == pytest.approx(-math.log(0.1) * (-2.0 - 1.0))
+
+
+def test_squash_log_prob_matches_change_of_variables():
+    mu, std = torch.tensor([[0.3, -0.5]]), torch.tensor([[0.7, 0.2]])
+    u = torch.tensor([[0.1, -0.9]])
+    a, logp = squash(u, mu, std)
+    ref = torch.distributions.Normal(mu, std).log_prob(u) - torch.log(1 - torch.tanh(u) ** 2)
+    assert torch.allclose(a, torch.tanh(u)) and float(logp) == pytest.approx(float(ref.sum()), rel=1e-5)
+
+
+def test_soft_update():
+    a, b = nn.Linear(2, 2), nn.Linear(2, 2)
+    with torch.no_grad():
+        a.weight.fill_(1.0)
+        b.weight.fill_(0.0)
+    soft_update(b, a, tau=0.005)
+    assert torch.allclose(b.weight, torch.full((2, 2), 0.005))
+
+
+def test_replay_buffer_is_a_preallocated_ring():
+    buf = ReplayBuffer(3, 2, capacity=5)
+    assert buf.obs.shape == (5, 3)
+    for k in range(3):
+        buf.add(np.full((2, 3), k), np.zeros((2, 2)), np.full(2, k), np.zeros((2, 3)), np.zeros(2))
+    assert len(buf) == 5 and buf.full and buf.pos == 1
+    assert buf.rew.tolist() == [2, 0, 1, 1, 2]  # the oldest (index 0) was overwritten
+
+
+def test_deterministic_action_is_tanh_of_mean_and_in_bounds():
+    actor = Actor(41, 3)
+    obs = torch.randn(5, 41) * 10
+    a = actor.deterministic(obs)
+    assert torch.allclose(a, torch.tanh(actor(obs)[0])) and a.abs().max() <= 1
+
+
+def test_policy_checkpoint_round_trip_and_errors(tmp_path):
+    pol = Policy(Actor(41, 3), {"obs_dim": 41, "act_dim": 3, "action_mode": "hierarchical"})
+    pol.save(tmp_path)
+    again = Policy.load(tmp_path)
+    obs = np.random.default_rng(0).uniform(0, 1, 41).astype(np.float32)
+    np.testing.assert_array_equal(pol.act(obs), again.act(obs))
+    with pytest.raises(ValueError):
+        again.act(np.full(41, np.nan, dtype=np.float32))
+    with pytest.raises(PolicyError, match="not found"):
+        Policy.load(tmp_path / "missing")
+    (tmp_path / "policy.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(PolicyError, match="corrupt"):
+        Policy.load(tmp_path)
+
+
+def test_shipped_policy_loads_and_is_small():
+    from services.evaluate import DEFAULT_POLICY
+
+    if not (DEFAULT_POLICY / "policy.pt").is_file():
+        pytest.skip("no shipped policy yet")
+    pol = Policy.load(DEFAULT_POLICY)
+    assert (DEFAULT_POLICY / "policy.pt").stat().st_size < 5 * 2**20
+    assert pol.act(np.zeros(41, dtype=np.float32)).shape == (3,)
+
+
+def test_sac_learns_a_one_step_bandit():
+    """A real learning signal, seeded: reward -(a - 0.5)^2, the policy mean moves to 0.5."""
+    torch.manual_seed(0)
+    agent = SAC(1, 1, SACConfig(hidden=32, init_alpha=0.01, lr_actor=3e-3, lr_critic=3e-3))
+    buf = ReplayBuffer(1, 1, 5000)
+    gen = torch.Generator().manual_seed(0)
+    obs = np.zeros((64, 1), dtype=np.float32)
+    for it in range(60):
+        with torch.no_grad():
+            a = agent.actor.sample(torch.from_numpy(obs))[0].numpy()
+        buf.add(obs, a, -((a[:, 0] - 0.5) ** 2), obs, np.ones(64))
+        for _ in range(5):
+            agent.update(buf.sample(128, gen))
+    mean = float(agent.actor.deterministic(torch.zeros(1, 1)))
+    assert abs(mean - 0.5) < 0.1
+
+
+@pytest.mark.slow
+def test_short_training_run_improves_the_return(tmp_path):
+    """The real trainer on near goals: the last episodes beat the first ones."""
+    from services.policy.train import Trainer, TrainConfig, read_metrics
+
+    cfg = TrainConfig(episodes=260, envs=8, layouts=8, tasks_per_layout=4, learning_starts=2000, sac=SACConfig(hidden=64),
+                      demo_envs=0, checkpoint_every=100)
+    Trainer(cfg, tmp_path, progress=False).run()
+    m = read_metrics(tmp_path / "metrics.csv")
+    policy = m["demo"] == 0
+    ret = m["return"][policy]
+    assert len(ret) > 100
+    assert ret[-60:].mean() > ret[:60].mean()
+    for f in ("policy.pt", "policy.json", "config.json", "curves.png", "checkpoint.pt", "metrics.csv"):
+        assert (tmp_path / f).is_file()
