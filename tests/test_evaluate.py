@@ -1,0 +1,59 @@
+"""Evaluation metrics on hand-made trials, and the eval CLI's JSON schema."""
+
+import json
+import math
+
+import pytest
+
+from services.evaluate import Trial, aggregate, compare_table, format_table
+
+
+def trial(success, err, t, travelled, planned, collision=None, modes=None):
+    return Trial("S1", 0, "dwa", success, collision, not success and collision is None, err, t, travelled, planned,
+                 0.01, 1.0, modes or {"SM": 1.0, "OM": 0.0, "LM": 0.0, "RM": 0.0})
+
+
+def test_metrics_by_hand():
+    trials = [trial(True, 0.1, 20.0, 10.0, 9.0), trial(True, 0.2, 10.0, 8.0, 8.0),
+              trial(False, 3.0, 60.0, 5.0, 12.0, collision="shelf_0"), trial(False, 1.0, 70.0, 9.0, 10.0)]
+    r = aggregate(trials, "dwa")
+    assert r["PP"] == pytest.approx(0.15)  # successful trials only
+    assert r["AS"] == pytest.approx((10 / 20 + 8 / 10) / 2)
+    assert r["PE"] == pytest.approx(100 * (9 / 10 + 8 / 8) / 2)
+    assert r["SR"] == pytest.approx(50.0) and (r["successes"], r["trials"]) == (2, 4)
+    assert r["collisions"] == 1 and r["timeouts"] == 1
+    assert set(r["modes"]) == {"SM", "OM", "LM", "RM"}
+
+
+def test_no_success_gives_nan_metrics_not_a_crash():
+    r = aggregate([trial(False, 2.0, 10.0, 1.0, 5.0)], "teb")
+    assert r["SR"] == 0.0 and math.isnan(r["PP"]) and math.isnan(r["PE"])
+    assert "teb" in format_table({"S1": r})
+
+
+def test_compare_table_puts_the_paper_beside_ours():
+    r = aggregate([trial(True, 0.1, 20.0, 10.0, 9.0)], "dwa")
+    text = compare_table({"dwa": {"S1": r}})
+    assert "0.184" in text and "90.0" in text  # the paper's S1 DWA figures
+
+
+def test_eval_cli_json_schema(tmp_path):
+    from services.cli import main
+
+    out = tmp_path / "eval.json"
+    code = main(["eval", "--method", "dwa", "--scenario", "S2", "--trials", "1", "--backend", "fast", "--workers", "1",
+                 "--json", str(out), "--no-progress", "--plots", str(tmp_path / "plots")])
+    assert code == 0
+    data = json.loads(out.read_text())
+    s2 = data["S2"]
+    assert set(s2) >= {"method", "PP", "AS", "PE", "SR", "successes", "trials", "drag", "jerk", "modes"}
+    assert s2["method"] == "dwa" and s2["trials"] == 1 and 0.0 <= s2["SR"] <= 100.0
+    assert (tmp_path / "plots" / "traj_S2_dwa.png").is_file()
+
+
+def test_eval_cli_rejects_bad_arguments(capsys):
+    from services.cli import main
+
+    assert main(["eval", "--trials", "0"]) == 2
+    assert main(["eval", "--scenario", "/no/such.yaml", "--method", "dwa"]) == 2
+    assert "no/such.yaml" in capsys.readouterr().err
