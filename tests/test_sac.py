@@ -143,3 +143,12 @@ def test_short_training_run_improves_the_return(tmp_path):
     assert ret[-60:].mean() > ret[:60].mean()
     for f in ("policy.pt", "policy.json", "config.json", "curves.png", "checkpoint.pt", "metrics.csv"):
         assert (tmp_path / f).is_file()
+
+
+def test_deployed_numpy_forward_matches_torch():
+    actor = Actor(41, 3)
+    pol = Policy(actor, {"obs_dim": 41, "act_dim": 3})
+    obs = np.random.default_rng(1).uniform(0, 1, (7, 41)).astype(np.float32)
+    ref = actor.deterministic(torch.from_numpy(obs)).numpy()
+    np.testing.assert_allclose(pol.act(obs), ref, atol=1e-5)
+    np.testing.assert_allclose(pol.act(obs[0]), ref[0], atol=1e-5)

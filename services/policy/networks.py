@@ -91,6 +91,15 @@ class Policy:
         self.meta = meta
         self.action_mode = meta.get("action_mode", "hierarchical")
         self.obs_dim = int(meta["obs_dim"])
+        self._layers: list[tuple[np.ndarray, np.ndarray]] | None = None
+
+    def _numpy_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(W^T, b) of body and mean layers as float32 numpy: one observation through
+        three small matmuls costs tens of microseconds, torch's dispatch alone more."""
+        if self._layers is None:
+            lin = [m for m in self.actor.body if isinstance(m, nn.Linear)] + [self.actor.mean]
+            self._layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in lin]
+        return self._layers
 
     @classmethod
     def load(cls, path: str | Path) -> "Policy":
@@ -124,6 +133,9 @@ class Policy:
         x = np.asarray(obs, dtype=np.float32)
         if x.shape[-1] != self.obs_dim or not np.all(np.isfinite(x)):
             raise ValueError(f"observation must be finite with {self.obs_dim} values, got shape {x.shape}")
-        with torch.inference_mode():
-            a = torch.tanh(self.actor(torch.from_numpy(x))[0])
-        return a.numpy()
+        h = x
+        layers = self._numpy_layers()
+        for w, b in layers[:-1]:
+            h = np.maximum(h @ w + b, 0.0)
+        w, b = layers[-1]
+        return np.tanh(h @ w + b)
