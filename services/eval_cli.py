@@ -26,6 +26,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", metavar="OUT", default=None, help="write the results as JSON")
     p.add_argument("--plots", metavar="DIR", default=None, help="trajectory and comparison plots")
     p.add_argument("--workers", type=int, default=2, help="parallel processes")
+    p.add_argument("--lookahead", type=float, default=None, help="[m] local goal distance along the A* path")
     p.add_argument("--compare", action="store_true", help="all four methods on all scenarios, Markdown table")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -43,6 +44,11 @@ def run(args: argparse.Namespace) -> int:
     cfg = EvalConfig(backend=args.backend)
     if args.policy:
         cfg.policy = args.policy
+    if args.lookahead is not None:
+        if not args.lookahead > 0:
+            print(f"error: --lookahead must be > 0, got {args.lookahead}", file=sys.stderr)
+            return 2
+        cfg.lookahead = args.lookahead
     methods = list(METHODS) if args.compare else [args.method]
     t0 = time.perf_counter()
     all_results, all_trials = {}, []
