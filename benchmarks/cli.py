@@ -10,7 +10,6 @@ PARTS = {
     "fuzzy": "benchmarks.bench_fuzzy",
     "sim": "benchmarks.bench_sim",
     "policy": "benchmarks.bench_policy",
-    "loop": "benchmarks.bench_loop",
 }
 
 

@@ -20,9 +20,94 @@ from services.common import msgs
 from services.common.bus import open_session
 from services.common.msgs import Goal, ModeMsg, Odom, Path as PathMsg, Status, WheelState, encode
 
+from dashboard.control import CommandError
 from dashboard_harness import AUTH, TOKEN, Recorder, start_dashboard, stop_process, wait_for
 
 MEMBERSHIPS = {"SM": 0.1, "OM": 0.8, "LM": 0.05, "RM": 0.0}
+
+
+# ---- the bus-free core: dashboard/state.py and dashboard/control.py ------------------------
+def core(robots=("0", "1")):
+    from dashboard.control import FleetControl
+    from dashboard.state import FleetState
+    from services.common.robot import default_robot
+
+    robot = default_robot()
+    fleet = FleetState(msgs.Limits.from_robot(robot), robots)
+    return fleet, FleetControl(robot, "S1", fleet, robots)
+
+
+def test_state_validates_counts_and_derives_progress():
+    fleet, _ = core()
+    k = msgs.key
+    fleet.ingest(k("0", "goal"), encode(Goal(1.0, 10.0, 1.8, 3)), 0.0)
+    fleet.ingest(k("0", "path"), encode(PathMsg(1.0, [(2.0, 1.8), (6.0, 1.8), (10.0, 1.8)], 8.0)), 0.0)
+    for i in range(20):
+        fleet.ingest(k("0", "odom"), encode(Odom(1.0, 2.0 + 0.1 * i, 1.8, 0.0, 0.5, 0.0, 0.0)), 0.05 * i, 1.0)
+    fleet.ingest(k("0", "mode"), encode(ModeMsg(1.0, "LM", MEMBERSHIPS)), 1.0)
+    assert fleet.ingest(k("0", "odom"), b"\xc1", 1.0) is None  # garbage
+    wire = WheelState(1.0, [0.0] * 4, [0.5] * 4).to_wire()
+    wire["speed"] = [9.0] * 4  # beyond the wheel speed limit x tolerance
+    assert fleet.ingest(k("0", "wheel_state"), msgpack.packb(wire), 1.0) is None
+    assert fleet.ingest("swervenav/0/nope", b"", 1.0) is None
+    snap = fleet.robot_snapshot("0", 1.0)
+    assert snap["pose"]["x"] == pytest.approx(3.9) and snap["mode"]["name"] == "LM"
+    assert snap["progress"]["remaining"] == pytest.approx(6.1) and snap["progress"]["fraction"] == pytest.approx(0.2375)
+    assert snap["rates_hz"]["odom"] == pytest.approx(20.0, rel=0.1) and snap["latency_ms"]["odom"] == 0.0
+    assert fleet.drops.snapshot() == {"garbage": 1, "range": 1, "key": 1}
+    assert len(fleet.robots["0"].trail) == 20 and len(fleet.robots["0"].history) == 10  # 10 Hz history
+    fleet.ingest(k("0", "cancel"), encode(msgs.Cancel(2.0, 3)), 2.0)
+    assert fleet.robot_snapshot("0", 2.0)["goal"] is None
+    fleet.liveliness(msgs.alive_key("sim", "0"), True)
+    assert fleet.health(2.0)["alive"] == [{"service": "sim", "robot": "0"}]
+    fleet.liveliness(msgs.alive_key("sim", "0"), False)
+    assert fleet.health(2.0)["alive"] == []
+
+
+def test_control_validates_latches_the_estop_and_streams():
+    fleet, control = core()
+    with pytest.raises(CommandError, match="inside obstacle 'shelf_0_0'") as err:
+        control.goal("0", 6.0, 3.6, 0.0, 1.0)
+    assert err.value.status == 422
+    with pytest.raises(CommandError, match="unknown robot '5'"):
+        control.goal("5", 3.0, 1.8, 0.0, 1.0)
+    with pytest.raises(CommandError, match="finite"):
+        control.teleop("0", math.nan, 0.0, 0.0, 0.0, 1.0)
+    fleet.ingest(msgs.key("0", "goal"), encode(Goal(1.0, 3.0, 1.8, 41)), 0.0)  # the launcher's goal 41
+    out = control.goal("0", 3.0, 1.8, 0.0, 1.0)
+    assert [m.TYPE for _, m in out] == ["control", "goal"] and out[-1][1].id == 42  # ids go on past 41
+    out = control.teleop("0", 0.2, 0.0, 0.0, 0.0, 1.0, duration=0.5)
+    assert [m.TYPE for _, m in out] == ["control", "cmd_vel"] and out[0][1].mode == "teleop"
+    ticks = [control.tick(0.01 * i, 1.0) for i in range(1, 101)]  # 1 s at 100 Hz
+    teleop = [m for t in ticks for k, m in t if k == msgs.key("0", "teleop")]
+    assert 19 <= len(teleop) <= 21 and teleop[0].vx == 0.2 and teleop[-1].vx == 0.0  # 20 Hz, expired at 0.5 s
+    out = control.estop("0", 1.0, 2.0, reason="test")
+    assert [m.TYPE for _, m in out] == ["estop", "control", "cmd_vel"] and out[0][1].engaged
+    for call in (lambda: control.goal("0", 3.0, 1.8, 1.0, 2.0), lambda: control.teleop("0", 0.1, 0, 0, 1.0, 2.0),
+                 lambda: control.set_control("0", "auto", 1.0, 2.0)):
+        with pytest.raises(CommandError, match="e-stop engaged") as err:
+            call()
+        assert err.value.status == 409
+    ticks = [m for i in range(1, 101) for _, m in control.tick(1.0 + 0.01 * i, 2.0)]
+    assert sum(m.TYPE == "estop" for m in ticks) == 2 and sum(m.TYPE == "control" for m in ticks) == 1
+    assert all((m.vx, m.vy, m.wz) == (0.0, 0.0, 0.0) for m in ticks if m.TYPE == "cmd_vel")
+    out = control.release("0", 2.0, 3.0)
+    assert not out[0][1].engaged and control.operators["0"].control == "teleop"
+    assert control.goal("0", 3.0, 1.8, 2.0, 3.0)[0][1].mode == "auto"
+
+
+def test_control_reset_switches_the_world_and_follows_foreign_resets():
+    fleet, control = core()
+    (key_expr, reset), = control.reset("S2", 3, 0.0, 1000.0)
+    assert key_expr == msgs.WORLD_RESET and (reset.scenario, reset.robots) == ("S2", 3)
+    assert reset.id >= 1_000_000 and control.robot_ids() == ["0", "1", "2"]  # ids survive restarts
+    assert control.validate_goal(6.0, 3.6) == (6.0, 3.6)  # free in S2
+    fleet.ingest(msgs.WORLD_RESET, encode(reset), 0.0)
+    assert control.adopt_reset() is False  # our own
+    fleet.ingest(msgs.WORLD_RESET, encode(msgs.Reset(2.0, "S3", 1, reset.id + 5)), 0.0)
+    assert control.adopt_reset() is True and control.scenario_name == "S3" and control.robot_ids() == ["0"]
+    with pytest.raises(CommandError, match="unknown scenario"):
+        control.reset("nowhere", 1, 0.0, 1.0)
 
 
 @pytest.fixture(scope="module")
@@ -255,3 +340,14 @@ def test_openapi_fuzz_never_gets_a_server_error(stack):
             check()
     print("schemathesis:", len(operations), "operations,", len(calls), "calls, statuses", sorted(set(calls)))
     assert calls and max(calls) < 500
+
+
+def test_token_is_generated_once_saved_private_and_reused(tmp_path):
+    from dashboard.__main__ import resolve_token
+
+    path = tmp_path / "swervenav" / "api-token"
+    token, source = resolve_token(None, str(path))
+    assert source.startswith("generated") and len(token) >= 24 and path.read_text().strip() == token
+    assert path.stat().st_mode & 0o077 == 0  # owner only
+    assert resolve_token(None, str(path)) == (token, str(path))
+    assert resolve_token("given", str(path)) == ("given", "--token")
