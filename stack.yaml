@@ -42,7 +42,7 @@ services:
     per_robot: true
     args: [--robot-id, "{robot}", --rate-hz, "{fuzzy_hz}", --time-scale, "{rate}"]
     publishes: [wheel_cmd, mode]
-    subscribes: [cmd_vel, teleop, control, wheel_state]
+    subscribes: [cmd_vel, teleop, control, wheel_state, estop]
 
   planner:
     module: services.planner

@@ -380,3 +380,22 @@ def test_a_full_inbox_drops_and_counts():
     assert svc.node.drops.get("queue_full") == 3
     svc.drain()
     assert svc.node.counters.get("received.cmd_vel") == service.INBOX_SIZE and svc.inbox.empty()
+
+
+def test_estop_latches_a_stop_until_released(node):
+    from services.common.msgs import EStop
+
+    node.handle("cmd_vel", encode(CmdVel(0.0, 0.5, 0.0, 0.0)), received=0.0)
+    assert not node.tick(0.02, 0.02).stopped
+    node.handle("estop", encode(EStop(0.03, True, "test")), received=0.03)
+    for k in range(5):  # fresh commands keep coming: the stop holds anyway
+        node.handle("cmd_vel", encode(CmdVel(0.04 + k * 0.02, 0.5, 0.0, 0.0)), received=0.04 + k * 0.02)
+        out = node.tick(0.04 + k * 0.02, 0.04 + k * 0.02)
+        assert out.stopped and out.wheel.speed == (0.0,) * 4
+    node.handle("control", encode(Control(0.2, "auto")), received=0.2)
+    assert node.tick(0.2, 0.2).stopped  # switching control does not release it
+    node.handle("estop", encode(EStop(0.21, False, "")), received=0.21)
+    node.handle("cmd_vel", encode(CmdVel(0.22, 0.5, 0.0, 0.0)), received=0.22)
+    assert not node.tick(0.22, 0.22).stopped
+    c = node.status(0.3).counters
+    assert c["estop.engaged"] == 1 and c["estop.released"] == 1

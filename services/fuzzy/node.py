@@ -26,6 +26,7 @@ from services.common.msgs import (
     BadMessage,
     CmdVel,
     Control,
+    EStop,
     Counters,
     DropCounter,
     Limits,
@@ -48,6 +49,7 @@ INPUTS: dict[str, tuple[type[Message], str | None]] = {
     "teleop": (CmdVel, "teleop"),
     "control": (Control, None),
     "wheel_state": (WheelState, None),
+    "estop": (EStop, None),
 }
 
 
@@ -97,6 +99,7 @@ class FuzzyNode:
         self.counters = Counters()
         self.drops = DropCounter()
         self.stopped = True  # no command yet: start in protective stop
+        self.estopped = False  # an engaged EStop holds the stop whatever the commands
         self.active_source = "none"
         self._wheel_state: tuple[WheelState, float] | None = None
         self._last_tick: float | None = None
@@ -115,6 +118,12 @@ class FuzzyNode:
         self.counters.add(f"received.{topic}")
         if isinstance(msg, CmdVel):
             self.arbiter.offer(msg, received)
+        elif isinstance(msg, EStop):
+            if msg.engaged != self.estopped:
+                self.counters.add("estop.engaged" if msg.engaged else "estop.released")
+                (log.warning if msg.engaged else log.info)("e-stop %s: %s", "ENGAGED" if msg.engaged else "released",
+                                                          msg.reason)
+            self.estopped = bool(msg.engaged)  # latched until an explicit release
         elif isinstance(msg, Control):
             if msg.mode != self.arbiter.control:
                 log.info("control: %s -> %s", self.arbiter.control, msg.mode)
@@ -133,9 +142,9 @@ class FuzzyNode:
         """One control step at monotonic time ``now`` [s]; ``stamp`` [s] goes on the outputs."""
         dt = self.period if self._last_tick is None else min(max(now - self._last_tick, 0.0), 5 * self.period)
         self._last_tick = now
-        cmd = self.arbiter.select(now)
+        cmd = None if self.estopped else self.arbiter.select(now)
         if cmd is None:
-            if not self.stopped:
+            if not self.stopped and not self.estopped:
                 self.counters.add("watchdog_stops")
                 log.warning("watchdog: no fresh %s command for %.0f ms, protective stop",
                             self.arbiter.control, self.deadline * 1e3)
@@ -173,6 +182,6 @@ class FuzzyNode:
         drops = self.drops.snapshot()
         counters.update({f"dropped.{k}": v for k, v in drops.items()})
         counters["dropped"] = sum(drops.values())
-        detail = (f"control={self.arbiter.control} driving={self.active_source} "
+        detail = (f"control={self.arbiter.control} driving={self.active_source} estop={self.estopped} "
                   f"mode={self.controller.mode.name}")
         return Status(stamp, "fuzzy", state or self.state, counters, detail, dict(params or {}))
