@@ -57,7 +57,7 @@ PAPER = {  # Wang et al., Table (PP m, AS m/s, PE %, SR %)
 @dataclass
 class EvalConfig:
     backend: str = "pybullet"  # pybullet | fast
-    lookahead: float = 3.0  # [m] local goal distance along the A* path
+    lookahead: float = 2.0  # [m] local goal distance along the A* path (the shipped policy trained to 2.5 m)
     base_time: float = 20.0  # [s] time limit T = base_time + time_per_m * L*
     time_per_m: float = 4.0  # [s/m]
     goal_tol: float = 0.2  # [m]

@@ -87,14 +87,23 @@ def plot(runs: dict[str, list[dict[str, np.ndarray]]], out: Path) -> None:
 def run_ablation(episodes: int, seeds: list[int], out: Path, time_limit_min: float = 0.0,
                  progress: bool = True, base: TrainConfig | None = None) -> str:
     out.mkdir(parents=True, exist_ok=True)
-    runs: dict[str, list[dict[str, np.ndarray]]] = {v: [] for v in VARIANTS}
     for seed in seeds:
         for variant in VARIANTS:
             cfg = TrainConfig.from_dict({**(base or TrainConfig()).to_dict(), "mode": variant, "seed": seed,
                                          "episodes": episodes, "time_limit_min": time_limit_min})
-            run_dir = out / f"{variant}_seed{seed}"
-            Trainer(cfg, run_dir, progress=progress).run()
-            runs[variant].append(read_metrics(run_dir / "metrics.csv"))
+            Trainer(cfg, out / f"{variant}_seed{seed}", progress=progress).run()
+    return report(out, seeds)
+
+
+def policy_episodes(m: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The rows the policy drove (the demonstrator's warm-up episodes left out)."""
+    keep = m["demo"] == 0
+    return {k: v[keep] for k, v in m.items()}
+
+
+def report(out: Path, seeds: list[int]) -> str:
+    """Figure and table from the run directories in ``out``."""
+    runs = {v: [policy_episodes(read_metrics(out / f"{v}_seed{s}" / "metrics.csv")) for s in seeds] for v in VARIANTS}
     summary = summarise(runs)
     plot(runs, out / "ablation.png")
     text = table(summary)
