@@ -384,6 +384,8 @@ def plot_curves(csv_path: str | Path, out: str | Path, title: str = "training") 
     import matplotlib.pyplot as plt
 
     m = read_metrics(csv_path)
+    keep = m["demo"] == 0  # the policy's own episodes (not the demonstrator's)
+    m = {k: v[keep] for k, v in m.items()}
     fig, axes = plt.subplots(2, 2, figsize=(10, 7))
     ep = m["episode"]
     for ax, key, label in zip(axes.ravel(), ("return", "success", "q", "alpha"),
@@ -398,7 +400,11 @@ def plot_curves(csv_path: str | Path, out: str | Path, title: str = "training") 
         ax.set_title(label, fontsize=10)
         ax.set_xlabel("episode")
         ax.grid(alpha=0.3)
-    fig.suptitle(title)
+    lv = axes[0, 1].twinx()
+    lv.plot(ep, m["level"], color="tab:grey", ls="--", lw=1)
+    lv.set_ylabel("curriculum level (dashed)", fontsize=8)
+    lv.set_ylim(0, 1)
+    fig.suptitle(title + " - policy episodes only")
     fig.tight_layout()
     fig.savefig(out, dpi=100)
     plt.close(fig)
