@@ -20,9 +20,10 @@ setup: $(STAMP)
 browser:
 	bash scripts/setup-browser.sh
 
-# The main job: the whole stack on S1 with the shipped policy, driving robot 0 to task 0.
+# The main job: the whole stack (router, sim, planner, shipped SAC policy, fuzzy, dashboard, API)
+# on the S2 factory floor, driving robot 0 to task 29; exits 0 on arrival.
 demo: $(STAMP)
-	$(BIN)/swervenav up --scenario S1 --task 0
+	$(BIN)/swervenav up --scenario S2 --task 29
 
 test: $(STAMP) browser
 	$(BIN)/python -m pytest -q
