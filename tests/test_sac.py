@@ -41,8 +41,8 @@ def test_critic_target_by_hand():
                                torch.ones(2), obs, torch.tensor([0.0, 1.0]))
     y = torch.tensor([3.25, 1.0])  # the second transition is terminal: y = r
     expected = ((3.0 - y) ** 2).mean() + ((5.0 - y) ** 2).mean()
-    assert float(loss) == pytest.approx(float(expected))
-    assert float(q_mean) == pytest.approx(3.0)
+    assert loss.item() == pytest.approx(float(expected))
+    assert q_mean.item() == pytest.approx(3.0)
 
 
 def test_actor_and_alpha_loss_by_hand():
