@@ -129,3 +129,26 @@ def test_run_router_and_router_main_stop_on_the_event(loopback_endpoint):
             stop.set()
             thread.join(5.0)
         assert not thread.is_alive()
+
+
+def test_remote_endpoints_need_an_explicit_opt_in():
+    """Loopback by default; --allow-remote lifts only that check, scouting stays off."""
+    import json as _json
+
+    from services.common.bus import BusConfigError, zenoh_config
+
+    with pytest.raises(BusConfigError, match="not loopback"):
+        zenoh_config("router", connect=[], listen=["tls/0.0.0.0:7448"])
+    cfg = zenoh_config("router", connect=[], listen=["tls/0.0.0.0:7448"], allow_remote=True)
+    assert _json.loads(cfg.get_json("listen/endpoints")) == ["tls/0.0.0.0:7448"]
+    assert _json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+    assert _json.loads(cfg.get_json("scouting/gossip/enabled")) is False
+
+
+def test_the_remote_example_config_parses():
+    from pathlib import Path
+
+    from services.common.bus import zenoh_config
+
+    path = Path(__file__).parents[1] / "configs" / "zenoh-remote.json5"
+    zenoh_config(config_file=path, allow_remote=True)  # valid for zenoh; no session is opened

@@ -49,9 +49,10 @@ class BusConfig:
     connect: tuple[str, ...] | None = None  # endpoints to connect to
     listen: tuple[str, ...] | None = None  # endpoints to listen on
     config_file: str | None = None  # a Zenoh JSON5 config file
+    allow_remote: bool = False  # permit non-loopback endpoints (remote hosts; use TLS + ACL)
 
     def to_config(self) -> zenoh.Config:
-        return zenoh_config(self.mode, self.connect, self.listen, self.config_file)
+        return zenoh_config(self.mode, self.connect, self.listen, self.config_file, self.allow_remote)
 
 
 def check_loopback(endpoint: str) -> str:
@@ -89,8 +90,12 @@ def zenoh_config(
     connect: Iterable[str] | None = None,
     listen: Iterable[str] | None = None,
     config_file: str | Path | None = None,
+    allow_remote: bool = False,
 ) -> zenoh.Config:
     """A Zenoh config: loopback endpoints only, multicast and gossip scouting off.
+
+    ``allow_remote`` lifts the loopback check (never the scouting one) for a stack
+    spread over hosts; pair it with TLS and access control (configs/zenoh-remote.json5).
 
     ``mode`` defaults to the file's, else ``client``; a client connects to
     :data:`DEFAULT_ROUTER` unless told otherwise; a router listens on
@@ -119,7 +124,8 @@ def zenoh_config(
     if listen_list is None:
         listen_list = {"router": [DEFAULT_ROUTER], "peer": ["tcp/127.0.0.1:0"]}.get(mode, [])
     for ep in connect_list + listen_list:
-        check_loopback(ep)
+        if not allow_remote:
+            check_loopback(ep)
     if mode == "client" and not connect_list:
         raise BusConfigError("a client needs at least one --connect endpoint (scouting is off)")
     if mode == "client" and listen_list:
@@ -146,6 +152,8 @@ def add_bus_args(parser: argparse.ArgumentParser) -> None:
                    help=f"endpoint to listen on, repeatable (router default: {DEFAULT_ROUTER})")
     g.add_argument("--zenoh-config", default=None, metavar="JSON5",
                    help="Zenoh config file, applied before the options above")
+    g.add_argument("--allow-remote", action="store_true",
+                   help="permit non-loopback endpoints (other hosts; use TLS + ACL, see configs/zenoh-remote.json5)")
 
 
 def bus_from_args(args: argparse.Namespace) -> BusConfig:
@@ -155,6 +163,7 @@ def bus_from_args(args: argparse.Namespace) -> BusConfig:
         connect=tuple(args.connect) if args.connect else None,
         listen=tuple(args.listen) if args.listen else None,
         config_file=args.zenoh_config,
+        allow_remote=bool(getattr(args, "allow_remote", False)),
     )
     bus.to_config()  # fail early, with the option's message
     return bus
