@@ -175,17 +175,19 @@ def open_session(bus: BusConfig | None = None, **options: Any) -> zenoh.Session:
     return zenoh.open(bus.to_config())
 
 
-def open_router(listen: str | Iterable[str] = DEFAULT_ROUTER, config_file: str | None = None) -> zenoh.Session:
+def open_router(listen: str | Iterable[str] = DEFAULT_ROUTER, config_file: str | None = None,
+                allow_remote: bool = False) -> zenoh.Session:
     """Open a router session listening on ``listen`` (loopback); it routes until closed."""
     endpoints = [listen] if isinstance(listen, str) else list(listen)
-    return zenoh.open(zenoh_config("router", connect=[], listen=endpoints, config_file=config_file))
+    return zenoh.open(zenoh_config("router", connect=[], listen=endpoints, config_file=config_file,
+                                   allow_remote=allow_remote))
 
 
 def run_router(listen: str | Iterable[str] = DEFAULT_ROUTER, stop_event: threading.Event | None = None,
-               config_file: str | None = None) -> None:
+               config_file: str | None = None, allow_remote: bool = False) -> None:
     """Route until ``stop_event`` is set (or forever); usable from a thread."""
     stop_event = stop_event if stop_event is not None else threading.Event()
-    with open_router(listen, config_file) as session:
+    with open_router(listen, config_file, allow_remote) as session:
         log.info("zenoh router %s listening on %s", session.zid(), listen)
         stop_event.wait()
     log.info("zenoh router stopped")

@@ -21,6 +21,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                    help=f"loopback endpoint to listen on, repeatable (default: {DEFAULT_ROUTER})")
     p.add_argument("--zenoh-config", default=None, metavar="JSON5", help="Zenoh config file")
+    p.add_argument("--allow-remote", action="store_true",
+                   help="permit non-loopback listen endpoints (use TLS + ACL: configs/zenoh-remote.json5)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     return p
 
@@ -33,7 +35,7 @@ def main(argv: list[str] | None = None, stop_event: threading.Event | None = Non
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: stop_event.set())
     try:
-        run_router(args.listen or [DEFAULT_ROUTER], stop_event, args.zenoh_config)
+        run_router(args.listen or [DEFAULT_ROUTER], stop_event, args.zenoh_config, args.allow_remote)
     except BusConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
