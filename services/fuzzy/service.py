@@ -25,19 +25,19 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import signal
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from functools import partial
 
 import zenoh
 
 from services.common import msgs
-from services.common.bus import BusConfig, BusConfigError, add_bus_args, bus_from_args, open_session
+from services.common.bus import BusConfig, add_bus_args, bus_from_args, open_session
+from services.common.process import service_main
 from services.common.msgs import ServiceState, alive_key, encode, key, status_key
-from services.common.robot import ConfigError, RobotConfig
+from services.common.robot import RobotConfig
 from services.fuzzy.node import INPUTS, FuzzyNode, TickOutput
 
 log = logging.getLogger(__name__)
@@ -184,32 +184,16 @@ def run(config: FuzzyServiceConfig, stop_event: threading.Event) -> None:
         service.serve(session, stop_event)
 
 
+def _validate(config: FuzzyServiceConfig) -> str | None:
+    if config.deadline_ms < 1e3 / config.rate_hz:
+        return (f"--deadline-ms {config.deadline_ms:g} is shorter than one tick "
+                f"({1e3 / config.rate_hz:g} ms at --rate-hz {config.rate_hz:g})")
+    return None
+
+
 def main(argv: list[str] | None = None, stop_event: threading.Event | None = None) -> int:
     """Run the service; set ``stop_event`` (or SIGINT/SIGTERM) to stop it."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
-        config = config_from_args(args)
-    except BusConfigError as exc:
-        parser.error(str(exc))
-    if config.deadline_ms < 1e3 / config.rate_hz:
-        parser.error(f"--deadline-ms {config.deadline_ms:g} is shorter than one tick "
-                     f"({1e3 / config.rate_hz:g} ms at --rate-hz {config.rate_hz:g})")
-    stop_event = stop_event if stop_event is not None else threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop_event.set())
-    log.debug("config: %s", asdict(config))
-    try:
-        run(config, stop_event)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except zenoh.ZError as exc:
-        print(f"error: zenoh: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return service_main(argv, stop_event, build_parser, config_from_args, run, _validate)
 
 
 if __name__ == "__main__":

@@ -45,17 +45,17 @@ import argparse
 import logging
 import math
 import queue
-import signal
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
 
 from services.common import msgs
-from services.common.bus import BusConfig, BusConfigError, add_bus_args, bus_from_args, open_session
+from services.common.bus import BusConfig, add_bus_args, bus_from_args, open_session
+from services.common.process import service_main
 from services.common.msgs import (
     BadMessage,
     Cancel,
@@ -524,27 +524,7 @@ def run(config: PlannerServiceConfig, stop_event: threading.Event) -> None:
 
 def main(argv: list[str] | None = None, stop_event: threading.Event | None = None) -> int:
     """Run the service; set ``stop_event`` (or SIGINT/SIGTERM) to stop it."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    try:
-        config = config_from_args(args)
-    except BusConfigError as exc:
-        parser.error(str(exc))
-    stop_event = stop_event if stop_event is not None else threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop_event.set())
-    log.debug("config: %s", asdict(config))
-    try:
-        run(config, stop_event)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except zenoh.ZError as exc:
-        print(f"error: zenoh: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return service_main(argv, stop_event, build_parser, config_from_args, run)
 
 
 if __name__ == "__main__":

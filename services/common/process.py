@@ -1,0 +1,59 @@
+"""The one ``main()`` every service process shares: parse, configure, serve, exit code.
+
+Exit codes: 0 after a clean stop, 2 for a bad option or configuration (argparse's own
+code; the launcher treats it as fatal and does not restart), 1 when Zenoh fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Callable
+from dataclasses import asdict
+from typing import Any
+
+import zenoh
+
+from services.common.bus import BusConfigError
+from services.common.robot import ConfigError
+
+log = logging.getLogger(__name__)
+
+
+def service_main(argv: list[str] | None, stop_event: threading.Event | None,
+                 build_parser: Callable[[], argparse.ArgumentParser],
+                 config_from_args: Callable[[argparse.Namespace], Any],
+                 run: Callable[[Any, threading.Event], None],
+                 validate: Callable[[Any], str | None] | None = None) -> int:
+    """Run one service until ``stop_event`` (or SIGINT/SIGTERM in the main thread) is set.
+
+    ``validate(config)`` may return a message for an option combination argparse
+    cannot check on its own; it is reported like any other bad option.
+    """
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        config = config_from_args(args)
+    except BusConfigError as exc:
+        parser.error(str(exc))
+    problem = validate(config) if validate is not None else None
+    if problem:
+        parser.error(problem)
+    stop_event = stop_event if stop_event is not None else threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop_event.set())
+    log.debug("config: %s", asdict(config))
+    try:
+        run(config, stop_event)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except zenoh.ZError as exc:
+        print(f"error: zenoh: {exc}", file=sys.stderr)
+        return 1
+    return 0
