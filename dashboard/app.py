@@ -34,6 +34,7 @@ import viser
 import viser.uplot
 
 from services.common import msgs
+from services.common.process import FixedRate
 from services.common.robot import WHEELS, RobotConfig
 from services.sim.scenario import SHIPPED, Scenario
 
@@ -638,15 +639,11 @@ class DashboardApp:
 
     def run(self, stop_event: threading.Event) -> None:
         """Update at ``rate_hz`` until ``stop_event`` is set."""
-        next_tick = time.monotonic()
+        pace = FixedRate(self.period)
         while not stop_event.is_set():
             try:
                 self.update()
             except Exception:  # a drawing bug must not kill the dashboard; log it and go on
                 log.exception("dashboard update failed")
-            next_tick += self.period
-            now = time.monotonic()
-            if next_tick < now:
-                next_tick = now
-            stop_event.wait(next_tick - now)
+            pace.sleep(stop_event)
 

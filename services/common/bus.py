@@ -191,3 +191,17 @@ def run_router(listen: str | Iterable[str] = DEFAULT_ROUTER, stop_event: threadi
         log.info("zenoh router %s listening on %s", session.zid(), listen)
         stop_event.wait()
     log.info("zenoh router stopped")
+
+
+class Publishers:
+    """One Zenoh publisher per key expression, declared on first use."""
+
+    def __init__(self, session: zenoh.Session):
+        self._session = session
+        self._by_key: dict[str, zenoh.Publisher] = {}
+
+    def put(self, key_expr: str, payload: bytes) -> None:
+        pub = self._by_key.get(key_expr)
+        if pub is None:
+            pub = self._by_key[key_expr] = self._session.declare_publisher(key_expr)
+        pub.put(payload)

@@ -11,6 +11,7 @@ import logging
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any
@@ -57,3 +58,21 @@ def service_main(argv: list[str] | None, stop_event: threading.Event | None,
         print(f"error: zenoh: {exc}", file=sys.stderr)
         return 1
     return 0
+
+
+class FixedRate:
+    """Paces a loop at a fixed period; an overrun skips the missed ticks, never bursts."""
+
+    def __init__(self, period: float):
+        self.period = period  # [s wall]
+        self._next = time.monotonic()
+
+    def sleep(self, stop_event: threading.Event) -> bool:
+        """Wait for the next tick (or the stop); True if this tick ran more than a period late."""
+        self._next += self.period
+        now = time.monotonic()
+        late = now - self._next > self.period
+        if self._next < now:
+            self._next = now
+        stop_event.wait(self._next - now)
+        return late

@@ -35,8 +35,8 @@ import zenoh
 
 from services.common import msgs
 from services.common.bus import BusConfig, add_bus_args, bus_from_args, open_session
-from services.common.process import service_main
 from services.common.msgs import ServiceState, alive_key, encode, key, status_key
+from services.common.process import FixedRate, service_main
 from services.common.robot import RobotConfig
 from services.fuzzy.node import INPUTS, FuzzyNode, TickOutput
 
@@ -157,19 +157,14 @@ class FuzzyService:
             self.node.counters.add("published.wheel_cmd")
             self.node.counters.add("published.mode")
 
-        period = self.node.period
-        next_tick = time.monotonic()
+        pace = FixedRate(self.node.period)
         try:
             while not stop_event.is_set():
                 self.drain()
                 out = self.node.tick(time.monotonic(), time.time())
                 self.state = self.node.state
                 publish(out)
-                next_tick += period
-                now = time.monotonic()
-                if next_tick < now:  # overran: skip the missed ticks, do not burst
-                    next_tick = now
-                stop_event.wait(next_tick - now)
+                pace.sleep(stop_event)
         finally:
             self.state = "stopping"
             publish(self.node.stop_output(time.time()))  # a last protective stop

@@ -54,8 +54,7 @@ import numpy as np
 import zenoh
 
 from services.common import msgs
-from services.common.bus import BusConfig, add_bus_args, bus_from_args, open_session
-from services.common.process import service_main
+from services.common.bus import BusConfig, Publishers, add_bus_args, bus_from_args, open_session
 from services.common.msgs import (
     BadMessage,
     Cancel,
@@ -76,6 +75,7 @@ from services.common.msgs import (
     key,
     status_key,
 )
+from services.common.process import FixedRate, service_main
 from services.common.robot import ConfigError, RobotConfig
 from services.planner.astar import GlobalPlanner, PlanningError
 from services.planner.follower import WaypointFollower
@@ -443,7 +443,6 @@ class PlannerService:
             "inflation": float(node.planner.inflation), "inbox_size": INBOX_SIZE,
         }
         self._tokens: dict[str, object] = {}
-        self._publishers: dict[str, zenoh.Publisher] = {}
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         try:
@@ -487,8 +486,8 @@ class PlannerService:
         self.state = "running"
         log.info("planner: %s, robot(s) %s, %g Hz x%g", self.node.scenario_name,
                  ", ".join(self.node.robot_ids()), self.config.rate_hz, self.config.rate)
-        period = 1.0 / (self.config.rate_hz * self.config.rate)  # [s wall]
-        next_tick = time.monotonic()
+        pace = FixedRate(1.0 / (self.config.rate_hz * self.config.rate))  # [s wall]
+        publishers = Publishers(session)
         try:
             while not stop_event.is_set():
                 reset_before = self.node.reset_id
@@ -496,16 +495,9 @@ class PlannerService:
                 if self.node.reset_id != reset_before:
                     self._sync_tokens(session)
                 for k, msg in self.node.tick(time.monotonic(), time.time()):
-                    pub = self._publishers.get(k)
-                    if pub is None:
-                        pub = self._publishers[k] = session.declare_publisher(k)
-                    pub.put(encode(msg))
+                    publishers.put(k, encode(msg))
                     self.node.counters.add(f"published.{msgs.parse_key(k)[1]}")
-                next_tick += period
-                now = time.monotonic()
-                if next_tick < now:
-                    next_tick = now
-                stop_event.wait(next_tick - now)
+                pace.sleep(stop_event)
         finally:
             self.state = "stopping"
             for token in self._tokens.values():

@@ -48,8 +48,7 @@ import numpy as np
 import zenoh
 
 from services.common import msgs
-from services.common.bus import BusConfig, add_bus_args, bus_from_args, open_session
-from services.common.process import service_main
+from services.common.bus import BusConfig, Publishers, add_bus_args, bus_from_args, open_session
 from services.common.msgs import (
     BadMessage,
     Cancel,
@@ -70,6 +69,7 @@ from services.common.msgs import (
     key,
     status_key,
 )
+from services.common.process import FixedRate, service_main
 from services.common.robot import ConfigError, RobotConfig
 from services.planner.local import LocalContext, make_local_planner, to_body
 from services.sim.lidar import LidarConfig, denormalise
@@ -377,7 +377,6 @@ class PolicyService:
         if config.method == "proposed":
             self.params["policy"] = str(config.policy)[: msgs.MAX_STR]
         self._tokens: dict[str, object] = {}
-        self._publishers: dict[str, zenoh.Publisher] = {}
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         try:
@@ -420,8 +419,8 @@ class PolicyService:
         self.state = "running"
         log.info("policy: method %s, robot(s) %s, %g Hz x%g", self.config.method,
                  ", ".join(self.node.robot_ids()), self.config.control_hz, self.config.rate)
-        period = 1.0 / (self.config.control_hz * self.config.rate)  # [s wall]
-        next_tick = time.monotonic()
+        pace = FixedRate(1.0 / (self.config.control_hz * self.config.rate))  # [s wall]
+        publishers = Publishers(session)
         try:
             while not stop_event.is_set():
                 reset_before = self.node.reset_id
@@ -429,16 +428,9 @@ class PolicyService:
                 if self.node.reset_id != reset_before:
                     self._sync_tokens(session)
                 for k, msg in self.node.tick(time.monotonic(), time.time()):
-                    pub = self._publishers.get(k)
-                    if pub is None:
-                        pub = self._publishers[k] = session.declare_publisher(k)
-                    pub.put(encode(msg))
+                    publishers.put(k, encode(msg))
                     self.node.counters.add("published.cmd_vel")
-                next_tick += period
-                now = time.monotonic()
-                if next_tick < now:
-                    next_tick = now
-                stop_event.wait(next_tick - now)
+                pace.sleep(stop_event)
         finally:
             self.state = "stopping"
             for token in self._tokens.values():

@@ -53,8 +53,7 @@ import numpy as np
 import zenoh
 
 from services.common import msgs
-from services.common.bus import BusConfig, add_bus_args, bus_from_args, open_session
-from services.common.process import service_main
+from services.common.bus import BusConfig, Publishers, add_bus_args, bus_from_args, open_session
 from services.common.kinematics import wrap_angle
 from services.common.msgs import (
     BadMessage,
@@ -78,6 +77,7 @@ from services.common.msgs import (
     key,
     status_key,
 )
+from services.common.process import FixedRate, service_main
 from services.common.robot import ConfigError, RobotConfig
 from services.sim.lidar import LidarConfig, beams_body, normalise, reduce_scan
 from services.sim.scenario import Scenario, load_scenario
@@ -437,7 +437,7 @@ class SimService:
             "robot": node.robot.name, "inbox_size": INBOX_SIZE,
         }
         self._tokens: dict[str, object] = {}
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishers: Publishers | None = None  # declared in serve()
 
     # ---- Zenoh callbacks (Zenoh's threads: copy and return) ---------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:
@@ -474,11 +474,10 @@ class SimService:
             self._tokens[rid] = session.liveliness().declare_token(alive_key(SERVICE, rid))
 
     def publish(self, session: zenoh.Session, out: list[tuple[str, Message]]) -> None:
+        if self._publishers is None:
+            self._publishers = Publishers(session)
         for k, msg in out:
-            pub = self._publishers.get(k)
-            if pub is None:
-                pub = self._publishers[k] = session.declare_publisher(k)
-            pub.put(encode(msg))
+            self._publishers.put(k, encode(msg))
             self.node.counters.add(f"published.{msgs.parse_key(k)[1]}")
 
     def serve(self, session: zenoh.Session, stop_event: threading.Event) -> None:
@@ -491,8 +490,7 @@ class SimService:
         self.state = "running"
         log.info("sim: %s, robot(s) %s, %s", self.node.scenario_name, ", ".join(self.node.robot_ids()),
                  "lockstep" if self.config.lockstep else f"rate x{self.config.rate:g}")
-        period = self.config.dt / self.config.rate  # [s wall]
-        next_tick = time.monotonic()
+        pace = FixedRate(self.config.dt / self.config.rate)  # [s wall]
         try:
             while not stop_event.is_set():
                 reset_before = self.node.reset_id
@@ -507,13 +505,8 @@ class SimService:
                     self.wake.wait(max(self.config.tick_ms / 1e3 - (time.monotonic() - self.node.last_step), 0.0))
                     continue
                 self.publish(session, self.node.step(now, time.time()))
-                next_tick += period
-                now = time.monotonic()
-                if next_tick < now:  # overran: skip the missed steps, do not burst
-                    if now - next_tick > period:
-                        self.node.counters.add("overruns")
-                    next_tick = now
-                stop_event.wait(next_tick - now)
+                if pace.sleep(stop_event):
+                    self.node.counters.add("overruns")
         finally:
             self.state = "stopping"
             for token in self._tokens.values():
