@@ -10,6 +10,7 @@ PARTS = {
     "fuzzy": "benchmarks.bench_fuzzy",
     "sim": "benchmarks.bench_sim",
     "policy": "benchmarks.bench_policy",
+    "loop": "benchmarks.bench_loop",
 }
 
 

@@ -70,7 +70,7 @@ def test_node_watchdog_stops_after_the_deadline_keeping_wheel_angles(node):
 
 
 def test_node_drops_bad_inputs_without_acting(node):
-    bad = [b"", b"\xff\xfe", msgpack.packb({"v": 2}), encode(CmdVel(0.0, 100.0, 0.0, 0.0)),
+    bad = [b"", b"\xff\xfe", msgpack.packb({"v": msgs.SCHEMA_VERSION + 1}), encode(CmdVel(0.0, 100.0, 0.0, 0.0)),
            encode(CmdVel(0.0, 0.5, 0.0, 0.0, "teleop")), encode(msgs.Odom(0, 0, 0, 0, 0, 0, 0))]
     for payload in bad:
         assert node.handle("cmd_vel", payload, 0.0) is None
@@ -399,3 +399,32 @@ def test_estop_latches_a_stop_until_released(node):
     assert not node.tick(0.22, 0.22).stopped
     c = node.status(0.3).counters
     assert c["estop.engaged"] == 1 and c["estop.released"] == 1
+
+
+def test_a_command_is_executed_at_once_not_at_the_next_tick(fuzzy):
+    """At --rate-hz 2 a tick is 500 ms away; a new cmd_vel reaches the wheels within 100 ms,
+    carrying its origin (the scan it answers) on to the wheel command."""
+    f = fuzzy("--rate-hz", "2", "--deadline-ms", "1000")
+    time.sleep(0.6)  # between two periodic ticks
+    lags = []
+    for i in range(3):
+        origin = 1000.0 + i
+        t0 = f.put("cmd_vel", CmdVel(time.time(), 0.3, 0.0, 0.0, origin=origin))
+        t, w = f.wait_wheel(lambda w: w.origin == origin, timeout=2.0, after=t0)
+        lags.append(t - t0)
+        assert w.source == "policy"
+        time.sleep(0.17)
+    assert max(lags) < 0.1, lags
+    assert f.status().counters["ticks"] < 3 * 2 + 6  # event ticks, not a faster timer
+
+
+def test_a_cmd_vel_storm_is_coalesced(fuzzy):
+    """2,000 commands in about 0.2 s tick the controller at most every 2 ms, and it keeps answering."""
+    f = fuzzy()
+    t0 = time.monotonic()
+    for i in range(2000):
+        f.put("cmd_vel", CmdVel(time.time(), 0.2, 0.0, 0.0, origin=1.0 + i))
+    storm = time.monotonic() - t0
+    f.wait_wheel(lambda w: w.origin == 2000.0, timeout=3.0)
+    ticks = f.status().counters["ticks"]
+    assert ticks <= (time.monotonic() - t0 + 1.0) / service.MIN_GAP, (ticks, storm)

@@ -104,7 +104,7 @@ def test_mode_names_match_kinematics():
 CMD = msgs.CmdVel(1.0, 0.1, 0.0, 0.1)
 
 
-@pytest.mark.parametrize("version", [None, 0, 2, "1", 1.0, True])
+@pytest.mark.parametrize("version", [None, 0, 1, 3, "2", 2.0, True])
 def test_rejects_wrong_or_missing_version(version):
     w = wire(CMD)
     if version is None:

@@ -107,6 +107,19 @@ def test_sim_drops_garbage_and_out_of_range_commands(sim_node):
     assert snap["range"] >= 2 and snap["robot"] >= 1 and snap["scenario"] >= 1
 
 
+def test_sim_records_the_loop_latency_of_the_first_answer_to_each_scan(sim_node):
+    before = sim_node.slots["1"].loop.answers
+    rid = "1"
+    for origin, arrival in ((100.0, 100.004), (100.0, 100.030), (100.1, 100.302)):  # a repeat, a late one
+        cmd = encode(WheelCmd(1.0, [0.0] * 4, [0.1] * 4, "SM", "policy", origin))
+        sim_node.handle(key(rid, "wheel_cmd"), cmd, 0.0, received_wall=arrival)
+    loop = sim_node.slots[rid].loop
+    assert loop.answers - before == 2 and loop.late == 1  # 202 ms > the 100 ms scan period
+    assert sorted(loop.values()[-2:]) == pytest.approx([0.004, 0.202])
+    counters = sim_node.status(rid, 1.0, "running", {}).counters
+    assert counters["loop.answers"] == loop.answers and counters["loop.max_us"] == pytest.approx(202_000, abs=1)
+
+
 def test_sim_reset_rebuilds_and_restarts():
     node = SimNode(SimServiceConfig(robots=1, task=3), ROBOT)
     try:
@@ -257,6 +270,29 @@ def test_policy_dwa_commands_only_on_fresh_inputs():
     node.handle(key("0", "cancel"), encode(Cancel(1.0, 0)), 2.0)
     assert node.tick(2.05, 1.0) == []  # cancelled: no waypoint
     assert node.status("0", 1.0, "running", {}).state == "protective_stop"
+
+
+def test_policy_scan_trigger_answers_each_scan_once_with_its_stamp_as_origin():
+    node = PolicyNode(PolicyServiceConfig(method="dwa", robots=2), ROBOT)
+    policy_inputs(node, "0", 0.0)
+    policy_inputs(node, "1", 0.0)
+    assert node.pending() == ["0", "1"]  # both scans (stamp 1.0) unanswered
+    out = node.tick(0.05, 2.0, only=node.pending())
+    assert {k for k, _ in out} == {key("0", "cmd_vel"), key("1", "cmd_vel")}
+    assert all(c.origin == 1.0 and c.stamp == 2.0 for _, c in out)
+    assert node.pending() == []  # answered: no second command for the same scan
+    lidar = LidarConfig()
+    node.handle(key("1", "scan"), encode(Scan(1.1, normalise(np.full(36, 5.0), lidar), lidar.max_range, 5.0)), 0.1)
+    assert node.pending() == ["1"]
+    out = node.tick(0.12, 2.1, only=node.pending())
+    assert [(k, c.origin) for k, c in out] == [(key("1", "cmd_vel"), 1.1)]
+
+
+def test_policy_trigger_option():
+    from services.common.robot import ConfigError
+
+    with pytest.raises(ConfigError, match="trigger"):
+        PolicyNode(PolicyServiceConfig(method="dwa", trigger="sometimes"), ROBOT)
 
 
 @pytest.fixture(scope="module")

@@ -28,10 +28,10 @@ swervenav/<robot>/goal                 Goal        dashboard,  planner, policy, 
                                                    launcher    dashboard
 swervenav/<robot>/path                 Path        planner     policy, dashboard     on replan   stamp, points[[x, y]], length
 swervenav/<robot>/waypoint             Waypoint    planner     policy, dashboard     10 Hz       stamp, x, y, index
-swervenav/<robot>/cmd_vel              CmdVel      policy      fuzzy, dashboard      10 Hz       stamp, vx, vy, wz, source="policy"
-swervenav/<robot>/teleop               CmdVel      dashboard   fuzzy, dashboard      10-20 Hz    stamp, vx, vy, wz, source="teleop"
+swervenav/<robot>/cmd_vel              CmdVel      policy      fuzzy, dashboard      10 Hz       stamp, vx, vy, wz, source="policy", origin
+swervenav/<robot>/teleop               CmdVel      dashboard   fuzzy, dashboard      10-20 Hz    stamp, vx, vy, wz, source="teleop", origin=0
 swervenav/<robot>/control              Control     dashboard   fuzzy, dashboard      on change   stamp, mode "auto"|"teleop"
-swervenav/<robot>/wheel_cmd            WheelCmd    fuzzy       sim, dashboard        50 Hz       stamp, steer[4], speed[4], mode, source
+swervenav/<robot>/wheel_cmd            WheelCmd    fuzzy       sim, dashboard        50 Hz       stamp, steer[4], speed[4], mode, source, origin
 swervenav/<robot>/wheel_state          WheelState  sim         fuzzy, dashboard      40 Hz       stamp, steer[4], speed[4]
 swervenav/<robot>/mode                 ModeMsg     fuzzy       dashboard, policy,    50 Hz       stamp, mode, memberships{SM, OM, LM, RM}
                                                                launcher
@@ -68,7 +68,10 @@ or cancelled), ``active`` (driving), ``reached`` (within the goal tolerance) or
 its smallest clearance c [m] from the footprint, log-normalised
 n = log(1 + c / c0) / log(1 + range_max / c0) with c0 = 0.5 m (``lidar.normalise``;
 ``lidar.denormalise`` gives metres back); 1 = nothing within ``range_max``. ScanPoints:
-the raw LiDAR hit points [m] in the body frame (what DWA and TEB need).
+the raw LiDAR hit points [m] in the body frame (what DWA and TEB need). Origin: a
+policy ``cmd_vel`` carries the ``stamp`` of the scan it answers, the ``wheel_cmd``
+that executes it carries the same value, so the sim measures the scan-to-wheel loop
+latency (``swervenav bench loop``); 0 where no scan is behind a command.
 """
 
 from __future__ import annotations
@@ -84,7 +87,7 @@ from typing import Any, ClassVar, Literal, Union
 
 import msgpack
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: cmd_vel and wheel_cmd carry ``origin`` (loop latency)
 PREFIX = "swervenav"
 WORLD_OBSTACLES = f"{PREFIX}/world/obstacles"
 WORLD_RESET = f"{PREFIX}/world/reset"
@@ -144,11 +147,14 @@ class Limits:
 
 # ---- field validation ----------------------------------------------------------------
 def spec(lo: float | None = None, hi: float | None = None, *, length: int | None = None,
-         max_len: int | None = None, keys: tuple[str, ...] | None = None) -> Any:
+         max_len: int | None = None, keys: tuple[str, ...] | None = None,
+         default: Any = dataclasses.MISSING) -> Any:
     """A message field with a range: ``lo``/``hi`` bound the value, or every element and
     map value; ``length`` is an exact list length, ``max_len`` a maximum; ``keys`` the
-    exact key set of a map."""
-    return field(metadata={"lo": lo, "hi": hi, "length": length, "max_len": max_len, "keys": keys})
+    exact key set of a map. A ``default`` only helps producers: on the wire every field
+    is required."""
+    return field(default=default,
+                 metadata={"lo": lo, "hi": hi, "length": length, "max_len": max_len, "keys": keys})
 
 
 def _bad_type(where: str, expected: str, value: Any) -> BadMessage:
@@ -412,6 +418,7 @@ class CmdVel(Message):
     vy: float = spec()  # [m/s]
     wz: float = spec()  # [rad/s]
     source: CmdSource = "policy"
+    origin: float = spec(lo=0.0, default=0.0)  # [s] stamp of the scan this answers; 0: none
 
     def check_limits(self, limits: Limits) -> None:
         k = limits.tolerance
@@ -447,6 +454,7 @@ class WheelCmd(Message):
     speed: tuple[float, ...] = spec(length=N_WHEELS)  # [m/s] signed rim speed
     mode: ModeName
     source: WheelSource = "policy"
+    origin: float = spec(lo=0.0, default=0.0)  # [s] the executed cmd_vel's origin; 0: none
 
     def check_limits(self, limits: Limits) -> None:
         _check_wheels("wheel_cmd", self.steer, self.speed, limits)

@@ -76,3 +76,19 @@ class FixedRate:
             self._next = now
         stop_event.wait(self._next - now)
         return late
+
+    def wait(self, wake: threading.Event) -> bool:
+        """Wait for the next tick or for ``wake`` (cleared here), whichever comes first.
+
+        True: the periodic tick is due (the schedule advances, skipping missed ticks);
+        False: woken early by an event (the schedule stays), so event-driven work runs
+        at once without shifting the fixed-rate ticks.
+        """
+        due = self._next + self.period
+        now = time.monotonic()
+        if due > now and wake.wait(due - now):
+            wake.clear()
+            return False
+        now = time.monotonic()
+        self._next = due if now - due <= self.period else now
+        return True

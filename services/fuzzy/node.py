@@ -160,7 +160,7 @@ class FuzzyNode:
         self.counters.add("ticks")
         self.stopped, self.active_source = False, cmd.source
         mode = out.mode.name
-        return TickOutput(WheelCmd(stamp, out.steer, out.speed, mode, cmd.source),
+        return TickOutput(WheelCmd(stamp, out.steer, out.speed, mode, cmd.source, cmd.origin),
                           ModeMsg(stamp, mode, out.memberships), False)
 
     def stop_output(self, stamp: float) -> TickOutput:

@@ -15,7 +15,10 @@ liveliness      swervenav/alive/fuzzy/<robot>        while the service runs
 ==============  ===================================  ==========================================
 
 Zenoh callbacks only copy the payload and its receive time into a bounded queue (full:
-counted as ``dropped.queue_full``); the loop drains it, validates, and ticks. With no
+counted as ``dropped.queue_full``); the loop drains it, validates, and ticks: every
+``--rate-hz`` period, and at once when a command, control or e-stop message arrives
+(so a new cmd_vel reaches the wheels without waiting for the next tick; the ramps use
+the real time between ticks). With no
 fresh command for ``--deadline-ms`` the watchdog publishes zero wheel speeds with the
 wheel angles kept; on exit the service publishes one last protective stop.
 """
@@ -44,6 +47,8 @@ log = logging.getLogger(__name__)
 
 SERVICE = "fuzzy"
 INBOX_SIZE = 256  # queued input samples between two ticks
+WAKE_TOPICS = frozenset({"cmd_vel", "teleop", "control", "estop"})  # tick at once on these
+MIN_GAP = 2e-3  # [s] event ticks at most this often (500 Hz): a cmd_vel storm is coalesced
 
 
 @dataclass(frozen=True)
@@ -110,6 +115,7 @@ class FuzzyService:
         self.robot = robot
         self.node = FuzzyNode(robot, config.deadline_ms / 1e3, config.rate_hz, time_scale=config.time_scale)
         self.inbox: queue.Queue[tuple[str, bytes, float]] = queue.Queue(INBOX_SIZE)
+        self.wake = threading.Event()  # a command arrived: tick now
         self.state: ServiceState = "starting"
         self.params: dict[str, bool | int | float | str] = {
             "robot_id": config.robot_id,
@@ -125,6 +131,8 @@ class FuzzyService:
             self.inbox.put_nowait((topic, sample.payload.to_bytes(), time.monotonic()))
         except queue.Full:
             self.node.drops.drop("queue_full")
+        if topic in WAKE_TOPICS:
+            self.wake.set()
 
     def on_query(self, query: zenoh.Query) -> None:
         status = self.node.status(time.time(), self.state, self.params)
@@ -164,7 +172,11 @@ class FuzzyService:
                 out = self.node.tick(time.monotonic(), time.time())
                 self.state = self.node.state
                 publish(out)
-                pace.sleep(stop_event)
+                last = time.monotonic()
+                if not pace.wait(self.wake):  # woken by a command: tick now, but not faster than MIN_GAP
+                    gap = time.monotonic() - last
+                    if gap < MIN_GAP:
+                        stop_event.wait(MIN_GAP - gap)
         finally:
             self.state = "stopping"
             publish(self.node.stop_output(time.time()))  # a last protective stop

@@ -16,8 +16,17 @@ queryable       swervenav/<robot>/status/policy      Status: counters, parameter
 liveliness      swervenav/alive/policy/<robot>       for every robot served
 ==============  ===================================  ==========================================
 
-Every tick (``--control-hz`` in sim time, x ``--rate`` on the wall clock) each robot
-with a fresh waypoint gets a command:
+When each robot gets a command (``--trigger``):
+
+- ``scan`` (default): as soon as a new scan of that robot arrives (the sim scans at the
+  method's 10 Hz of sim time), so the answer leaves within the inference time and the
+  scan-to-wheel loop latency is not padded by a timer phase; robots whose scans arrive
+  together are batched;
+- ``timer``: every tick of ``--control-hz`` (sim time, x ``--rate`` on the wall clock),
+  from the newest inputs.
+
+Each command carries the answered scan's stamp as ``origin``. A robot with a fresh
+waypoint gets:
 
 - ``proposed``: the 41-value state of :func:`services.sim.observation.make_obs` (the
   scan's sectors back in metres with :func:`services.sim.lidar.denormalise`, the goal
@@ -79,6 +88,7 @@ log = logging.getLogger(__name__)
 
 SERVICE = "policy"
 METHODS = ("proposed", "dwa", "teb")
+TRIGGERS = ("scan", "timer")
 SUBSCRIBES = ("scan", "points", "imu", "odom", "waypoint", "cancel", "reset")
 PUBLISHES = ("cmd_vel",)
 INPUTS = ("scan", "points", "imu", "odom", "waypoint")  # per-robot data kept with its receive time
@@ -100,6 +110,7 @@ class PolicyServiceConfig:
     waypoint_timeout_ms: float = 500.0  # [ms wall] no waypoint for this long: idle
     robot: str | None = None  # robot config file; None: the shipped robot
     bus: BusConfig = field(default_factory=BusConfig)
+    trigger: str = "scan"  # scan: answer every new scan at once | timer: every control tick
 
 
 # ---- the core, no bus ------------------------------------------------------------------
@@ -112,6 +123,11 @@ class RobotInputs:
     planner: object | None = None  # DWA / TEB instance of this robot
     driving: bool = False
     why: str = "no waypoint yet"
+    answered: float = -1.0  # stamp of the last scan a tick looked at
+
+    def new_scan(self) -> bool:
+        hit = self.latest.get("scan")
+        return hit is not None and hit[0].stamp != self.answered
 
     def fresh(self, topic: str, now: float, limit: float) -> Message | None:
         hit = self.latest.get(topic)
@@ -127,6 +143,8 @@ class PolicyNode:
                  lidar: LidarConfig = LidarConfig(), task: TaskConfig = TaskConfig()):
         if config.method not in METHODS:
             raise ConfigError(f"unknown method {config.method!r}; one of {', '.join(METHODS)}")
+        if config.trigger not in TRIGGERS:
+            raise ConfigError(f"unknown trigger {config.trigger!r}; one of {', '.join(TRIGGERS)}")
         self.config = config
         self.robot = robot
         self.lidar = lidar
@@ -200,11 +218,19 @@ class PolicyNode:
         return msg
 
     # ---- one tick --------------------------------------------------------------------
-    def tick(self, now: float, stamp: float) -> list[tuple[str, CmdVel]]:
-        """Commands for every robot that has a fresh waypoint and fresh inputs."""
+    def pending(self) -> list[str]:
+        """Robots with a scan no tick has answered yet (the ``scan`` trigger)."""
+        with self._lock:
+            return [rid for rid, r in self.robots.items() if r.new_scan()]
+
+    def tick(self, now: float, stamp: float, only: list[str] | None = None) -> list[tuple[str, CmdVel]]:
+        """Commands for every robot (or those in ``only``) with a fresh waypoint and inputs."""
         self.counters.add("ticks")
         ready: list[tuple[RobotInputs, dict[str, Message]]] = []
-        for r in list(self.robots.values()):
+        robots = list(self.robots.values()) if only is None else [self.robots[i] for i in only if i in self.robots]
+        for r in robots:
+            if "scan" in r.latest:
+                r.answered = r.latest["scan"][0].stamp
             wp = r.fresh("waypoint", now, self.waypoint_timeout)
             if wp is None:
                 self._set(r, False, "no active waypoint")
@@ -231,13 +257,14 @@ class PolicyNode:
                 self._set(r, False, f"method error: {type(exc).__name__}")
             return []
         out: list[tuple[str, CmdVel]] = []
-        for (r, _), twist in zip(ready, twists):
+        for (r, inputs), twist in zip(ready, twists):
             if not np.all(np.isfinite(twist)):
                 self.counters.add("errors.nonfinite")
                 self._set(r, False, "non-finite command")
                 continue
             v = np.clip(twist, -self.robot.limits, self.robot.limits)
-            out.append((key(r.id, "cmd_vel"), CmdVel(stamp, float(v[0]), float(v[1]), float(v[2]), "policy")))
+            out.append((key(r.id, "cmd_vel"), CmdVel(stamp, float(v[0]), float(v[1]), float(v[2]), "policy",
+                                                     origin=inputs["scan"].stamp)))
             self._set(r, True, "driving")
         self.counters.add("commands", len(out))
         return out
@@ -343,8 +370,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robots", type=_robots, default=d.robots, help=f"robots 0..N-1 (default: {d.robots})")
     p.add_argument("--rate", type=_positive, default=d.rate,
                    help=f"the sim's time scale, sim s per wall s (default: {d.rate:g})")
+    p.add_argument("--trigger", choices=TRIGGERS, default=d.trigger,
+                   help=f"scan: answer each new scan at once; timer: every --control-hz tick (default: {d.trigger})")
     p.add_argument("--control-hz", type=_positive, default=d.control_hz,
-                   help=f"[Hz sim] command rate (default: {d.control_hz:g})")
+                   help=f"[Hz sim] timer trigger: command rate (default: {d.control_hz:g})")
     p.add_argument("--deadline-ms", type=_positive, default=d.deadline_ms,
                    help=f"[ms] inputs older than this are stale: no command (default: {d.deadline_ms:g})")
     p.add_argument("--waypoint-timeout-ms", type=_positive, default=d.waypoint_timeout_ms,
@@ -357,7 +386,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> PolicyServiceConfig:
     return PolicyServiceConfig(args.method, args.policy, args.robots, args.rate, args.control_hz,
-                               args.deadline_ms, args.waypoint_timeout_ms, args.robot, bus_from_args(args))
+                               args.deadline_ms, args.waypoint_timeout_ms, args.robot, bus_from_args(args),
+                               args.trigger)
 
 
 class PolicyService:
@@ -367,9 +397,11 @@ class PolicyService:
         self.config = config
         self.node = node
         self.inbox: queue.Queue[tuple[str, bytes, float]] = queue.Queue(INBOX_SIZE)
+        self.wake = threading.Event()  # scan trigger: a scan arrived
         self.state: ServiceState = "starting"
         self.params: dict[str, bool | int | float | str] = {
             "method": config.method, "robots": config.robots, "rate": float(config.rate),
+            "trigger": config.trigger,
             "control_hz": float(config.control_hz), "deadline_ms": float(config.deadline_ms),
             "waypoint_timeout_ms": float(config.waypoint_timeout_ms), "robot": node.robot.name,
             "inbox_size": INBOX_SIZE,
@@ -379,10 +411,13 @@ class PolicyService:
         self._tokens: dict[str, object] = {}
 
     def on_sample(self, sample: zenoh.Sample) -> None:
+        key_expr = str(sample.key_expr)
         try:
-            self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+            self.inbox.put_nowait((key_expr, sample.payload.to_bytes(), time.monotonic()))
         except queue.Full:
             self.node.drops.drop("queue_full")
+        if key_expr.endswith("/scan"):
+            self.wake.set()
 
     def on_query(self, query: zenoh.Query) -> None:
         stamp = time.time()
@@ -419,18 +454,27 @@ class PolicyService:
         self.state = "running"
         log.info("policy: method %s, robot(s) %s, %g Hz x%g", self.config.method,
                  ", ".join(self.node.robot_ids()), self.config.control_hz, self.config.rate)
-        pace = FixedRate(1.0 / (self.config.control_hz * self.config.rate))  # [s wall]
+        period = 1.0 / (self.config.control_hz * self.config.rate)  # [s wall]
+        pace = FixedRate(period)
         publishers = Publishers(session)
+        by_scan = self.config.trigger == "scan"
         try:
             while not stop_event.is_set():
+                if by_scan:  # cleared before the drain: a scan arriving during it wakes the next wait
+                    self.wake.wait(period)
+                    self.wake.clear()
                 reset_before = self.node.reset_id
                 self.drain()
                 if self.node.reset_id != reset_before:
                     self._sync_tokens(session)
-                for k, msg in self.node.tick(time.monotonic(), time.time()):
+                only = self.node.pending() if by_scan else None
+                if only == []:
+                    continue
+                for k, msg in self.node.tick(time.monotonic(), time.time(), only):
                     publishers.put(k, encode(msg))
                     self.node.counters.add("published.cmd_vel")
-                pace.sleep(stop_event)
+                if not by_scan:
+                    pace.sleep(stop_event)
         finally:
             self.state = "stopping"
             for token in self._tokens.values():

@@ -30,6 +30,12 @@ times faster than real time; an overrun is counted and skipped, never burst).
 ``--tick-ms`` without one (tests). Stamps are wall-clock times; the status carries
 each robot's sim time (``sim_time_ms``).
 
+LOOP LATENCY: a wheel command whose ``origin`` is a new scan stamp answers that scan;
+the time from the scan's stamp to its arrival here is recorded per robot
+(:class:`services.common.latency.LatencyWindow`, deadline one scan period of wall time)
+and reported in the status as ``loop.p50_us``, ``loop.p99_us``, ``loop.max_us``,
+``loop.answers``, ``loop.late`` beside ``scans``.
+
 WATCHDOG: a wheel command is applied while it is fresh (received within
 ``--deadline-ms``, local monotonic time); after that every wheel speed is 0 (the
 steering angles stay where they were commanded) until a fresh command arrives.
@@ -54,6 +60,7 @@ import zenoh
 
 from services.common import msgs
 from services.common.bus import BusConfig, Publishers, add_bus_args, bus_from_args, open_session
+from services.common.latency import LatencyWindow
 from services.common.kinematics import wrap_angle
 from services.common.msgs import (
     BadMessage,
@@ -114,7 +121,8 @@ class SimServiceConfig:
 class RobotSlot:
     """One robot: its world, its newest wheel command, its watchdog and event state."""
 
-    def __init__(self, robot_id: str, world, task: int, start: tuple[float, float, float]):
+    def __init__(self, robot_id: str, world, task: int, start: tuple[float, float, float],
+                 loop_deadline: float = 0.1):
         self.id = robot_id
         self.world = world
         self.task = task
@@ -125,6 +133,9 @@ class RobotSlot:
         self.steer = np.zeros(4)  # [rad] last commanded steering, kept through a watchdog stop
         self.fresh = False  # the last step applied a fresh command
         self.touching: str | None = None  # obstacle in contact at the last step
+        self.loop = LatencyWindow(loop_deadline)  # scan -> answering wheel command
+        self.answered = 0.0  # origin of the newest answer seen
+        self.scans = 0
 
     def reset(self) -> None:
         self.world.reset(self.start)
@@ -149,6 +160,8 @@ class SimNode:
         self.lidar = lidar
         self.limits = Limits.from_robot(robot)
         self.deadline = config.deadline_ms / 1e3  # [s]
+        self.clock = time.time  # [s wall] stamps the scans
+        self.scan_period = config.scan_every * config.dt / config.rate  # [s wall] the loop's deadline
         self.counters = Counters()
         self.drops = DropCounter()
         self._lock = threading.Lock()
@@ -176,7 +189,7 @@ class SimNode:
                 start = tuple(float(v) for v in scenario.tasks[task].start)
                 world = PybulletWorld(self.robot, scenario, self.lidar, self.config.physics_hz,
                                       seed=self.config.seed + i)
-                slot = RobotSlot(str(i), world, task, start)
+                slot = RobotSlot(str(i), world, task, start, self.scan_period)
                 slot.reset()
                 slots[slot.id] = slot
         except BaseException:
@@ -216,8 +229,10 @@ class SimNode:
         log.info("world reset %d: scenario %s, %d robot(s)", msg.id, self.scenario_name, len(self.slots))
 
     # ---- inputs ----------------------------------------------------------------------
-    def handle(self, key_expr: str, payload: bytes, received: float) -> Message | None:
-        """Validate and take one input sample; return the message, or None if dropped."""
+    def handle(self, key_expr: str, payload: bytes, received: float,
+               received_wall: float | None = None) -> Message | None:
+        """Validate and take one input sample (received at monotonic ``received``, wall
+        ``received_wall``); return the message, or None if dropped."""
         try:
             robot_id, topic = msgs.parse_key(key_expr)
         except ValueError:
@@ -252,6 +267,9 @@ class SimNode:
             return None
         slot.cmd, slot.cmd_received, slot.new_cmd = cmd, received, True
         self.counters.add("received.wheel_cmd")
+        if cmd.origin > slot.answered and received_wall is not None:  # the first answer to a scan
+            slot.answered = cmd.origin
+            slot.loop.add(received_wall - cmd.origin)
         return cmd
 
     def _drop(self, topic: str, exc: BadMessage) -> None:
@@ -313,11 +331,14 @@ class SimNode:
         if scan_due:
             ranges = slot.world.scan_ranges()
             sectors, min_clear = reduce_scan(self.robot, self.lidar, ranges)
-            out.append((key(rid, "scan"), Scan(stamp, normalise(sectors, self.lidar), self.lidar.max_range,
-                                               float(min_clear))))
             hit = ranges < self.lidar.max_range - 1e-6
             pts = self._origins[hit] + ranges[hit, None] * self._dirs[hit]
-            out.append((key(rid, "points"), ScanPoints(stamp, pts)))
+            # Stamped once the ray cast is done, so the loop latency starts at publishing.
+            scan_stamp = max(stamp, self.clock())
+            out.append((key(rid, "scan"), Scan(scan_stamp, normalise(sectors, self.lidar), self.lidar.max_range,
+                                               float(min_clear))))
+            out.append((key(rid, "points"), ScanPoints(scan_stamp, pts)))
+            slot.scans += 1
         return out
 
     def obstacles(self, stamp: float) -> Obstacles:
@@ -344,6 +365,8 @@ class SimNode:
         if slot is None:
             return Status(stamp, SERVICE, "error", counters, f"robot {robot_id} is not in the world", params)
         counters["sim_time_ms"] = int(round(slot.world.time * 1e3))
+        counters["scans"] = slot.scans
+        counters.update(slot.loop.counters())
         if state == "running" and not slot.fresh:
             state = "protective_stop"
         s = slot.world.state
@@ -427,7 +450,7 @@ class SimService:
     def __init__(self, config: SimServiceConfig, node: SimNode):
         self.config = config
         self.node = node
-        self.inbox: queue.Queue[tuple[str, bytes, float]] = queue.Queue(INBOX_SIZE)
+        self.inbox: queue.Queue[tuple[str, bytes, float, float]] = queue.Queue(INBOX_SIZE)
         self.wake = threading.Event()  # lockstep: a command arrived
         self.state: ServiceState = "starting"
         self.params: dict[str, bool | int | float | str] = {
@@ -442,7 +465,7 @@ class SimService:
     # ---- Zenoh callbacks (Zenoh's threads: copy and return) ---------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
+            self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic(), time.time()))
         except queue.Full:
             self.node.drops.drop("queue_full")
         self.wake.set()
@@ -459,10 +482,10 @@ class SimService:
     def drain(self) -> None:
         for _ in range(INBOX_SIZE):
             try:
-                key_expr, payload, received = self.inbox.get_nowait()
+                key_expr, payload, received, wall = self.inbox.get_nowait()
             except queue.Empty:
                 return
-            self.node.handle(key_expr, payload, received)
+            self.node.handle(key_expr, payload, received, wall)
 
     def _sync_tokens(self, session: zenoh.Session) -> None:
         """One liveliness token per robot in the world (after a reset changed them)."""
