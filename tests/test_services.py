@@ -37,7 +37,7 @@ from services.planner.service import PlannerNode, PlannerServiceConfig
 from services.policy.service import PolicyNode, PolicyServiceConfig
 from services.sim.lidar import LidarConfig, normalise
 from services.sim.observation import TaskConfig, goal_polar, make_obs
-from services.sim.service import SimNode, SimServiceConfig
+from services.sim.service import SimNode, SimServiceConfig, fleet_starts
 
 ROBOT = default_robot()
 START = (8.492780527785992, 16.845978771654917, 0.8778688504940382)  # S1 task 0's start
@@ -130,9 +130,11 @@ def test_sim_reset_rebuilds_and_restarts():
         assert node.robot_ids() == ["0", "1", "2"]
         out = dict(node.step(1.0, 1.0))
         tasks = node.scenario.tasks
+        chosen = [node.slots[str(i)].task for i in range(3)]
+        assert chosen == fleet_starts(node.scenario, ROBOT, 3, 3) and chosen[0] == 3
         for i in range(3):
             o = out[key(str(i), "odom")]
-            assert (o.x, o.y) == pytest.approx(tasks[3 + i].start[:2], abs=0.05)
+            assert (o.x, o.y) == pytest.approx(tasks[chosen[i]].start[:2], abs=0.05)
         assert node.status("2", 1.0, "running", {}).counters["sim_time_ms"] == 25
     finally:
         node.close()

@@ -303,3 +303,43 @@ def test_two_worlds_coexist(robot):
     finally:
         a.close()
         b.close()
+
+
+# ---- several robots in one world ---------------------------------------------------------
+def test_fleet_starts_skip_overlapping_starts_and_refuse_too_many(robot):
+    from services.common.robot import ConfigError
+    from services.sim.scenario import Task
+    from services.sim.service import fleet_starts
+
+    tasks = [Task((0.0, 0.0, 0.0), (5.0, 0.0)), Task((1.0, 0.0, 0.0), (5.0, 1.0)),  # 1 m apart: overlap
+             Task((0.0, 6.0, 0.0), (5.0, 6.0))]
+    scn = Scenario("three", (-10.0, -10.0, 10.0, 10.0), tasks=tasks)
+    assert fleet_starts(scn, robot, 2, 0) == [0, 2]  # task 1 overlaps task 0: skipped
+    assert fleet_starts(scn, robot, 2, 1) == [1, 2]
+    with pytest.raises(ConfigError, match="hold only 2 robots"):
+        fleet_starts(scn, robot, 3, 0)
+
+
+def test_robots_in_one_world_see_and_touch_each_other(robot):
+    scn = Scenario("open", (-50.0, -50.0, 50.0, 50.0))
+    with PybulletWorld(robot, scn, lidar=EXACT, seed=0, imu_noise=0.0, robots=2) as w:
+        with pytest.raises(ValueError, match="step_all"):
+            w.step(np.zeros(4), np.zeros(4))
+        w.reset_all([(0.0, 0.0, 0.0), (4.0, 0.0, 0.0)])  # robot 1 ahead of robot 0, nose 1.6 m from its tail
+        clear0, _ = reduce_scan(robot, EXACT, w.scan_ranges(0))
+        clear1, _ = reduce_scan(robot, EXACT, w.scan_ranges(1))
+        gap = 4.0 - robot.footprint_length
+        assert clear0[18] == pytest.approx(gap, abs=0.05)  # sector 18: straight ahead
+        assert clear1[0] == pytest.approx(gap, abs=0.05) and clear1[18] > 9.0  # behind robot 1; nothing ahead
+        alone = PybulletWorld(robot, scn, lidar=EXACT, seed=0)
+        try:
+            alone.reset((0.0, 0.0, 0.0))
+            assert reduce_scan(robot, EXACT, alone.scan_ranges())[0][18] > 9.0
+        finally:
+            alone.close()
+        hit = None
+        for _ in range(60):  # robot 0 drives into robot 1 at 0.6 m/s
+            s0, s1 = w.step_all(np.zeros((2, 4)), np.array([[0.6] * 4, [0.0] * 4]), 0.1)
+            hit = hit or s0.collision
+        # A real contact: named, no interpenetration (robot 1's braked wheels get pushed along).
+        assert hit == "robot_1" and s1.x - s0.x >= robot.footprint_length - 0.05

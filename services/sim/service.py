@@ -18,10 +18,11 @@ queryable       swervenav/<robot>/status/sim         Status: counters, sim time,
 liveliness      swervenav/alive/sim/<robot>          while the robot is in the world
 ==============  ===================================  ==========================================
 
-Robots are named ``0`` .. ``N-1``; robot i starts at task (``--task`` + i) of the
-scenario. The world backend holds one robot, so N robots are N independent
-:class:`PybulletWorld` instances of the same scenario, stepped together: *robots do not
-see or touch each other yet* (each sees only the scenario's obstacles).
+Robots are named ``0`` .. ``N-1`` and share one :class:`PybulletWorld`: their chassis
+collide with each other and each one's LiDAR sees the others. Robot i starts at the
+start pose of a task of the scenario: task (``--task`` + i), or the next one whose
+start is at least a robot length plus a margin from every robot placed before it
+(:func:`fleet_starts`; too many robots for the scenario's starts is a ConfigError).
 
 Timing: one step advances every world by ``--dt`` (default 1/40 s = 3 physics substeps
 at 120 Hz). Real time: a step every dt / ``--rate`` wall seconds (``--rate 4``: four
@@ -118,13 +119,41 @@ class SimServiceConfig:
 
 
 # ---- the core, no bus ------------------------------------------------------------------
-class RobotSlot:
-    """One robot: its world, its newest wheel command, its watchdog and event state."""
+START_CLEARANCE = 0.5  # [m] between two robots' footprint circles at their starts
 
-    def __init__(self, robot_id: str, world, task: int, start: tuple[float, float, float],
+
+def fleet_starts(scenario: Scenario, robot: RobotConfig, robots: int, first_task: int) -> list[int]:
+    """Task indices whose start poses hold ``robots`` robots without overlap.
+
+    Robot i takes task (first_task + i) mod T, or the next task in order whose start is
+    at least d = L_diag + START_CLEARANCE from every start already taken (L_diag the
+    footprint's diagonal, so two footprint circles never touch).
+    """
+    n = len(scenario.tasks)
+    if not n:
+        raise ConfigError(f"{scenario.source}: the scenario has no tasks (no start poses)")
+    d_min = math.hypot(robot.footprint_length, robot.footprint_width) + START_CLEARANCE
+    taken: list[int] = []
+    for i in range(robots):
+        for k in range(n):
+            t = (first_task + i + k) % n
+            start = scenario.tasks[t].start
+            if t not in taken and all(math.dist(start[:2], scenario.tasks[u].start[:2]) >= d_min for u in taken):
+                taken.append(t)
+                break
+        else:
+            raise ConfigError(f"{scenario.source}: its {n} task starts hold only {len(taken)} robots "
+                              f"{d_min:.2f} m apart, asked for {robots}")
+    return taken
+
+
+class RobotSlot:
+    """One robot of the world: its newest wheel command, its watchdog and event state."""
+
+    def __init__(self, robot_id: str, index: int, task: int, start: tuple[float, float, float],
                  loop_deadline: float = 0.1):
         self.id = robot_id
-        self.world = world
+        self.index = index  # the robot's index in the world
         self.task = task
         self.start = start
         self.cmd: WheelCmd | None = None
@@ -138,7 +167,6 @@ class RobotSlot:
         self.scans = 0
 
     def reset(self) -> None:
-        self.world.reset(self.start)
         self.cmd, self.cmd_received, self.new_cmd, self.fresh = None, -math.inf, False, False
         self.steer = np.zeros(4)
         self.touching = None
@@ -172,35 +200,32 @@ class SimNode:
         self.scenario: Scenario = load_scenario(config.scenario)
         self.scenario_name = config.scenario
         self.slots: dict[str, RobotSlot] = {}
+        self.world = None  # the PybulletWorld of every robot
         self._build(self.scenario, config.robots)
 
     # ---- worlds ----------------------------------------------------------------------
     def _build(self, scenario: Scenario, robots: int) -> None:
-        """(Re)create one world per robot, each at its task start."""
+        """(Re)create the world with every robot at its task start."""
         from services.sim.world import PybulletWorld
 
-        if not scenario.tasks:
-            raise ConfigError(f"{scenario.source}: the scenario has no tasks (no start poses)")
-        old = self.slots
+        tasks = fleet_starts(scenario, self.robot, robots, self.config.task)
         slots: dict[str, RobotSlot] = {}
+        for i, task in enumerate(tasks):
+            start = tuple(float(v) for v in scenario.tasks[task].start)
+            slots[str(i)] = RobotSlot(str(i), i, task, start, self.scan_period)
+        world = PybulletWorld(self.robot, scenario, self.lidar, self.config.physics_hz, seed=self.config.seed,
+                              robots=robots)
         try:
-            for i in range(robots):
-                task = (self.config.task + i) % len(scenario.tasks)
-                start = tuple(float(v) for v in scenario.tasks[task].start)
-                world = PybulletWorld(self.robot, scenario, self.lidar, self.config.physics_hz,
-                                      seed=self.config.seed + i)
-                slot = RobotSlot(str(i), world, task, start, self.scan_period)
-                slot.reset()
-                slots[slot.id] = slot
+            world.reset_all([sl.start for sl in slots.values()])
         except BaseException:
-            for s in slots.values():
-                s.world.close()
+            world.close()
             raise
         with self._lock:
+            old, self.world = self.world, world
             self.slots = slots
             self.scenario = scenario
-        for s in old.values():
-            s.world.close()
+        if old is not None:
+            old.close()
         self._static = _static_obstacles(scenario)
         self._next_obstacles = 0.0  # [s sim] announce at the next step
 
@@ -210,15 +235,16 @@ class SimNode:
 
     def close(self) -> None:
         with self._lock:
-            slots, self.slots = self.slots, {}
-        for s in slots.values():
-            s.world.close()
+            world, self.world, self.slots = self.world, None, {}
+        if world is not None:
+            world.close()
 
     def apply_reset(self, msg: Reset) -> None:
         """Restart every robot at its task start; a new scenario or robot count rebuilds."""
         if msg.scenario == self.scenario_name and msg.robots == len(self.slots):
-            for s in self.slots.values():
-                s.reset()
+            self.world.reset_all([sl.start for sl in self.slots.values()])
+            for sl in self.slots.values():
+                sl.reset()
             self._next_obstacles = 0.0
         else:
             scenario = load_scenario(msg.scenario)  # ConfigError: the caller drops the message
@@ -291,25 +317,27 @@ class SimNode:
         self.counters.add("steps")
         out: list[tuple[str, Message]] = []
         scan_due = (self.steps - 1) % self.config.scan_every == 0
-        for slot in self.slots.values():
+        slots = list(self.slots.values())
+        steer, speed = np.zeros((len(slots), 4)), np.zeros((len(slots), 4))
+        for i, slot in enumerate(slots):
             fresh = slot.cmd is not None and now - slot.cmd_received <= self.deadline
             if fresh:
                 slot.steer = np.asarray(slot.cmd.steer, dtype=float)
-                speed = np.asarray(slot.cmd.speed, dtype=float)
-            else:
-                speed = np.zeros(4)
-                if slot.fresh:
-                    self.counters.add("watchdog_stops")
-                    log.warning("robot %s: no fresh wheel command for %.0f ms, wheels stopped",
-                                slot.id, self.deadline * 1e3)
+                speed[i] = slot.cmd.speed
+            elif slot.fresh:
+                self.counters.add("watchdog_stops")
+                log.warning("robot %s: no fresh wheel command for %.0f ms, wheels stopped",
+                            slot.id, self.deadline * 1e3)
+            steer[i] = slot.steer
             slot.fresh, slot.new_cmd = fresh, False
-            state = slot.world.step(slot.steer, speed, self.config.dt)
+        states = self.world.step_all(steer, speed, self.config.dt) if slots else []
+        for slot, state in zip(slots, states):
             try:
                 out += self._robot_outputs(slot, state, stamp, scan_due)
             except BadMessage as exc:  # a non-finite physics state: nothing is published
                 self.counters.add("errors.state")
                 log.error("robot %s: invalid state, not published: %s", slot.id, exc)
-        world_time = next(iter(self.slots.values())).world.time if self.slots else 0.0
+        world_time = self.world.time if self.world is not None else 0.0
         if world_time >= self._next_obstacles or (self.scenario.dynamic and scan_due):
             out.append((msgs.WORLD_OBSTACLES, self.obstacles(stamp)))
             self._next_obstacles = world_time + OBSTACLES_PERIOD
@@ -320,7 +348,7 @@ class SimNode:
         out: list[tuple[str, Message]] = [
             (key(rid, "odom"), Odom(stamp, state.x, state.y, float(wrap_angle(state.yaw)),
                                     state.vx, state.vy, state.wz)),
-            (key(rid, "imu"), Imu(stamp, *map(float, slot.world.imu()))),
+            (key(rid, "imu"), Imu(stamp, *map(float, self.world.imu(slot.index)))),
             (key(rid, "wheel_state"), WheelState(stamp, state.steer, state.speed)),
         ]
         if state.collision is not None and state.collision != slot.touching:
@@ -329,7 +357,7 @@ class SimNode:
             log.warning("robot %s: collision with %s", rid, state.collision)
         slot.touching = state.collision
         if scan_due:
-            ranges = slot.world.scan_ranges()
+            ranges = self.world.scan_ranges(slot.index)
             sectors, min_clear = reduce_scan(self.robot, self.lidar, ranges)
             hit = ranges < self.lidar.max_range - 1e-6
             pts = self._origins[hit] + ranges[hit, None] * self._dirs[hit]
@@ -344,9 +372,8 @@ class SimNode:
     def obstacles(self, stamp: float) -> Obstacles:
         """Every obstacle now: the static ones (walls included) and the movers at their poses."""
         circles, boxes = list(self._static[0]), list(self._static[1])
-        slot = next(iter(self.slots.values()), None)
-        if slot is not None:
-            for d, (_, x, y, yaw) in zip(self.scenario.dynamic, slot.world.dynamic_poses()):
+        if self.world is not None:
+            for d, (_, x, y, yaw) in zip(self.scenario.dynamic, self.world.dynamic_poses()):
                 if d.type == "worker":
                     circles.append((x, y, d.radius))
                 else:
@@ -364,14 +391,14 @@ class SimNode:
             slot = self.slots.get(robot_id)
         if slot is None:
             return Status(stamp, SERVICE, "error", counters, f"robot {robot_id} is not in the world", params)
-        counters["sim_time_ms"] = int(round(slot.world.time * 1e3))
+        counters["sim_time_ms"] = int(round(self.world.time * 1e3))
         counters["scans"] = slot.scans
         counters.update(slot.loop.counters())
         if state == "running" and not slot.fresh:
             state = "protective_stop"
-        s = slot.world.state
+        s = self.world.bodies[slot.index].state
         commands = "fresh" if slot.fresh else "stale: wheels stopped"
-        detail = (f"scenario={self.scenario_name} task={slot.task} t={slot.world.time:.2f}s "
+        detail = (f"scenario={self.scenario_name} task={slot.task} t={self.world.time:.2f}s "
                   f"pose=({s.x:.2f}, {s.y:.2f}, {s.yaw:.2f}) wheel_cmd={commands}")
         return Status(stamp, SERVICE, state, counters, detail, {**params, "task": slot.task})
 
@@ -415,7 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--scenario", default=d.scenario, help=f"shipped name or scenario YAML (default: {d.scenario})")
     p.add_argument("--robots", type=_count(1, msgs.MAX_ROBOTS), default=d.robots,
-                   help=f"robots 0..N-1, each in its own world (default: {d.robots})")
+                   help=f"robots 0..N-1, all in one world (default: {d.robots})")
     p.add_argument("--task", type=_count(0, 1_000_000), default=d.task,
                    help=f"robot i starts at task (TASK + i) of the scenario (default: {d.task})")
     p.add_argument("--rate", type=_positive, default=d.rate,

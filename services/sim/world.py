@@ -8,7 +8,8 @@ several worlds coexist in one process. Contents of the physics client:
 - dynamic obstacles (workers: cylinders 1.7 m high; carts: boxes 1.0 m high) moved
   kinematically every physics substep with ``resetBasePositionAndOrientation`` along
   :meth:`Dynamic.pose_at`;
-- the robot from :func:`services.sim.urdf.robot_urdf`. Its wheels (sphere contacts)
+- the robot (or ``robots`` of them, one body each, chassis colliding with each other)
+  from :func:`services.sim.urdf.robot_urdf`. Its wheels (sphere contacts)
   touch only the floor; obstacles touch the chassis, whose footprint holds the wheels
   (the shipped wheels stick out 1.5 cm fore and aft at axle height, which is ignored).
 
@@ -36,7 +37,8 @@ s_i = r_w q_dot_i; drag = :func:`kinematics.drag` of the *measured* wheels; the 
 non-floor body touching the robot during the step.
 
 LiDAR: the beams of :func:`lidar.beams_body` are cast from 0.3 m above the floor in
-one ``rayTestBatch`` in a second, sensor-only client that holds the obstacles as
+one ``rayTestBatch`` in a second, sensor-only client that holds the obstacles (and,
+with several robots, every robot's footprint box, the scanning one's moved away) as
 triangle meshes (cylinders as 32-sided prisms, at most 0.5 % of the radius inside
 the true circle) and no robot. Bullet's ray tests against its convex primitives
 (GJK casts) cost about 1 ms per 180 beams on the shipped scenarios, and the robot's
@@ -82,6 +84,7 @@ LIDAR_HEIGHT = 0.3  # [m] beam plane above the floor
 WORKER_HEIGHT = 1.7  # [m]
 CART_HEIGHT = 1.0  # [m]
 PRISM_SIDES = 32  # polygon sides of a cylinder in the sensor scene
+ROBOT_SENSOR_HEIGHT = 0.6  # [m] height of a robot's footprint box in the other robots' sensor scene
 STEER_KP = 0.4  # POSITION_CONTROL position gain [-]
 STEER_KD = 1.0  # POSITION_CONTROL velocity gain [-]
 FLOOR = "floor"
@@ -93,8 +96,37 @@ MASKS = {G_FLOOR: G_CHASSIS | G_WHEEL, G_OBSTACLE: G_CHASSIS, G_CHASSIS: G_FLOOR
 Shape = Box | Cylinder
 
 
+class _Body:
+    """One robot's pybullet body, joints and control state inside a :class:`PybulletWorld`."""
+
+    def __init__(self, index: int) -> None:
+        self.index = index
+        self.body = -1  # physics body id
+        self.sensor_body = -1  # its footprint in the sensor scene (what the other robots see)
+        self.steer_joints: list[int] = []
+        self.wheel_joints: list[int] = []
+        self.target = np.zeros(4)  # [rad] rate-limited steering targets
+        self.sent_steering: tuple[list[float], list[float]] | None = None  # last sent to pybullet
+        self.v_world = np.zeros(2)  # [m/s] world linear velocity at the last step
+        self.state: RobotState | None = None
+        self.pose = (0.0, 0.0, 0.0)  # (x, y, yaw) of the last reported state
+
+    @property
+    def all_joints(self) -> list[int]:
+        return self.steer_joints + self.wheel_joints
+
+
 class PybulletWorld:
-    """A scenario in PyBullet with one 4WISD robot; the same interface as the fast backend."""
+    """A scenario in PyBullet with one or more 4WISD robots; the fast backend's interface.
+
+    With ``robots`` > 1 every robot is a body of the same physics client: their chassis
+    collide with each other (a contact is reported with the other's name ``robot_<i>``)
+    and each robot's LiDAR sees the others' footprints (boxes of the chassis outline in
+    the sensor scene, moved to the robots' poses before a scan; a robot's own box is
+    lifted out of the beam plane while it scans). The single-robot methods
+    (:meth:`reset`, :meth:`step`, :attr:`state`) need ``robots == 1``; the ``*_all``
+    methods and the ``robot`` argument of the sensors serve several.
+    """
 
     def __init__(
         self,
@@ -105,9 +137,12 @@ class PybulletWorld:
         gui: bool = False,
         seed: int | None = None,
         imu_noise: float = 0.02,
+        robots: int = 1,
     ) -> None:
         if not math.isfinite(physics_hz) or physics_hz <= 0:
             raise ValueError(f"physics_hz must be > 0, got {physics_hz}")
+        if robots < 1:
+            raise ValueError(f"robots must be >= 1, got {robots}")
         self.robot = robot
         self.scenario = scenario
         self.lidar = lidar
@@ -120,6 +155,7 @@ class PybulletWorld:
         self.rejected_commands = 0  # steps whose command held NaN / inf
         self.names: dict[int, str] = {}  # physics body id -> obstacle name
         self.client = self.sensor_client = -1
+        self.bodies = [_Body(i) for i in range(robots)]
         try:
             self.client = _connect(p.GUI if gui else p.DIRECT)
             self.sensor_client = _connect(p.DIRECT)
@@ -129,16 +165,20 @@ class PybulletWorld:
                 self._add_obstacle(shape, name)
             self._loops = [_Loop(d) for d in scenario.dynamic]
             self._movers = [self._add_obstacle(shape, name) for shape, name in _dynamic_shapes(scenario)]
-            self._add_robot()
+            for b in self.bodies:
+                self._add_robot(b)
         except BaseException:
             self.close()
             raise
         self._beam_origins, self._beam_dirs = beams_body(robot, lidar)
-        self._target = np.zeros(4)  # [rad] rate-limited steering targets
-        self._sent_steering: tuple[list[float], list[float]] | None = None  # last sent to pybullet
-        self._v_world = np.zeros(2)  # [m/s] world linear velocity at the last step
+        self._wheel_forces = [wheel_torque(self.robot)] * 4  # [N m]
         self._sensor_time = -1.0  # [s] time the sensor scene's movers were placed at
-        self._state = self.reset((0.0, 0.0, 0.0))
+        spread = 3.0 * (robot.footprint_length + robot.footprint_width)  # [m] apart until reset_all places them
+        self.reset_all([(spread * i, 0.0, 0.0) for i in range(robots)])
+
+    @property
+    def robots(self) -> int:
+        return len(self.bodies)
 
     # ---- building the world -------------------------------------------------------
     def _setup_physics(self) -> None:
@@ -180,24 +220,32 @@ class PybulletWorld:
                                       flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=s)
         return body, p.createMultiBody(0.0, mesh, -1, pos, orn, physicsClientId=s)
 
-    def _add_robot(self) -> None:
+    def _add_robot(self, b: _Body) -> None:
         c = self.client
-        self.body = p.loadURDF(str(urdf_file(self.robot)), [0.0, 0.0, chassis_height(self.robot)],
-                               physicsClientId=c)
-        index = {p.getJointInfo(self.body, j, physicsClientId=c)[1].decode(): j
-                 for j in range(p.getNumJoints(self.body, physicsClientId=c))}
-        self.steer_joints = [index[f"steer_{w}"] for w in WHEELS]
-        self.wheel_joints = [index[f"wheel_{w}"] for w in WHEELS]
-        self._all_joints = self.steer_joints + self.wheel_joints
-        self._wheel_forces = [wheel_torque(self.robot)] * 4  # [N m]
-        for link in [-1, *self.steer_joints]:
-            p.setCollisionFilterGroupMask(self.body, link, G_CHASSIS, MASKS[G_CHASSIS], physicsClientId=c)
-        for link in [-1, *self._all_joints]:
-            p.changeDynamics(self.body, link, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
-        for j in self.wheel_joints:
-            p.setCollisionFilterGroupMask(self.body, j, G_WHEEL, MASKS[G_WHEEL], physicsClientId=c)
-            p.changeDynamics(self.body, j, lateralFriction=FRICTION, rollingFriction=0.0,
+        b.body = p.loadURDF(str(urdf_file(self.robot)), [3.0 * b.index, 0.0, chassis_height(self.robot)],
+                            physicsClientId=c)
+        self.names[b.body] = f"robot_{b.index}"
+        index = {p.getJointInfo(b.body, j, physicsClientId=c)[1].decode(): j
+                 for j in range(p.getNumJoints(b.body, physicsClientId=c))}
+        b.steer_joints = [index[f"steer_{w}"] for w in WHEELS]
+        b.wheel_joints = [index[f"wheel_{w}"] for w in WHEELS]
+        # Chassis touch the floor, obstacles and (with several robots) each other.
+        mask = MASKS[G_CHASSIS] | (G_CHASSIS if len(self.bodies) > 1 else 0)
+        for link in [-1, *b.steer_joints]:
+            p.setCollisionFilterGroupMask(b.body, link, G_CHASSIS, mask, physicsClientId=c)
+        for link in [-1, *b.all_joints]:
+            p.changeDynamics(b.body, link, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
+        for j in b.wheel_joints:
+            p.setCollisionFilterGroupMask(b.body, j, G_WHEEL, MASKS[G_WHEEL], physicsClientId=c)
+            p.changeDynamics(b.body, j, lateralFriction=FRICTION, rollingFriction=0.0,
                              spinningFriction=SPIN_FRICTION, physicsClientId=c)
+        if len(self.bodies) > 1:  # the footprint the other robots' LiDARs see
+            half = (self.robot.footprint_length / 2, self.robot.footprint_width / 2, ROBOT_SENSOR_HEIGHT / 2)
+            verts, idx = _box_mesh(*half)
+            s = self.sensor_client
+            mesh = p.createCollisionShape(p.GEOM_MESH, vertices=verts, indices=idx,
+                                          flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=s)
+            b.sensor_body = p.createMultiBody(0.0, mesh, -1, [0.0, 0.0, -10.0], physicsClientId=s)
 
     # ---- dynamic obstacles --------------------------------------------------------
     def _place_movers(self, t: float, client: int, which: int) -> None:
@@ -214,50 +262,78 @@ class PybulletWorld:
     # ---- episode ------------------------------------------------------------------
     def reset(self, start: tuple[float, float, float]) -> RobotState:
         """Place the robot at (x [m], y [m], yaw [rad]) at rest, wheels straight, time 0."""
-        x, y, yaw = (float(v) for v in start)
-        if not all(math.isfinite(v) for v in (x, y, yaw)):
-            raise ValueError(f"start pose must be finite, got {start}")
+        self._single("reset")
+        return self.reset_all([start])[0]
+
+    def reset_all(self, starts) -> list[RobotState]:
+        """Place robot i at ``starts[i]`` (x [m], y [m], yaw [rad]) at rest, wheels straight, time 0."""
+        starts = [tuple(float(v) for v in s) for s in starts]
+        if len(starts) != len(self.bodies):
+            raise ValueError(f"{len(self.bodies)} robot(s) need as many start poses, got {len(starts)}")
+        for s in starts:
+            if len(s) != 3 or not all(math.isfinite(v) for v in s):
+                raise ValueError(f"start pose must be 3 finite numbers, got {s}")
         c = self.client
-        p.resetBasePositionAndOrientation(self.body, [x, y, chassis_height(self.robot)],
-                                          p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=c)
-        p.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0], physicsClientId=c)
-        for j in self._all_joints:
-            p.resetJointState(self.body, j, 0.0, 0.0, physicsClientId=c)
-        self._target = np.zeros(4)
-        self._sent_steering = None
-        self._command_steering(self._target, np.zeros(4))
-        self._command_wheels(np.zeros(4))
+        for b, (x, y, yaw) in zip(self.bodies, starts):
+            p.resetBasePositionAndOrientation(b.body, [x, y, chassis_height(self.robot)],
+                                              p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=c)
+            p.resetBaseVelocity(b.body, [0, 0, 0], [0, 0, 0], physicsClientId=c)
+            for j in b.all_joints:
+                p.resetJointState(b.body, j, 0.0, 0.0, physicsClientId=c)
+            b.target = np.zeros(4)
+            b.sent_steering = None
+            self._command_steering(b, b.target, np.zeros(4))
+            self._command_wheels(b, np.zeros(4))
+            b.v_world = np.zeros(2)
         self.time, self._ticks = 0.0, 0
+        self._sensor_time = -1.0
         self._place_movers(0.0, c, 0)
-        self._v_world = np.zeros(2)
-        self._state = self._read_state(0.0, np.zeros(2), None)
-        return self._state
+        for b in self.bodies:
+            b.state = self._read_state(b, 0.0, np.zeros(2), None)
+        return self.states
 
     def step(self, steer: np.ndarray, speed: np.ndarray, dt: float = 0.1) -> RobotState:
         """Apply wheel commands (steer (4,) [rad], rim speed (4,) [m/s]) for dt [s]."""
+        self._single("step")
+        return self.step_all(np.asarray(steer, dtype=float)[None], np.asarray(speed, dtype=float)[None], dt)[0]
+
+    def step_all(self, steer: np.ndarray, speed: np.ndarray, dt: float = 0.1) -> list[RobotState]:
+        """Apply every robot's wheel commands (steer, speed: (N, 4)) for dt [s], together."""
         if not math.isfinite(dt) or dt <= 0:
             raise ValueError(f"dt must be > 0, got {dt}")
-        steer_cmd, speed_cmd = self._sanitise(steer, speed)
+        steer, speed = np.asarray(steer, dtype=float), np.asarray(speed, dtype=float)
+        if steer.shape != (len(self.bodies), 4) or speed.shape != (len(self.bodies), 4):
+            raise ValueError(f"steer and speed must be ({len(self.bodies)}, 4), got {steer.shape} and {speed.shape}")
+        cmds = [self._sanitise(b, d, s) for b, d, s in zip(self.bodies, steer, speed)]
         n = max(1, int(round(dt * self.physics_hz)))
         h = 1.0 / self.physics_hz
         max_delta = self.robot.steer_rate * h  # [rad] per substep
-        v_before = self._v_world.copy()
-        collision: str | None = None
-        self._command_wheels(speed_cmd)
+        v_before = [b.v_world.copy() for b in self.bodies]
+        collision: list[str | None] = [None] * len(self.bodies)
+        for b, (_, speed_cmd) in zip(self.bodies, cmds):
+            self._command_wheels(b, speed_cmd)
         for _ in range(n):
-            delta = np.clip(steer_cmd - self._target, -max_delta, max_delta)
-            self._target = self._target + delta
-            self._command_steering(self._target, delta / h)
+            for b, (steer_cmd, _) in zip(self.bodies, cmds):
+                delta = np.clip(steer_cmd - b.target, -max_delta, max_delta)
+                b.target = b.target + delta
+                self._command_steering(b, b.target, delta / h)
             self._ticks += 1
             self.time = self._ticks / self.physics_hz
             self._place_movers(self.time, self.client, 0)
             p.stepSimulation(physicsClientId=self.client)
-            if collision is None:
-                collision = self._contact_name()
-        self._state = self._read_state(n * h, v_before, collision)
-        return self._state
+            for i, b in enumerate(self.bodies):
+                if collision[i] is None:
+                    collision[i] = self._contact_name(b)
+        for b, v0, hit in zip(self.bodies, v_before, collision):
+            b.state = self._read_state(b, n * h, v0, hit)
+        return self.states
 
-    def _sanitise(self, steer: np.ndarray, speed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _single(self, what: str) -> None:
+        if len(self.bodies) != 1:
+            raise ValueError(f"{what}() drives a one-robot world; this one has {len(self.bodies)}: "
+                             f"use {what}_all()")
+
+    def _sanitise(self, b: _Body, steer: np.ndarray, speed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Commands reaching pybullet: non-finite angles keep the current target, speeds 0."""
         d = np.asarray(steer, dtype=float).reshape(-1)
         s = np.asarray(speed, dtype=float).reshape(-1)
@@ -266,64 +342,83 @@ class PybulletWorld:
         bad_d, bad_s = ~np.isfinite(d), ~np.isfinite(s)
         if bad_d.any() or bad_s.any():
             self.rejected_commands += 1
-        d = np.where(bad_d, self._target, d)
+        d = np.where(bad_d, b.target, d)
         s = np.where(bad_s, 0.0, s)
         lim, vmax = self.robot.steer_range, self.robot.wheel_speed_max
         return np.clip(d, -lim, lim), np.clip(s, -vmax, vmax)
 
-    def _command_steering(self, target: np.ndarray, rate: np.ndarray) -> None:
+    def _command_steering(self, b: _Body, target: np.ndarray, rate: np.ndarray) -> None:
         """Steering position targets [rad] with feed-forward rates [rad/s] (sent when changed)."""
         key = (target.tolist(), rate.tolist())
-        if key == self._sent_steering:
+        if key == b.sent_steering:
             return
-        self._sent_steering = key
+        b.sent_steering = key
         c = self.client
-        for j, d, w in zip(self.steer_joints, *key):
-            p.setJointMotorControl2(self.body, j, p.POSITION_CONTROL, targetPosition=d, targetVelocity=w,
+        for j, d, w in zip(b.steer_joints, *key):
+            p.setJointMotorControl2(b.body, j, p.POSITION_CONTROL, targetPosition=d, targetVelocity=w,
                                     force=STEER_TORQUE, positionGain=STEER_KP, velocityGain=STEER_KD,
                                     maxVelocity=1.5 * self.robot.steer_rate, physicsClientId=c)
 
-    def _command_wheels(self, speed: np.ndarray) -> None:
+    def _command_wheels(self, b: _Body, speed: np.ndarray) -> None:
         """Wheel rim speeds [m/s] -> joint velocity targets s / r_w [rad/s], torque-limited."""
-        p.setJointMotorControlArray(self.body, self.wheel_joints, p.VELOCITY_CONTROL,
+        p.setJointMotorControlArray(b.body, b.wheel_joints, p.VELOCITY_CONTROL,
                                     targetVelocities=(speed / self.robot.wheel_radius).tolist(),
                                     forces=self._wheel_forces, physicsClientId=self.client)
 
-    def _contact_name(self) -> str | None:
-        """Name of the first non-floor body touching the robot, if any."""
-        for cp in p.getContactPoints(bodyA=self.body, physicsClientId=self.client):
-            if cp[2] != self.floor:
+    def _contact_name(self, b: _Body) -> str | None:
+        """Name of the first non-floor body touching robot ``b``, if any."""
+        for cp in p.getContactPoints(bodyA=b.body, physicsClientId=self.client):
+            if cp[2] != self.floor and cp[2] != b.body:
                 return self.names.get(cp[2], f"body_{cp[2]}")
         return None
 
-    def _read_state(self, dt: float, v_before: np.ndarray, collision: str | None) -> RobotState:
+    def _read_state(self, b: _Body, dt: float, v_before: np.ndarray, collision: str | None) -> RobotState:
         c = self.client
-        pos, quat = p.getBasePositionAndOrientation(self.body, physicsClientId=c)
-        lin, ang = p.getBaseVelocity(self.body, physicsClientId=c)
+        pos, quat = p.getBasePositionAndOrientation(b.body, physicsClientId=c)
+        lin, ang = p.getBaseVelocity(b.body, physicsClientId=c)
         yaw = _yaw(quat)
         v_w = np.array(lin[:2])
         a_w = (v_w - v_before) / dt if dt > 0 else np.zeros(2)
         vx, vy = _to_body(v_w, yaw)
         ax, ay = _to_body(a_w, yaw)
-        joints = p.getJointStates(self.body, self._all_joints, physicsClientId=c)
+        joints = p.getJointStates(b.body, b.all_joints, physicsClientId=c)
         steer = np.array([js[0] for js in joints[:4]])
         speed = np.array([js[1] for js in joints[4:]]) * self.robot.wheel_radius
-        self._v_world = v_w
+        b.v_world = v_w
+        b.pose = (pos[0], pos[1], yaw)
         return RobotState(pos[0], pos[1], yaw, vx, vy, ang[2], ax, ay, steer, speed,
                           kinematics.drag(self.robot, steer, speed), collision)
 
     # ---- sensors ------------------------------------------------------------------
     @property
     def state(self) -> RobotState:
-        """The state reported by the last :meth:`reset` or :meth:`step`."""
-        return self._state
+        """The state of the one robot reported by the last :meth:`reset` or :meth:`step`."""
+        self._single("state")
+        return self.bodies[0].state
 
-    def scan_ranges(self) -> np.ndarray:
-        """Ranges [m] of all 2 B beams, in :func:`lidar.beams_body` order."""
+    @property
+    def states(self) -> list[RobotState]:
+        """Every robot's state from the last reset or step."""
+        return [b.state for b in self.bodies]
+
+    def _place_sensor_scene(self, scanning: _Body) -> None:
+        """Movers at the current time; the other robots' footprints at their poses, ours out of the way."""
         if self._sensor_time != self.time:
             self._place_movers(self.time, self.sensor_client, 1)
             self._sensor_time = self.time
-        s = self._state
+        if len(self.bodies) == 1:
+            return
+        for b in self.bodies:
+            x, y, yaw = b.pose
+            z = -10.0 if b is scanning else ROBOT_SENSOR_HEIGHT / 2
+            p.resetBasePositionAndOrientation(b.sensor_body, [x, y, z], [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)],
+                                              physicsClientId=self.sensor_client)
+
+    def scan_ranges(self, robot: int = 0) -> np.ndarray:
+        """Ranges [m] of all 2 B beams of robot ``robot``, in :func:`lidar.beams_body` order."""
+        b = self.bodies[robot]
+        self._place_sensor_scene(b)
+        s = b.state
         cy, sy = math.cos(s.yaw), math.sin(s.yaw)
         rot = np.array([[cy, -sy], [sy, cy]])
         n = len(self._beam_dirs)
@@ -339,9 +434,9 @@ class PybulletWorld:
             r = r + self.rng.normal(0.0, self.lidar.noise_std, n)
         return np.clip(r, 0.0, self.lidar.max_range)
 
-    def imu(self) -> np.ndarray:
-        """(ax [m/s^2], ay [m/s^2], wz [rad/s]) in the body frame, with Gaussian noise."""
-        s = self._state
+    def imu(self, robot: int = 0) -> np.ndarray:
+        """(ax [m/s^2], ay [m/s^2], wz [rad/s]) of robot ``robot`` in its body frame, with Gaussian noise."""
+        s = self.bodies[robot].state
         clean = np.array([s.ax, s.ay, s.wz])
         return clean + self.rng.normal(0.0, self.imu_noise, 3) if self.imu_noise > 0 else clean
 
