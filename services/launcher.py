@@ -431,6 +431,7 @@ class GoalRun:
         self._lock = threading.Lock()
         self.progress: msgs.Progress | None = None
         self.taken = False  # the planner reports this goal
+        self.resent = 0  # times the goal went out again (the planner restarted)
         self.collision: str | None = None
         self.travelled = 0.0  # [m] while the goal is taken
         self.planned: float | None = None  # [m] the first path's length
@@ -445,6 +446,9 @@ class GoalRun:
             self.drops.drop(exc)
             return
         with self._lock:
+            if p.goal_id == 0 and self.taken:  # a restarted planner holds no goal: send ours again
+                self.taken = False
+                self.resent += 1
             if p.goal_id == self.goal_id and p.state != "idle":
                 self.taken = True
                 if self.planned is None and p.state == "active" and p.remaining > 0:

@@ -85,6 +85,10 @@ def test_goal_run_outcome_and_summary_parts():
         run.on_mode(Sample(msgs.ModeMsg(1.0, mode, {"SM": 0.0, "OM": 1.0, "LM": 0.0, "RM": 0.0})))
     assert run.outcome() is None and run.travelled == pytest.approx(5.0) and run.planned == 4.0
     assert run.modes_text() == "OM 75% SM 25%"
+    run.on_progress(Sample(msgs.Progress(1.0, 0, "idle", 0.0, 0.0, 0, "")))  # a restarted planner: no goal
+    assert not run.taken and run.resent == 1  # so the launcher sends it again
+    run.on_progress(Sample(msgs.Progress(1.0, 1, "active", 3.0, 3.0, 0, "")))
+    assert run.taken and run.planned == 4.0  # the first plan stays the reference
     run.on_progress(Sample(msgs.Progress(1.0, 1, "reached", 0.0, 0.1, 0, "within 0.10 m")))
     assert run.outcome() == ("reached", "within 0.10 m")
     run.on_collision(Sample(msgs.Collision(1.0, "pillar_0")))
@@ -121,8 +125,19 @@ def test_up_then_down_stops_every_process(processes, tmp_path):
     assert "all 4 services up" in log and "stopped 4 services" in log
 
 
+# Kill -9 -> zero wheel speed in the sim: the chain of deadlines the kill trips, then the
+# wheels brake (at rate 4 that takes < 0.15 s) + bus latency.
+WAYPOINT_TIMEOUT = 0.5  # [s] the policy's default
+STOP_WITHIN = {
+    "policy": DEADLINE + 0.45,  # no cmd_vel: the fuzzy watchdog
+    "fuzzy.0": DEADLINE + 0.45,  # no wheel_cmd: the sim's watchdog
+    "planner": WAYPOINT_TIMEOUT + DEADLINE + 0.45,  # no waypoint: the policy idles, then the fuzzy watchdog
+}
+
+
 @pytest.mark.slow
-def test_up_task_survives_a_killed_policy_and_exits_0_on_arrival(processes, tmp_path):
+@pytest.mark.parametrize("victim", sorted(STOP_WITHIN))
+def test_up_task_survives_a_killed_service_and_exits_0_on_arrival(processes, tmp_path, victim):
     from services.common.bus import open_session
 
     port = free_loopback_port()
@@ -160,22 +175,24 @@ def test_up_task_survives_a_killed_policy_and_exits_0_on_arrival(processes, tmp_
         pids = children(run_dir)
         processes.extra_groups += list(pids.values())
         t_kill = time.monotonic()
-        os.kill(pids["policy"], signal.SIGKILL)
+        os.kill(pids[victim], signal.SIGKILL)
         t_stop = wait_for(lambda: speed_since(t_kill, lambda s: s < 0.02), 5.0, "the wheels to stop")
         stopped_after = t_stop - t_kill
-        # The fuzzy watchdog's deadline, then the wheels brake (at rate 4 that takes < 0.15 s) + bus latency.
-        assert stopped_after < DEADLINE + 0.45, f"the wheels stopped {stopped_after:.2f} s after the kill"
-        new = wait_for(lambda: (p := children(run_dir).get("policy")) not in (None, pids["policy"]) and p,
-                       10.0, "the launcher to restart the policy")
+        assert stopped_after < STOP_WITHIN[victim], f"the wheels stopped {stopped_after:.2f} s after the kill"
+        new = wait_for(lambda: (p := children(run_dir).get(victim)) not in (None, pids[victim]) and p,
+                       10.0, f"the launcher to restart {victim}")
         processes.extra_groups.append(new)
         t_resume = wait_for(lambda: speed_since(t_stop, lambda s: s > 0.1), 20.0, "robot 0 to resume")
+        others = {n: pid for n, pid in children(run_dir).items() if n != victim}
+        assert others == {n: pid for n, pid in pids.items() if n != victim}, "a service that was not killed restarted"
         rc = up.wait(60)
         out = processes.log(up)
         assert rc == 0, out[-3000:]
         summary = [line for line in out.splitlines() if line.startswith("REACHED")]
         assert summary and "restarts 1" in summary[0] and "travelled" in summary[0] and "modes" in summary[0]
-        assert "policy exited (signal SIGKILL)" in out
-        print(f"wheels stopped {stopped_after:.2f} s after the kill, resumed {t_resume - t_stop:.2f} s later; "
+        assert f"{victim} exited (signal SIGKILL)" in out
+        assert out.count("exited (signal") == 1, out[-3000:]
+        print(f"{victim}: wheels stopped {stopped_after:.2f} s after the kill, resumed {t_resume - t_stop:.2f} s later; "
               f"{summary[0]}")
         assert not any(_alive(pid) for pid in [*pids.values(), new])
         handles.clear()
