@@ -189,17 +189,19 @@ class PlannerNode:
             self.drops.drop(exc)
             (log.warning if first else log.debug)("dropped a %s message: %s", topic, exc)
             return None
-        self.counters.add(f"received.{topic}")
-        if isinstance(msg, Reset):
-            self._reset(msg)
+        if isinstance(msg, Reset):  # counted once: received, or dropped (an unknown scenario)
+            if self._reset(msg):
+                self.counters.add("received.reset")
             return msg
         if isinstance(msg, Obstacles):
+            self.counters.add("received.obstacles")
             self._movers(msg)
             return msg
         r = self.robots.get(robot_id)
         if r is None:
             self.drops.drop("robot")
             return None
+        self.counters.add(f"received.{topic}")
         if isinstance(msg, Odom):
             r.odom, r.odom_received = msg, received
         elif isinstance(msg, Goal):
@@ -230,17 +232,18 @@ class PlannerNode:
         r.path = r.follower = r.arc = None
         r.replan_reason = ""
 
-    def _reset(self, msg: Reset) -> None:
+    def _reset(self, msg: Reset) -> bool:
+        """Apply a reset; False if it names a scenario that cannot be loaded (dropped)."""
         if msg.id == self.reset_id:
             self.counters.add("duplicate.reset")
-            return
+            return True
         if msg.scenario != self.scenario_name:
             try:
                 scenario = load_scenario(msg.scenario)
             except ConfigError as exc:
                 self.drops.drop("scenario")
                 log.warning("reset %d ignored: %s", msg.id, exc)
-                return
+                return False
             self.scenario, self.scenario_name = scenario, msg.scenario
             self.planner = self._make_planner(scenario)
         self.reset_id = msg.id
@@ -251,6 +254,7 @@ class PlannerNode:
             self._idle(r, "reset")
         self.movers = np.zeros((0, 3))
         log.info("reset %d: scenario %s, %d robot(s)", msg.id, self.scenario_name, msg.robots)
+        return True
 
     def _movers(self, msg: Obstacles) -> None:
         """Obstacles the scenario's static map does not hold: circles (x, y, r) [m]."""

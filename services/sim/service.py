@@ -268,6 +268,7 @@ class SimNode:
             try:
                 reset = msgs.decode(Reset, payload)
                 if reset.id == self.reset_id:
+                    self.counters.add("received.reset")
                     self.counters.add("duplicate.reset")
                     return reset
                 self.apply_reset(reset)
