@@ -5,14 +5,13 @@ the bus is reached in S1, garbage on every subscribed key is survived and counte
 from __future__ import annotations
 
 import math
-import threading
 import time
 from pathlib import Path
 
 import msgpack
 import numpy as np
 import pytest
-from conftest import Processes, free_loopback_port, wait_for
+from conftest import Bus, Processes, free_loopback_port, wait_for
 
 from services.common import msgs
 from services.common.msgs import (
@@ -337,47 +336,6 @@ def test_policy_proposed_batches_robots_and_builds_the_state(random_policy):
 
 # ---- the real processes on a loopback router --------------------------------------------
 RATE = 4.0  # sim speed: 4 x real time
-
-
-class Bus:
-    """The test's client session: newest message per key, and everything of some keys."""
-
-    def __init__(self, session):
-        self.session = session
-        self._lock = threading.Lock()
-        self.latest: dict[str, msgs.Message] = {}
-        self.history: dict[str, list[tuple[float, msgs.Message]]] = {}
-        self._handles = []
-        self._pubs: dict[str, object] = {}
-
-    def watch(self, k: str, cls: type) -> None:
-        def cb(sample, k=k, cls=cls):
-            msg = msgs.decode(cls, sample.payload.to_bytes())
-            with self._lock:
-                self.latest[k] = msg
-                self.history.setdefault(k, []).append((time.monotonic(), msg))
-        self._handles.append(self.session.declare_subscriber(k, cb))
-
-    def get(self, k: str):
-        with self._lock:
-            return self.latest.get(k)
-
-    def since(self, k: str, t0: float) -> list:
-        with self._lock:
-            return [m for t, m in self.history.get(k, []) if t > t0]
-
-    def put(self, k: str, payload: bytes | msgs.Message) -> None:
-        pub = self._pubs.get(k) or self._pubs.setdefault(k, self.session.declare_publisher(k))
-        pub.put(payload if isinstance(payload, bytes) else encode(payload))
-
-    def status(self, service: str, robot: str = "0") -> Status:
-        replies = [r.ok for r in self.session.get(msgs.status_key(robot, service), timeout=2.0) if r.ok]
-        assert len(replies) == 1, f"{service}: {len(replies)} status replies"
-        return msgs.decode(Status, replies[0].payload.to_bytes())
-
-    def alive(self) -> set[str]:
-        replies = self.session.liveliness().get(f"{msgs.PREFIX}/alive/**", timeout=1.0)
-        return {"/".join(str(r.ok.key_expr).split("/")[2:]) for r in replies if r.ok is not None}
 
 
 SERVICES = ("sim", "fuzzy", "planner", "policy")
