@@ -145,10 +145,11 @@ def test_remote_endpoints_need_an_explicit_opt_in():
     assert _json.loads(cfg.get_json("scouting/gossip/enabled")) is False
 
 
-def test_the_remote_example_config_parses():
+def test_the_remote_example_configs_parse():
     from pathlib import Path
 
     from services.common.bus import zenoh_config
 
-    path = Path(__file__).parents[1] / "configs" / "zenoh-remote.json5"
-    zenoh_config(config_file=path, allow_remote=True)  # valid for zenoh; no session is opened
+    for name in ("zenoh-remote.json5", "zenoh-operator.json5"):
+        path = Path(__file__).parents[1] / "configs" / name
+        zenoh_config(config_file=path, allow_remote=True)  # valid for zenoh; no session is opened
