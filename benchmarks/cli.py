@@ -11,6 +11,7 @@ PARTS = {
     "sim": "benchmarks.bench_sim",
     "policy": "benchmarks.bench_policy",
     "loop": "benchmarks.bench_loop",
+    "load": "benchmarks.bench_load",
 }
 
 
