@@ -2,7 +2,8 @@
 (uvicorn on a free port) on a real Zenoh router on a free loopback port, with a test
 session that publishes valid sim-side messages and listens to what the API publishes.
 
-Ends with a schemathesis run against the served OpenAPI spec: no 5xx for any input.
+Ends with schemathesis runs against the served OpenAPI spec: no 5xx for any input with
+the token, and without it no request changes any state.
 """
 
 from __future__ import annotations
@@ -318,28 +319,71 @@ def test_reset_publishes_and_switches_the_scenario(client, stack):
 
 
 # ---- schemathesis ------------------------------------------------------------------------
-def test_openapi_fuzz_never_gets_a_server_error(stack):
-    """Every operation of the served spec, valid and invalid inputs: never a 5xx."""
-    schemathesis = pytest.importorskip("schemathesis", reason="schemathesis is not installed (pip install '.[test]')")
+def _schemathesis_calls(api: str, headers: dict[str, str], examples: int = 8) -> list[tuple[str, int]]:
+    """Every operation of the served spec with valid and invalid inputs; (method, status) of each call."""
+    import schemathesis
     from hypothesis import given
     from schemathesis.checks import not_a_server_error
     from schemathesis.generation import GenerationMode
 
-    schema = schemathesis.openapi.from_url(stack[0] + "/openapi.json")
+    schema = schemathesis.openapi.from_url(api + "/openapi.json")
     operations = [result.ok() for result in schema.get_all_operations()]
     assert len(operations) >= 12
-    calls = []
+    calls: list[tuple[str, int]] = []
     for operation in operations:
         for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
             @given(case=operation.as_strategy(generation_mode=mode))
-            @settings(max_examples=8, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+            @settings(max_examples=examples, deadline=None, database=None, suppress_health_check=list(HealthCheck))
             def check(case):
-                response = case.call_and_validate(headers=AUTH, checks=[not_a_server_error], timeout=5)
-                calls.append(response.status_code)
+                case.headers = {k: v for k, v in (case.headers or {}).items() if k.lower() != "authorization"}
+                response = case.call_and_validate(headers=headers, checks=[not_a_server_error], timeout=5)
+                calls.append((case.method.upper(), response.status_code))
 
             check()
-    print("schemathesis:", len(operations), "operations,", len(calls), "calls, statuses", sorted(set(calls)))
-    assert calls and max(calls) < 500
+    return calls
+
+
+def test_openapi_fuzz_never_gets_a_server_error(stack):
+    """Every operation of the served spec, valid and invalid inputs, with the token: never a 5xx."""
+    pytest.importorskip("schemathesis", reason="schemathesis is not installed (pip install '.[test]')")
+    calls = _schemathesis_calls(stack[0], AUTH)
+    print("schemathesis:", len(calls), "calls, statuses", sorted({c for _, c in calls}))
+    assert calls and max(c for _, c in calls) < 500
+
+
+def test_openapi_fuzz_without_the_token_changes_nothing(client, stack):
+    """The same run with no token: every mutating call is refused (401, or 4xx for a malformed
+    request) and no state changes."""
+    pytest.importorskip("schemathesis", reason="schemathesis is not installed (pip install '.[test]')")
+    _, _, rec = stack
+    commands = ("goal", "teleop", "control", "estop", "cancel", "reset")
+
+    def published() -> set[str]:
+        """What the dashboard put on the command keys, stamps aside (it repeats a held e-stop or teleop)."""
+        with rec.lock:
+            out = set()
+            for k, m in rec.items:
+                if k.rsplit("/", 1)[-1] in commands:
+                    wire = {f: v for f, v in m.to_wire().items() if f != "stamp"}
+                    out.add(f"{k} {sorted(wire.items())!r}")
+            return out
+
+    def state() -> tuple:
+        return ([client.get(f"/robots/{r}").json()["operator"] for r in ("0", "1")],
+                client.get("/health").json()["scenario"])
+
+    before = state()
+    rec.clear()
+    time.sleep(1.0)
+    baseline = published()  # the repeats of whatever is held now
+    rec.clear()
+    calls = _schemathesis_calls(stack[0], {}, examples=5)
+    mutating = [c for m, c in calls if m in ("POST", "PUT", "PATCH", "DELETE")]
+    assert mutating and all(400 <= c < 500 for c in mutating), sorted(set(mutating))  # refused, never 2xx
+    assert mutating.count(401) > len(mutating) // 2
+    time.sleep(0.3)
+    assert published() <= baseline, published() - baseline  # no new command reached the bus
+    assert state() == before
 
 
 def test_token_is_generated_once_saved_private_and_reused(tmp_path):
