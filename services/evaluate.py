@@ -121,8 +121,14 @@ def _make_world(backend: str, robot: RobotConfig, scn: Scenario, lidar: LidarCon
 
 
 def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = EvalConfig(), seed: int = 0,
-              robot: RobotConfig | None = None, planner_cache: dict | None = None) -> Trial:
-    """Drive one task end to end and measure it."""
+              robot: RobotConfig | None = None, planner_cache: dict | None = None,
+              record: list | None = None, label=None) -> Trial:
+    """Drive one task end to end and measure it.
+
+    ``record`` collects (state, action) per control step, or (state, action, label's
+    action over the limits) when a second local planner ``label`` is given (it sees
+    the same context but does not drive: DAgger's expert).
+    """
     from services.planner.astar import GlobalPlanner
 
     robot = robot or default_robot()
@@ -134,6 +140,8 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
     follower = WaypointFollower(path, lookahead=cfg.lookahead)
     local, action_mode = make_method(method, robot, cfg)
     local.reset()
+    if label is not None:
+        label.reset()
     mapper = WheelMapper(robot, action_mode, 1)
     mapper.reset(np.array([0]))
     origins, dirs = beams_body(robot, lidar)
@@ -157,6 +165,11 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
             ctx = LocalContext(to_body(state.pose, local_goal[None])[0], state.twist, points, obs, task_cfg.dt)
             out = np.asarray(local.act(ctx), dtype=float)
             action = out if isinstance(local, PolicyPlanner) else out / robot.limits
+            if record is not None:
+                if label is None:
+                    record.append((obs, action))
+                else:
+                    record.append((obs, action, np.asarray(label.act(ctx), dtype=float) / robot.limits))
             steer, speed = mapper(action[None], task_cfg.dt, state.steer[None])
             prev_xy = np.array([state.x, state.y])
             state = world.step(steer[0], speed[0], task_cfg.dt)

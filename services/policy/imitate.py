@@ -1,0 +1,158 @@
+"""Behaviour cloning of the DWA baseline into the SAC actor: an initialisation for SAC.
+
+SAC from scratch on this 2-core machine plateaus far below the target (see the README):
+its warm-up demonstrator drives straight at the goal and knows nothing about obstacles.
+DWA does (80-94 % success on S1/S2 in the closed loop), so its decisions are a better
+start. Data: DWA drives A*-waypoint routes on procedural layouts (never S1-S3), through
+the same loop as the evaluation (:func:`services.evaluate.run_trial`, fast backend),
+and every control step yields the policy's 41-value state s and DWA's twist over the
+limits a in [-1, 1]^3. The actor is fitted by
+
+    min_theta  E_(s, a) |tanh(m_theta(s)) - a|^2
+
+(the deterministic action of the deployed policy), with the log-std left as it starts.
+DAgger rounds (``--dagger``) then let the cloned policy drive, label the states it
+visits with DWA's action for them, and refit on everything, which fixes the drift of a
+pure clone into states the expert never visits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+TRAIN_NOTE = "random procedural layouts only (S1, S2, S3 are held out for evaluation)"
+
+
+@dataclass(frozen=True)
+class ImitateConfig:
+    episodes: int = 120  # DWA routes to record
+    dagger: int = 1  # DAgger rounds after the first fit
+    dagger_episodes: int = 60  # routes the cloned policy drives per round
+    dist_min: float = 3.0  # [m] straight-line start-goal distance of a route
+    dist_max: float = 12.0
+    lookahead: float = 2.0  # [m] the evaluation's local goal distance along the A* path
+    steps: int = 6000  # gradient steps per fit
+    batch: int = 256
+    lr: float = 3e-4
+    hidden: int = 512
+    seed: int = 0
+    threads: int = 1
+
+
+def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=None) -> tuple[np.ndarray, np.ndarray,
+                                                                                             float]:
+    """States and DWA actions of ``episodes`` routes; ``policy`` drives if given (DAgger), DWA labels."""
+    from services.common.robot import default_robot
+    from services.evaluate import EvalConfig, make_method, run_trial
+    from services.sim.layouts import random_layout
+
+    robot = default_robot()
+    ecfg = EvalConfig(backend="fast", lookahead=cfg.lookahead)
+    obs, act, ok = [], [], 0
+    for _ in range(episodes):
+        scn = random_layout(rng, robot, n_tasks=1, dist_range=(cfg.dist_min, cfg.dist_max))
+        record: list = []
+        if policy is None:
+            trial = run_trial(scn, 0, "dwa", ecfg, seed=int(rng.integers(2**31)), robot=robot, record=record)
+            pairs = record
+        else:  # the clone drives; DWA says what it would have done in each visited state
+            trial = run_trial(scn, 0, "proposed", _with_policy(ecfg, policy), seed=int(rng.integers(2**31)),
+                              robot=robot, record=record, label=make_method("dwa", robot, ecfg)[0])
+            pairs = [(o, lab) for o, _, lab in record]
+        ok += trial.success
+        for o, a in pairs:
+            obs.append(o)
+            act.append(np.clip(a, -1.0, 1.0))
+    return np.asarray(obs, np.float32), np.asarray(act, np.float32), ok / max(episodes, 1)
+
+
+def _with_policy(ecfg, policy):
+    from dataclasses import replace
+
+    return replace(ecfg, policy=str(policy))
+
+
+def fit(actor, obs: np.ndarray, act: np.ndarray, cfg: ImitateConfig, gen) -> float:
+    """``cfg.steps`` Adam steps of the BC loss on minibatches; the final loss."""
+    import torch
+
+    o, a = torch.as_tensor(obs), torch.as_tensor(act)
+    opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
+    loss = torch.tensor(0.0)
+    for _ in range(cfg.steps):
+        idx = torch.randint(0, len(o), (cfg.batch,), generator=gen)
+        loss = ((torch.tanh(actor(o[idx])[0]) - a[idx]) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    return float(loss.detach())
+
+
+def run(cfg: ImitateConfig, out: Path, progress: bool = True) -> dict:
+    import torch
+
+    from services.policy.networks import Actor, Policy
+    from services.sim.observation import OBS_DIM
+
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    log = []
+    obs, act, sr = collect(cfg, cfg.episodes, rng)
+    log.append({"round": 0, "driver": "dwa", "episodes": cfg.episodes, "samples": len(obs), "success": sr})
+    _say(progress, f"DWA: {cfg.episodes} routes, {len(obs)} samples, success {100 * sr:.0f} %")
+    actor = Actor(OBS_DIM, 3, cfg.hidden)
+    meta = {"obs_dim": OBS_DIM, "act_dim": 3, "hidden": cfg.hidden, "action_mode": "hierarchical",
+            "trained_by": "behaviour cloning of DWA + DAgger (services/policy/imitate.py)"}
+    loss = fit(actor, obs, act, cfg, gen)
+    _say(progress, f"fit 0: loss {loss:.4f}")
+    for k in range(1, cfg.dagger + 1):
+        Policy(actor, meta).save(out)
+        o2, a2, sr = collect(cfg, cfg.dagger_episodes, rng, policy=out)
+        obs, act = np.concatenate([obs, o2]), np.concatenate([act, a2])
+        log.append({"round": k, "driver": "clone", "episodes": cfg.dagger_episodes, "samples": len(o2),
+                    "success": sr})
+        _say(progress, f"DAgger {k}: the clone reached {100 * sr:.0f} % of {cfg.dagger_episodes} routes; "
+                       f"{len(obs)} samples")
+        loss = fit(actor, obs, act, cfg, gen)
+        _say(progress, f"fit {k}: loss {loss:.4f}")
+    Policy(actor, {**meta, "samples": int(len(obs))}).save(out)
+    summary = {"config": asdict(cfg), "rounds": log, "final_loss": loss, "wall_s": time.monotonic() - t0,
+               "train_scenarios": TRAIN_NOTE}
+    (out / "imitate.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _say(enabled: bool, text: str) -> None:
+    if enabled:
+        print(text, flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    d = ImitateConfig()
+    p = argparse.ArgumentParser(prog="python -m services.policy.imitate", description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True, help="policy directory to write")
+    p.add_argument("--episodes", type=int, default=d.episodes)
+    p.add_argument("--dagger", type=int, default=d.dagger)
+    p.add_argument("--dagger-episodes", type=int, default=d.dagger_episodes)
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--seed", type=int, default=d.seed)
+    a = p.parse_args(argv)
+    cfg = ImitateConfig(episodes=a.episodes, dagger=a.dagger, dagger_episodes=a.dagger_episodes, steps=a.steps,
+                        seed=a.seed)
+    run(cfg, Path(a.out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

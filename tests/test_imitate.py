@@ -1,0 +1,31 @@
+"""Behaviour cloning of DWA (services/policy/imitate.py): real DWA routes, a fit that learns."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from services.policy.imitate import ImitateConfig, collect, fit
+from services.policy.networks import Actor
+from services.sim.observation import OBS_DIM
+
+
+def test_dwa_routes_give_states_and_actions_in_range():
+    obs, act, success = collect(ImitateConfig(), 2, np.random.default_rng(3))
+    assert obs.shape[1] == OBS_DIM and act.shape == (len(obs), 3) and len(obs) > 50
+    assert np.all(np.abs(act) <= 1.0) and act[:, 0].std() > 0.05  # DWA varies its twist
+    assert 0.0 <= success <= 1.0
+
+
+def test_the_clone_fits_dwa_far_better_than_an_untrained_actor():
+    obs, act, _ = collect(ImitateConfig(), 3, np.random.default_rng(4))
+    torch.manual_seed(0)
+    actor = Actor(OBS_DIM, 3, 64)
+
+    def error() -> float:
+        with torch.no_grad():
+            return float(((torch.tanh(actor(torch.as_tensor(obs))[0]) - torch.as_tensor(act)) ** 2).mean())
+
+    before = error()
+    fit(actor, obs, act, ImitateConfig(steps=600, batch=128, lr=1e-3), torch.Generator().manual_seed(0))
+    assert error() < 0.3 * before
