@@ -8,7 +8,7 @@ Scene (names are paths, as in viser's examples):
 - ``/robots/<id>``: the body at its pose; ``/robots/<id>/wheel_<fl|fr|rl|rr>`` at its
   real steering angle (``wheel_state``, else ``wheel_cmd``), coloured by rim speed, with
   an arrow along its rolling direction (green forward, red reverse, length ~ speed);
-  ``/robots/<id>/lidar``: scan hits; ``/robots/<id>/label``: id and mode.
+  ``/lidar/<id>``: scan hits (world frame, at the scan's pose); ``/robots/<id>/label``: id and mode.
 - ``/trails/<id>``: the path driven, coloured by the mode at each point, fading with
   age; ``/paths/<id>``: the planned path; ``/waypoints/<id>``; ``/goals/<id>``.
 
@@ -73,10 +73,17 @@ def floor_hit(origin, direction) -> tuple[float, float] | None:
 LIDAR_Z = 0.45  # [m] height the LiDAR hit points are drawn at
 
 
-def lidar_points(points: msgs.ScanPoints) -> np.ndarray:
-    """The LiDAR hit points (N, 3) [m] in the body frame, at :data:`LIDAR_Z`."""
-    xy = np.asarray(points.points, dtype=np.float32).reshape(-1, 2)
-    return np.concatenate([xy, np.full((len(xy), 1), LIDAR_Z, np.float32)], axis=1)
+def lidar_points(points: msgs.ScanPoints, pose: msgs.Odom) -> np.ndarray:
+    """The LiDAR hit points (N, 3) [m] in the world frame, at :data:`LIDAR_Z`.
+
+    p_w = R(yaw) p_b + (x, y) with the pose the scan was taken at (the odometry nearest
+    to its stamp): drawn in the robot's frame instead, old hits would swing with every
+    turn until the next scan arrives.
+    """
+    xy = np.asarray(points.points, dtype=np.float64).reshape(-1, 2)
+    c, s = math.cos(pose.yaw), math.sin(pose.yaw)
+    world = xy @ np.array([[c, s], [-s, c]]) + (pose.x, pose.y)
+    return np.concatenate([world, np.full((len(xy), 1), LIDAR_Z)], axis=1).astype(np.float32)
 
 
 def speed_color(speed: float, vmax: float) -> tuple[int, int, int]:
@@ -379,7 +386,7 @@ class DashboardApp:
         scene = self.server.scene
         sc = self.control.scenario
         self._scenario = sc
-        for name in ("/world", "/robots", "/trails", "/paths", "/waypoints", "/goals"):
+        for name in ("/world", "/robots", "/lidar", "/trails", "/paths", "/waypoints", "/goals"):
             scene.remove_by_name(name)
         self._nodes.clear()
         self._dynamic = []
@@ -427,7 +434,7 @@ class DashboardApp:
         arrows = scene.add_line_segments(f"{base}/wheel_arrows", empty, (22, 163, 74), thickness=0.06)
         label = scene.add_label(f"{base}/label", f"robot {rid}", position=(0.0, 0.0, 1.3),
                                 font_screen_scale=1.1, anchor="bottom-center")
-        lidar = scene.add_point_cloud(f"{base}/lidar", np.zeros((0, 3), dtype=np.float32), (220, 38, 38),
+        lidar = scene.add_point_cloud(f"/lidar/{rid}", np.zeros((0, 3), dtype=np.float32), (220, 38, 38),
                                       point_size=0.12, point_shape="circle")
         trail = scene.add_line_segments(f"/trails/{rid}", empty, (0, 0, 0), thickness=0.16)
         path = scene.add_line_segments(f"/paths/{rid}", empty, PATH_COLOR, thickness=0.05)
@@ -497,9 +504,10 @@ class DashboardApp:
             nodes.label.text = text
             nodes.mode_label = text
         lidar_due = self._tick % (2 if moved else 10) == 0  # <= 5 Hz moving, 1 Hz still
-        if r.points is not None and r.points is not nodes.points and lidar_due:
+        pose = r.pose_at(r.points.stamp) if r.points is not None else None
+        if r.points is not None and r.points is not nodes.points and lidar_due and pose is not None:
             nodes.points = r.points
-            nodes.lidar.points = lidar_points(r.points)
+            nodes.lidar.points = lidar_points(r.points, pose)
         if nodes.path_version != r.path_version:
             nodes.path_version = r.path_version
             pts = np.asarray(r.path.points if r.path is not None else [], dtype=np.float32).reshape(-1, 2)

@@ -74,6 +74,7 @@ UNKNOWN_COLOR = (120, 120, 120)
 
 RATE_WINDOW = 2.0  # [s] message rates are counted over this window
 TRAIL_LEN = 600  # points kept in a robot's trail
+POSE_HISTORY = 40  # odometry kept per robot (1 s at 40 Hz): scans are drawn at the pose they were taken
 TRAIL_STEP = 0.05  # [m] a new trail point after moving this far
 HISTORY_LEN = 300  # samples in the time plot (30 s at HISTORY_HZ)
 HISTORY_HZ = 10.0  # [Hz] history sampling
@@ -142,6 +143,7 @@ class RobotState:
     last_collision: Collision | None = None
     last_seen: float | None = None  # receive time of the newest valid message [s]
     trail: deque[tuple[float, float, str]] = field(default_factory=lambda: deque(maxlen=TRAIL_LEN))
+    poses: deque[Odom] = field(default_factory=lambda: deque(maxlen=POSE_HISTORY))  # for stamp matching
     history: deque[tuple[float, float, float, float, float, int]] = field(
         default_factory=lambda: deque(maxlen=HISTORY_LEN))  # t, vx, vy, wz, speed, mode index
     rates: dict[str, RateMeter] = field(default_factory=dict)
@@ -170,6 +172,12 @@ class RobotState:
         if p is not None and p.goal_id == self.goal.id:
             out.update(state=p.state, replans=p.replans, detail=p.detail, reached=p.state == "reached")
         return out
+
+    def pose_at(self, stamp: float) -> Odom | None:
+        """The odometry whose stamp is nearest to ``stamp`` (the pose a scan was taken at)."""
+        if not self.poses:
+            return self.odom
+        return min(self.poses, key=lambda o: abs(o.stamp - stamp))
 
 
 class FleetState:
@@ -253,6 +261,7 @@ class FleetState:
         if topic == "odom":
             assert isinstance(msg, Odom)
             r.odom = msg
+            r.poses.append(msg)
             mode = r.mode.mode if r.mode is not None else "?"
             if not r.trail or math.hypot(msg.x - r.trail[-1][0], msg.y - r.trail[-1][1]) >= TRAIL_STEP:
                 r.trail.append((msg.x, msg.y, mode))

@@ -395,3 +395,20 @@ def test_token_is_generated_once_saved_private_and_reused(tmp_path):
     assert path.stat().st_mode & 0o077 == 0  # owner only
     assert resolve_token(None, str(path)) == (token, str(path))
     assert resolve_token("given", str(path)) == ("given", "--token")
+
+
+def test_lidar_hits_are_drawn_at_the_pose_their_scan_was_taken():
+    """The scene's LiDAR cloud is in the world frame, placed with the odometry nearest the scan's stamp."""
+    from dashboard.app import LIDAR_Z, lidar_points
+    from dashboard.state import RobotState
+
+    r = RobotState("0")
+    for k in range(5):  # the robot turns on the spot: yaw 0, 0.1, ... rad, 25 ms apart
+        r.poses.append(Odom(10.0 + 0.025 * k, 2.0, 3.0, 0.1 * k, 0.0, 0.0, 0.3))
+    r.odom = r.poses[-1]
+    scan = msgs.ScanPoints(10.051, [(1.0, 0.0)])  # taken at the third pose (yaw 0.2)
+    pose = r.pose_at(scan.stamp)
+    assert pose.yaw == pytest.approx(0.2)
+    (x, y, z), = lidar_points(scan, pose)
+    assert (x, y, z) == pytest.approx((2.0 + math.cos(0.2), 3.0 + math.sin(0.2), LIDAR_Z), abs=1e-6)
+    assert RobotState("1").pose_at(1.0) is None  # no odometry yet: nothing to draw at
