@@ -34,9 +34,9 @@ import numpy as np
 from benchmarks.bench_loop import ROOT, _free_port
 from benchmarks.common import table
 
-SCENARIO = "S1"
+SCENARIO = "S2"  # its task starts hold 18 robots apart (S1: 6, S3: 12)
 PERIOD_MS = 100.0  # [ms] the 10 Hz control period: the deadline of each scan's answer
-FULL = {"robots": 10, "seconds": 180.0, "sweep": (14, 18, 22), "sweep_seconds": 45.0}
+FULL = {"robots": 10, "seconds": 180.0, "sweep": (14, 18), "sweep_seconds": 45.0}
 QUICK = {"robots": 2, "seconds": 20.0, "sweep": (), "sweep_seconds": 0.0}
 
 

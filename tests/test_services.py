@@ -289,6 +289,26 @@ def test_policy_scan_trigger_answers_each_scan_once_with_its_stamp_as_origin():
     assert [(k, c.origin) for k, c in out] == [(key("1", "cmd_vel"), 1.1)]
 
 
+def test_policy_state_holds_the_imu_averaged_over_the_control_period(random_policy):
+    """The sim's IMU comes every 25 ms; the policy trained on Delta v over its 0.1 s step."""
+    node = PolicyNode(PolicyServiceConfig(method="proposed", policy=str(random_policy)), ROBOT)
+    policy_inputs(node, "0", 0.0)
+    for k, ax in enumerate([9.0, 9.0, 0.4, 0.8, 1.2, 1.6]):  # the last four are within 0.1 s of the newest
+        node.handle(key("0", "imu"), encode(Imu(2.0 + 0.025 * k, ax, -ax, 0.01 * k)), 0.01)
+    assert node.imu_mean(node.robots["0"]) == pytest.approx([1.0, -1.0, 0.035])
+    seen = []
+    act = node.policy.act
+    node.policy.act = lambda obs: seen.append(obs.copy()) or act(obs)
+    assert node.tick(0.05, 3.0)
+    lidar = LidarConfig()
+    sectors = np.full(36, 5.0)
+    sectors[18] = 1.2
+    d, b = goal_polar(np.array(START), np.array([10.5, 18.5]))
+    expected = make_obs(ROBOT, lidar, TaskConfig(), sectors[None], np.atleast_1d(d), np.atleast_1d(b),
+                        np.array([[1.0, -1.0, 0.035]]))
+    assert seen[0] == pytest.approx(expected, abs=1e-5)
+
+
 def test_policy_trigger_option():
     from services.common.robot import ConfigError
 

@@ -48,6 +48,7 @@ import logging
 import math
 import queue
 import sys
+from collections import deque
 import threading
 import time
 from dataclasses import dataclass, field
@@ -124,6 +125,7 @@ class RobotInputs:
     driving: bool = False
     why: str = "no waypoint yet"
     answered: float = -1.0  # stamp of the last scan a tick looked at
+    imu_window: deque = field(default_factory=lambda: deque(maxlen=64))  # the newest Imu samples
 
     def new_scan(self) -> bool:
         hit = self.latest.get("scan")
@@ -203,6 +205,7 @@ class PolicyNode:
                 self._set_robots(msg.robots)
                 for r in self.robots.values():
                     r.latest.clear()
+                    r.imu_window.clear()
             return msg
         r = self.robots.get(robot_id)
         if r is None:
@@ -215,6 +218,8 @@ class PolicyNode:
                     and r.planner is not None:
                 r.planner.reset()  # a new stream of waypoints: a fresh local planner
             r.latest[topic] = (msg, received)
+            if isinstance(msg, Imu):
+                r.imu_window.append(msg)
         return msg
 
     # ---- one tick --------------------------------------------------------------------
@@ -245,6 +250,8 @@ class PolicyNode:
                     break
                 inputs[topic] = msg
             else:
+                if r.imu_window:
+                    inputs["imu_mean"] = self.imu_mean(r)  # type: ignore[assignment]
                 ready.append((r, inputs))
         if not ready:
             return []
@@ -278,13 +285,26 @@ class PolicyNode:
         """The policy's 41-value state (1, 41) from the bus messages."""
         scan: Scan = inputs["scan"]  # type: ignore[assignment]
         odom: Odom = inputs["odom"]  # type: ignore[assignment]
-        imu: Imu = inputs["imu"]  # type: ignore[assignment]
+        imu = np.asarray(inputs["imu_mean"] if "imu_mean" in inputs else
+                         [inputs["imu"].ax, inputs["imu"].ay, inputs["imu"].wz])  # type: ignore[union-attr]
         wp: Waypoint = inputs["waypoint"]  # type: ignore[assignment]
         lidar = LidarConfig(max_range=scan.range_max, c0=self.lidar.c0)
         sectors = denormalise(np.asarray(scan.ranges), lidar)
         d, b = goal_polar(np.array([odom.x, odom.y, odom.yaw]), np.array([wp.x, wp.y]))
-        return make_obs(self.robot, lidar, self.task, sectors[None], np.atleast_1d(d), np.atleast_1d(b),
-                        np.array([[imu.ax, imu.ay, imu.wz]]))
+        return make_obs(self.robot, lidar, self.task, sectors[None], np.atleast_1d(d), np.atleast_1d(b), imu[None])
+
+    def imu_mean(self, r: RobotInputs) -> np.ndarray:
+        """The IMU over the last control period: the mean of the samples stamped within it.
+
+        The policy was trained on a = (v(t) - v(t - dt)) / dt over its whole control
+        step dt (0.1 s); the sim's IMU comes every physics step (25 ms), so one sample
+        is the acceleration of a quarter of the step: the mean of the last dt's samples
+        is the trained quantity again (for a constant yaw rate, exactly).
+        """
+        window = self.dt / self.config.rate  # [s wall] one control period
+        newest = r.imu_window[-1].stamp
+        got = [(m.ax, m.ay, m.wz) for m in r.imu_window if m.stamp > newest - window + 1e-6]
+        return np.mean(np.asarray(got, dtype=float), axis=0)
 
     def _act(self, ready: list[tuple[RobotInputs, dict[str, Message]]]) -> np.ndarray:
         if self.config.method == "proposed":
