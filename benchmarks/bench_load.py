@@ -37,7 +37,16 @@ from benchmarks.common import table
 SCENARIO = "S2"  # its task starts hold 18 robots apart (S1: 6, S3: 12)
 PERIOD_MS = 100.0  # [ms] the 10 Hz control period: the deadline of each scan's answer
 FULL = {"robots": 10, "seconds": 180.0, "sweep": (14, 18), "sweep_seconds": 45.0}
-QUICK = {"robots": 2, "seconds": 20.0, "sweep": (), "sweep_seconds": 0.0}
+QUICK = {"robots": 2, "seconds": 20.0, "sweep": (), "sweep_seconds": 0.0}  # smoke run: no sweep
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (/proc/<pid>/stat)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
 
 
 def _rss_kb(pid: int) -> int:
@@ -126,6 +135,9 @@ class _Fleet:
     def rss(self) -> dict[str, int]:
         return {n: _rss_kb(pid) for n, pid in self.pids().items()}
 
+    def cpu(self) -> dict[str, float]:
+        return {n: _cpu_s(pid) for n, pid in self.pids().items()}
+
 
 def _drive(fleet: _Fleet, seconds: float) -> dict[str, object]:
     """Keep every robot driving between its task's start and goal for ``seconds``; the figures."""
@@ -162,7 +174,7 @@ def _drive(fleet: _Fleet, seconds: float) -> dict[str, object]:
     for rid in ids:
         send(rid)
     time.sleep(10.0)  # warm-up: plans made, every robot moving
-    rss0 = fleet.rss()
+    rss0, cpu0 = fleet.rss(), fleet.cpu()
     before = _counters(fleet, ids)
     t0 = time.monotonic()
     while time.monotonic() - t0 < seconds:
@@ -175,8 +187,15 @@ def _drive(fleet: _Fleet, seconds: float) -> dict[str, object]:
         time.sleep(0.25)
     wall = time.monotonic() - t0
     after = _counters(fleet, ids)
-    rss1 = fleet.rss()
-    return _figures(fleet.robots, wall, before, after, rss0, rss1, goals)
+    rss1, cpu1 = fleet.rss(), fleet.cpu()
+    out = _figures(fleet.robots, wall, before, after, rss0, rss1, goals)
+    # CPU share per kind of process (fuzzy.* summed): where the two cores go.
+    share: dict[str, float] = {}
+    for name, t1 in cpu1.items():
+        kind = name.split(".")[0]
+        share[kind] = share.get(kind, 0.0) + (t1 - cpu0.get(name, t1)) / wall
+    out["cpu_cores"] = {k: round(v, 3) for k, v in sorted(share.items())}
+    return out
 
 
 def _counters(fleet: _Fleet, ids: list[str]) -> dict[str, object]:
@@ -229,19 +248,26 @@ def measure(quick: bool = False) -> dict[str, object]:
     plan = QUICK if quick else FULL
     with _Fleet(plan["robots"]) as fleet:
         main = _drive(fleet, plan["seconds"])
-    sweep = []
-    best = plan["robots"] if main["meets_deadlines"] else 0
-    for n in plan["sweep"]:
+    # Then the largest fleet that meets the deadlines: bigger fleets after a passing run until
+    # one fails, smaller ones after a failing run until one passes.
+    up = bool(main["meets_deadlines"])
+    sizes = plan["sweep"] if up else tuple(n for n in (8, 6, 4, 2) if n < plan["robots"])
+    best = plan["robots"] if up else 0
+    sweep: list[dict[str, object]] = []
+    for n in sizes:
         try:
             with _Fleet(n) as fleet:
-                row = _drive(fleet, plan["sweep_seconds"])
+                row = _drive(fleet, plan["sweep_seconds"] or plan["seconds"])
         except RuntimeError as exc:  # e.g. the scenario's starts hold fewer robots
             sweep.append({"robots": n, "error": str(exc).splitlines()[-1][:200]})
             break
         sweep.append(row)
-        if not row["meets_deadlines"]:
+        if up and not row["meets_deadlines"]:
             break
-        best = n
+        if row["meets_deadlines"]:
+            best = n
+            if not up:
+                break
     return {**main, "max_robots": best, "sweep": sweep, "period_ms": PERIOD_MS}
 
 
@@ -260,6 +286,7 @@ def render(f: dict[str, object]) -> str:
         ("lost on reliable keys", f"{lost} of {sent}", "0", ""),
         ("inbox drops (queue full)", str(f["queue_full_drops"]), "0", ""),
         ("RSS all processes start -> end [MB]", f"{f['rss_start_mb']:.0f} -> {f['rss_end_mb']:.0f}", "", ""),
+        ("CPU cores used", " ".join(f"{k} {v:.2f}" for k, v in f["cpu_cores"].items()), "of 2", ""),
         ("largest fleet meeting the deadlines", str(f["max_robots"]), "", ""),
     ]
     out = [table(rows, f"load: {f['robots']} robots in one world at 10 Hz ({SCENARIO}, shipped policy)")]
