@@ -286,10 +286,10 @@ def render(f: dict[str, object]) -> str:
         ("lost on reliable keys", f"{lost} of {sent}", "0", ""),
         ("inbox drops (queue full)", str(f["queue_full_drops"]), "0", ""),
         ("RSS all processes start -> end [MB]", f"{f['rss_start_mb']:.0f} -> {f['rss_end_mb']:.0f}", "", ""),
-        ("CPU cores used", " ".join(f"{k} {v:.2f}" for k, v in f["cpu_cores"].items()), "of 2", ""),
         ("largest fleet meeting the deadlines", str(f["max_robots"]), "", ""),
     ]
     out = [table(rows, f"load: {f['robots']} robots in one world at 10 Hz ({SCENARIO}, shipped policy)")]
+    out.append("CPU cores used (of 2): " + ", ".join(f"{k} {v:.2f}" for k, v in f["cpu_cores"].items()))
     for r in f["sweep"]:  # type: ignore[union-attr]
         if "error" in r:
             out.append(f"  sweep {r['robots']} robots: {r['error']}")
