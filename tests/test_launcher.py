@@ -132,6 +132,7 @@ STOP_WITHIN = {
     "policy": DEADLINE + 0.45,  # no cmd_vel: the fuzzy watchdog
     "fuzzy.0": DEADLINE + 0.45,  # no wheel_cmd: the sim's watchdog
     "planner": WAYPOINT_TIMEOUT + DEADLINE + 0.45,  # no waypoint: the policy idles, then the fuzzy watchdog
+    "sim": 5.0,  # the world dies with it; the restarted sim reports the robot at rest at its task start
 }
 
 

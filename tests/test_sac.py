@@ -48,7 +48,7 @@ def test_critic_target_by_hand():
 def test_actor_and_alpha_loss_by_hand():
     q1, q2 = ConstQ(3.0), ConstQ(1.0)
     loss, logp = actor_loss(q1, q2, FixedActor(-2.0), torch.tensor(0.1), torch.zeros(3, 2))
-    assert float(loss) == pytest.approx(0.1 * -2.0 - 1.0)  # alpha log pi - min Q
+    assert float(loss.detach()) == pytest.approx(0.1 * -2.0 - 1.0)  # alpha log pi - min Q
     la = alpha_loss(torch.tensor(math.log(0.1)), logp, target_entropy=-1.0)
     assert float(la) == pytest.approx(-math.log(0.1) * (-2.0 - 1.0))
 
