@@ -284,7 +284,11 @@ def test_policy_scan_trigger_answers_each_scan_once_with_its_stamp_as_origin():
     assert node.pending() == []  # answered: no second command for the same scan
     lidar = LidarConfig()
     node.handle(key("1", "scan"), encode(Scan(1.1, normalise(np.full(36, 5.0), lidar), lidar.max_range, 5.0)), 0.1)
-    assert node.pending() == ["1"]
+    assert node.pending() == ["1"] and node.counters.get("overtaken.scan") == 0
+    node.handle(key("0", "scan"), encode(Scan(1.1, normalise(np.full(36, 5.0), lidar), lidar.max_range, 5.0)), 0.1)
+    node.handle(key("0", "scan"), encode(Scan(1.2, normalise(np.full(36, 5.0), lidar), lidar.max_range, 5.0)), 0.1)
+    assert node.counters.get("overtaken.scan") == 1  # 1.1 never answered: only 1.2 will be
+    node.robots["0"].answered = 1.2
     out = node.tick(0.12, 2.1, only=node.pending())
     assert [(k, c.origin) for k, c in out] == [(key("1", "cmd_vel"), 1.1)]
 

@@ -21,7 +21,8 @@ When each robot gets a command (``--trigger``):
 - ``scan`` (default): as soon as a new scan of that robot arrives (the sim scans at the
   method's 10 Hz of sim time), so the answer leaves within the inference time and the
   scan-to-wheel loop latency is not padded by a timer phase; robots whose scans arrive
-  together are batched;
+  together are batched; a scan overtaken by a newer one before the loop woke is
+  skipped (counted as ``overtaken.scan``): only the newest is worth answering;
 - ``timer``: every tick of ``--control-hz`` (sim time, x ``--rate`` on the wall clock),
   from the newest inputs.
 
@@ -217,6 +218,8 @@ class PolicyNode:
             if topic == "waypoint" and r.fresh("waypoint", received, self.waypoint_timeout) is None \
                     and r.planner is not None:
                 r.planner.reset()  # a new stream of waypoints: a fresh local planner
+            if topic == "scan" and r.new_scan():  # the previous scan was never looked at: skipped
+                self.counters.add("overtaken.scan")
             r.latest[topic] = (msg, received)
             if isinstance(msg, Imu):
                 r.imu_window.append(msg)
