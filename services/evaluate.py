@@ -90,6 +90,7 @@ class PolicyPlanner:
         from services.policy.networks import Policy
 
         self.policy = Policy.load(directory)
+        self.velocity_in_state = bool(self.policy.meta.get("velocity_in_state", False))
 
     def reset(self) -> None:
         pass
@@ -132,7 +133,7 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
     from services.planner.astar import GlobalPlanner
 
     robot = robot or default_robot()
-    lidar, task_cfg = LidarConfig(), TaskConfig()
+    lidar = LidarConfig()
     task = scn.tasks[task_index]
     cache = planner_cache if planner_cache is not None else {}
     gp = cache.get(scn.name) or cache.setdefault(scn.name, GlobalPlanner(scn, robot))
@@ -140,6 +141,7 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
     follower = WaypointFollower(path, lookahead=cfg.lookahead)
     local, action_mode = make_method(method, robot, cfg)
     local.reset()
+    task_cfg = TaskConfig(velocity_in_state=getattr(local, "velocity_in_state", False))
     if label is not None:
         label.reset()
     mapper = WheelMapper(robot, action_mode, 1)
@@ -159,7 +161,8 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
             sectors, _ = reduce_scan(robot, lidar, ranges)
             local_goal = follower.local_goal(state.x, state.y)
             d, b = goal_polar(state.pose, local_goal)
-            obs = make_obs(robot, lidar, task_cfg, sectors, d, b, world.imu())[0]
+            twist = np.asarray(state.twist)[None] if task_cfg.velocity_in_state else None
+            obs = make_obs(robot, lidar, task_cfg, sectors, d, b, world.imu(), twist)[0]
             hit = ranges < lidar.max_range - 1e-6
             points = (origins + ranges[:, None] * dirs)[hit]
             ctx = LocalContext(to_body(state.pose, local_goal[None])[0], state.twist, points, obs, task_cfg.dt)

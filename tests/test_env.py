@@ -103,3 +103,19 @@ def test_stable_baselines3_sac_trains_unchanged():
     model.learn(total_timesteps=300)
     a, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
     assert env.action_space.contains(a)
+
+
+def test_the_velocity_variant_appends_the_measured_twist():
+    """``velocity_in_state``: 44 values, the last three the body twist over the limits (not the method's 41)."""
+    cfg = TaskConfig(velocity_in_state=True)
+    env = FastVecNav(2, task_config=cfg, pool=layout_pool(None, PoolConfig(layouts=2, tasks_per_layout=2)))
+    obs = env.reset()
+    assert env.obs_dim == 44 and obs.shape == (2, 44)
+    for _ in range(5):
+        obs, *_ = env.step(np.tile([1.0, 0.0, 0.0], (2, 1)).astype(np.float32))
+    assert obs[:, 41:44] == pytest.approx(np.clip(env.world.twist / env.robot.limits, -1, 1), abs=1e-6)
+    assert obs[:, 41].max() > 0.05  # driving forward shows up
+    nav = NavEnv("random", task_config=cfg)
+    o, _ = nav.reset(seed=0)
+    assert o.shape == (44,) and nav.observation_space.shape == (44,) and nav.observation_space.contains(o)
+    assert NavEnv("random").observation_space.shape == (OBS_DIM,)

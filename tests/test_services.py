@@ -441,3 +441,25 @@ def test_a_goal_on_the_bus_is_reached_then_the_robot_stops(stack):
                  "the blocked goal's progress")
     assert p.state == "failed" and "shelf_0_0" in p.detail
     assert "failed" in bus.status("planner").detail
+
+
+def test_policy_service_feeds_a_velocity_variant_policy_the_odometry_twist(tmp_path):
+    from services.policy.networks import Actor, Policy
+    from services.policy.service import load_policy
+
+    import torch
+
+    torch.manual_seed(0)
+    Policy(Actor(44, 3, 32), {"obs_dim": 44, "act_dim": 3, "hidden": 32, "action_mode": "hierarchical",
+                              "velocity_in_state": True}).save(tmp_path)
+    node = PolicyNode(PolicyServiceConfig(method="proposed", policy=str(tmp_path)), ROBOT)
+    policy_inputs(node, "0", 0.0)
+    node.handle(key("0", "odom"), encode(Odom(1.0, *START, 0.3, -0.1, 0.05)), 0.0)
+    inputs = {t: m for t, (m, _) in node.robots["0"].latest.items()}
+    obs = node.observation(inputs)
+    assert obs.shape == (1, 44)
+    assert obs[0, 41:] == pytest.approx(np.array([0.3, -0.1, 0.05]) / ROBOT.limits, abs=1e-6)
+    assert node.tick(0.05, 1.0)  # it commands
+    Policy(Actor(44, 3, 32), {"obs_dim": 44, "act_dim": 3, "hidden": 32}).save(tmp_path)  # 44 but not the variant
+    with pytest.raises(Exception, match="needs the hierarchical 41 -> 3"):
+        load_policy(tmp_path)

@@ -21,6 +21,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--time-limit", type=float, default=None, help="stop after this many minutes")
     p.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--velocity-in-state", action="store_true",
+                   help="variant: append the measured body twist to the state (44 values, not the method's 41)")
     p.set_defaults(func=run_train)
 
     a = sub.add_parser("ablation", help="hierarchical vs pure DRL, same settings and seeds",
@@ -51,7 +53,8 @@ def run_train(args: argparse.Namespace) -> int:
         cfg = TrainConfig.from_dict(json.loads(cfg_file.read_text()))
         out, resume = Path(args.resume), True
     else:
-        cfg, out, resume = TrainConfig(mode=args.mode, seed=args.seed), Path(args.out), False
+        cfg, out, resume = (TrainConfig(mode=args.mode, seed=args.seed, velocity_in_state=args.velocity_in_state),
+                            Path(args.out), False)
     if args.episodes is not None:
         cfg.episodes = args.episodes
     if args.envs is not None and not resume:

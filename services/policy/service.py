@@ -52,7 +52,7 @@ import sys
 from collections import deque
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -162,6 +162,8 @@ class PolicyNode:
         self.policy = policy
         if config.method == "proposed" and policy is None:
             self.policy = load_policy(config.policy)
+        if self.policy is not None and self.policy.meta.get("velocity_in_state"):
+            self.task = replace(task, velocity_in_state=True)  # the variant state: + the odometry's twist
         self.reset_id = -1
         self.robots: dict[str, RobotInputs] = {}
         self._set_robots(config.robots)
@@ -294,7 +296,9 @@ class PolicyNode:
         lidar = LidarConfig(max_range=scan.range_max, c0=self.lidar.c0)
         sectors = denormalise(np.asarray(scan.ranges), lidar)
         d, b = goal_polar(np.array([odom.x, odom.y, odom.yaw]), np.array([wp.x, wp.y]))
-        return make_obs(self.robot, lidar, self.task, sectors[None], np.atleast_1d(d), np.atleast_1d(b), imu[None])
+        twist = np.array([[odom.vx, odom.vy, odom.wz]]) if self.task.velocity_in_state else None
+        return make_obs(self.robot, lidar, self.task, sectors[None], np.atleast_1d(d), np.atleast_1d(b), imu[None],
+                        twist)
 
     def imu_mean(self, r: RobotInputs) -> np.ndarray:
         """The IMU over the last control period: the mean of the samples stamped within it.
@@ -341,7 +345,7 @@ class PolicyNode:
 
 
 def load_policy(directory: str | Path):
-    """The deployed SAC actor of ``directory``; ConfigError if missing, corrupt or not 41 -> 3."""
+    """The deployed SAC actor of ``directory``; ConfigError if missing, corrupt or not 41 (44) -> 3."""
     from services.policy.networks import Policy, PolicyError  # torch: only for the proposed method
 
     path = Path(directory)
@@ -353,9 +357,10 @@ def load_policy(directory: str | Path):
     except PolicyError as exc:
         raise ConfigError(str(exc)) from exc
     act_dim = int(policy.meta.get("act_dim", -1))
-    if policy.obs_dim != 41 or act_dim != 3 or policy.action_mode != "hierarchical":
+    want = 44 if policy.meta.get("velocity_in_state") else 41
+    if policy.obs_dim != want or act_dim != 3 or policy.action_mode != "hierarchical":
         raise ConfigError(f"{path}: policy maps {policy.obs_dim} -> {act_dim} ({policy.action_mode}); "
-                          f"the service needs the hierarchical 41 -> 3 policy")
+                          f"the service needs the hierarchical {want} -> 3 policy")
     return policy
 
 

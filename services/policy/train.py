@@ -62,6 +62,7 @@ class TrainConfig:
     warmup: str = "demo"  # warm-up actions: "demo" (goal-seeking heuristic + noise) or "random"
     warmup_noise: float = 0.3  # std of the Gaussian noise on the demonstrator's actions
     warmup_hold: int = 10  # random warm-up actions are held this many steps (temporally correlated)
+    velocity_in_state: bool = False  # variant: the state also holds the measured body twist (44 values)
     bc_steps: int = 0  # behaviour-cloning steps of the actor on the warm-up demonstrations (0 = off)
     critic_warmup: int = 0  # updates of the critics alone right after warm-up (actor frozen)
     demo_envs: int = 2  # envs that keep running the demonstrator after warm-up (0 = none)
@@ -92,7 +93,7 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
-        self.task_cfg = TaskConfig(max_steps=cfg.max_steps)
+        self.task_cfg = TaskConfig(max_steps=cfg.max_steps, velocity_in_state=cfg.velocity_in_state)
         pool = layout_pool(_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
                                                          cfg.seed, cfg.difficulty), progress=progress)
         self.env = FastVecNav(cfg.envs, cfg.mode, pool=pool, task_config=self.task_cfg, seed=cfg.seed,
@@ -116,7 +117,8 @@ class Trainer:
     def policy(self) -> Policy:
         meta = {"obs_dim": self.env.obs_dim, "act_dim": self.env.act_dim, "hidden": self.cfg.sac.hidden,
                 "action_mode": self.cfg.mode, "episodes": self.episode, "env_steps": self.env_steps,
-                "updates": self.agent.updates, "seed": self.cfg.seed}
+                "updates": self.agent.updates, "seed": self.cfg.seed,
+                "velocity_in_state": self.cfg.velocity_in_state}
         return Policy(self.agent.actor, meta)
 
     def save(self) -> None:

@@ -33,7 +33,7 @@ from services.sim.fast import FastSingle, FastWorld
 from services.sim.layouts import random_layout
 from services.sim.occupancy import distance_field
 from services.sim.lidar import LidarConfig, reduce_scan
-from services.sim.observation import OBS_DIM, TaskConfig, goal_polar, make_obs, obs_bounds, reward_terms
+from services.sim.observation import TaskConfig, goal_polar, make_obs, obs_bounds, obs_dim, reward_terms
 from services.sim.scenario import Scenario, load_scenario
 
 ACTION_DIMS = {"hierarchical": 3, "pure": 8}
@@ -92,7 +92,7 @@ class NavEnv(gym.Env):
         if self.scenario is not None and task is not None and not 0 <= task < len(self.scenario.tasks):
             raise ValueError(f"task {task} out of range: {self.scenario.name} has {len(self.scenario.tasks)} tasks")
         self.task_index = task
-        low, high = obs_bounds()
+        low, high = obs_bounds(self.cfg)
         self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIMS[action_mode],), dtype=np.float32)
         self.mapper = WheelMapper(self.robot, action_mode, 1, controller)
@@ -117,7 +117,8 @@ class NavEnv(gym.Env):
     def _observe(self, state) -> tuple[np.ndarray, float, float]:
         sectors, r_obs = sector_clearances(self.robot, self.lidar, self.world.scan_ranges())
         d, b = goal_polar(state.pose, self.goal)
-        obs = make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu())[0]
+        twist = np.asarray(self._state.twist)[None] if self.cfg.velocity_in_state else None
+        obs = make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu(), twist)[0]
         return obs, float(d), float(np.min(r_obs))
 
     # ---- gym API -------------------------------------------------------------------
@@ -208,7 +209,7 @@ class FastVecNav:
         self.lidar, self.cfg, self.n = lidar, task_config, n
         self.rng = np.random.default_rng(seed)
         self.pool = pool if pool is not None else layout_pool(self.robot, pool_config)
-        self.obs_dim, self.act_dim = OBS_DIM, ACTION_DIMS[action_mode]
+        self.obs_dim, self.act_dim = obs_dim(task_config), ACTION_DIMS[action_mode]
         self.mapper = WheelMapper(self.robot, action_mode, n, controller)
         picks = self.rng.integers(len(self.pool), size=n)
         self.world = FastWorld(self.robot, [self.pool[i] for i in picks], lidar=lidar, seed=seed)
@@ -250,7 +251,8 @@ class FastVecNav:
     def observe(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         sectors, r_obs = reduce_scan(self.robot, self.lidar, self.world.scan_ranges())
         d, b = goal_polar(self.world.pose, self.goal)
-        return make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu()), d, r_obs
+        twist = self.world.twist if self.cfg.velocity_in_state else None
+        return make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu(), twist), d, r_obs
 
     def reset(self) -> np.ndarray:
         self._reset_idx(np.arange(self.n))

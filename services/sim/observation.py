@@ -55,6 +55,7 @@ class TaskConfig:
     r_safe: float = 0.5  # [m] clearance below which R_safety applies
     r_goal: float = 15.0  # terminal bonus on success (our reading)
     r_collision: float = -15.0  # terminal penalty on collision (our reading)
+    velocity_in_state: bool = False  # variant: append the measured body twist (44 values, not the method's 41)
 
 
 def goal_polar(pose: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -64,25 +65,40 @@ def goal_polar(pose: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 
 def make_obs(robot: RobotConfig, lidar: LidarConfig, task: TaskConfig, sectors: np.ndarray,
-             dist: np.ndarray, bearing: np.ndarray, imu: np.ndarray) -> np.ndarray:
-    """Assemble the (N, 41) float32 state from sector clearances (N, 36) [m] and the rest."""
+             dist: np.ndarray, bearing: np.ndarray, imu: np.ndarray, twist: np.ndarray | None = None) -> np.ndarray:
+    """Assemble the (N, 41) float32 state from sector clearances (N, 36) [m] and the rest.
+
+    With ``task.velocity_in_state`` (a variant, not the method's state) three more values
+    follow: the measured body twist over the limits, clip(v / v_max, -1, 1), from ``twist``
+    (N, 3) [m/s, m/s, rad/s].
+    """
     sectors = np.atleast_2d(sectors)
     n = sectors.shape[0]
-    out = np.empty((n, OBS_DIM), dtype=np.float32)
+    out = np.empty((n, obs_dim(task)), dtype=np.float32)
     out[:, :N_SECTORS] = normalise(sectors, lidar)
     out[:, 36] = np.clip(np.asarray(dist) / task.goal_scale, 0.0, 1.0)
     out[:, 37] = np.clip(np.asarray(bearing) / math.pi, -1.0, 1.0)
     imu = np.atleast_2d(imu)
     out[:, 38:40] = np.clip(imu[:, :2] / task.accel_scale, -1.0, 1.0)
     out[:, 40] = np.clip(imu[:, 2] / robot.wz_max, -1.0, 1.0)
+    if task.velocity_in_state:
+        if twist is None:
+            raise ValueError("this state holds the body twist (velocity_in_state): pass twist")
+        out[:, 41:44] = np.clip(np.atleast_2d(twist) / robot.limits, -1.0, 1.0)
     return out
 
 
-def obs_bounds() -> tuple[np.ndarray, np.ndarray]:
+def obs_dim(task: TaskConfig) -> int:
+    """Length of the state: 41 (the method's), 44 with ``velocity_in_state``."""
+    return OBS_DIM + 3 if task.velocity_in_state else OBS_DIM
+
+
+def obs_bounds(task: TaskConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Documented bounds of the state (low, high)."""
-    low = np.zeros(OBS_DIM, dtype=np.float32)
+    n = obs_dim(task) if task is not None else OBS_DIM
+    low = np.zeros(n, dtype=np.float32)
     low[37:] = -1.0
-    return low, np.ones(OBS_DIM, dtype=np.float32)
+    return low, np.ones(n, dtype=np.float32)
 
 
 def reward_terms(task: TaskConfig, d_prev: np.ndarray, d: np.ndarray, r_obs: np.ndarray,
