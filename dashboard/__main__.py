@@ -26,7 +26,7 @@ import uvicorn
 import viser
 import zenoh
 
-from services.common import msgs
+from services.common.args import integer, robots
 from services.common.bus import BusConfig, BusConfigError, add_bus_args, bus_from_args, open_session
 from services.common.msgs import Limits
 from services.common.robot import ConfigError, RobotConfig
@@ -57,24 +57,8 @@ class DashboardConfig:
     bus: BusConfig = field(default_factory=BusConfig)
 
 
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"port {value} outside 0-65535")
-    return value
 
 
-def _robots(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if not 1 <= value <= msgs.MAX_ROBOTS:
-        raise argparse.ArgumentTypeError(f"--robots must be in [1, {msgs.MAX_ROBOTS}], got {value}")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -82,10 +66,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m dashboard",
                                 description="swervenav dashboard (viser) and control API (FastAPI) on the Zenoh bus")
     p.add_argument("--scenario", default=d.scenario, help=f"scenario name or YAML (default: {d.scenario})")
-    p.add_argument("--robots", type=_robots, default=d.robots, help=f"robots in the world (default: {d.robots})")
+    p.add_argument("--robots", type=robots, default=d.robots, help=f"robots in the world (default: {d.robots})")
     p.add_argument("--host", default=d.host, help=f"address both servers bind to (default: {d.host})")
-    p.add_argument("--port", type=_port, default=d.port, help=f"dashboard port (default: {d.port})")
-    p.add_argument("--api-port", type=_port, default=d.api_port, help=f"API port, 0 for none (default: {d.api_port})")
+    p.add_argument("--port", type=integer(0, 65535), default=d.port, help=f"dashboard port (default: {d.port})")
+    p.add_argument("--api-port", type=integer(0, 65535), default=d.api_port, help=f"API port, 0 for none (default: {d.api_port})")
     p.add_argument("--token", default=None, help="API bearer token (default: from --token-file, else generated)")
     p.add_argument("--token-file", default=None, metavar="FILE",
                    help="file holding the API token (default: $XDG_CONFIG_HOME/swervenav/api-token)")

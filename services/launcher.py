@@ -53,6 +53,7 @@ import yaml
 import zenoh
 
 from services.common import msgs
+from services.common.args import integer, positive, robots
 from services.common.robot import ConfigError
 
 log = logging.getLogger(__name__)
@@ -518,44 +519,12 @@ def _parse_goal(text: str) -> tuple[float, float]:
     return x, y
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0 or not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return value
 
 
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port: {text!r}") from None
-    if not 1 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be in [1, 65535], got {value}")
-    return value
 
 
-def _robots(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if not 1 <= value <= msgs.MAX_ROBOTS:
-        raise argparse.ArgumentTypeError(f"--robots must be in [1, {msgs.MAX_ROBOTS}], got {value}")
-    return value
 
 
-def _task(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a task index: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"--task must be >= 0, got {value}")
-    return value
 
 
 class Launcher:
@@ -909,23 +878,23 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         description="Start the Zenoh router and every service of stack.yaml; with --goal or "
                         "--task drive robot 0 there and exit 0 on arrival.")
     up.add_argument("--scenario", default=None, help="S1, S2, S3 or a scenario YAML (default: stack.yaml's, S1)")
-    up.add_argument("--robots", type=_robots, default=None, help="robots in the world (default: 1)")
+    up.add_argument("--robots", type=robots, default=None, help="robots in the world (default: 1)")
     up.add_argument("--method", choices=("proposed", "dwa", "teb"), default=None,
                     help="local planner: the SAC policy (proposed), DWA or TEB (default: proposed)")
     up.add_argument("--policy", default=None, metavar="DIR", help="policy directory (default: services/policy/trained)")
     up.add_argument("--goal", type=_parse_goal, default=None, metavar="X,Y",
                     help="drive robot 0 to (X, Y) [m] and exit")
-    up.add_argument("--task", type=_task, default=None, metavar="N",
+    up.add_argument("--task", type=integer(0), default=None, metavar="N",
                     help="robot 0 starts at task N's start; drive it to the task's goal (or --goal) and exit")
-    up.add_argument("--port", type=_port, default=None, help="router port on 127.0.0.1 (default: 7447)")
-    up.add_argument("--rate", type=_positive, default=None, help="sim speed, 1 = real time (default: 1)")
+    up.add_argument("--port", type=integer(1, 65535), default=None, help="router port on 127.0.0.1 (default: 7447)")
+    up.add_argument("--rate", type=positive, default=None, help="sim speed, 1 = real time (default: 1)")
     up.add_argument("--no-dashboard", action="store_true", help="do not start the dashboard and its API")
-    up.add_argument("--dashboard-port", type=_port, default=None, help="dashboard port (default: 8080)")
-    up.add_argument("--api-port", type=_port, default=None, help="API port (default: 8000)")
-    up.add_argument("--timeout", type=_positive, default=None, metavar="S",
+    up.add_argument("--dashboard-port", type=integer(1, 65535), default=None, help="dashboard port (default: 8080)")
+    up.add_argument("--api-port", type=integer(1, 65535), default=None, help="API port (default: 8000)")
+    up.add_argument("--timeout", type=positive, default=None, metavar="S",
                     help="--goal/--task: give up after S wall seconds from sending the goal "
                     "(default: (20 s + 4 s/m x path length) / rate + 10 s)")
-    up.add_argument("--startup-timeout", type=_positive, default=STARTUP_TIMEOUT, metavar="S",
+    up.add_argument("--startup-timeout", type=positive, default=STARTUP_TIMEOUT, metavar="S",
                     help=f"--goal/--task: services must be up within S seconds (default: {STARTUP_TIMEOUT:g})")
     up.add_argument("--run-dir", default=None, help="where up.pid / up.json live (default: ~/.cache/swervenav)")
     up.add_argument("--stack", default=str(STACK_FILE), help="the dataflow file (default: stack.yaml)")
@@ -935,7 +904,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     down = sub.add_parser("down", help="stop the stack started by `swervenav up`",
                           description="Stop the running `swervenav up` (SIGTERM, then SIGKILL) and its services.")
     down.add_argument("--run-dir", default=None, help="the run directory of that `up` (default: ~/.cache/swervenav)")
-    down.add_argument("--timeout", type=_positive, default=15.0, help="seconds to wait before SIGKILL (default: 15)")
+    down.add_argument("--timeout", type=positive, default=15.0, help="seconds to wait before SIGKILL (default: 15)")
     down.set_defaults(func=run_down)
 
     comp = sub.add_parser("compose", help="write compose.yaml from stack.yaml",

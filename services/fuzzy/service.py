@@ -37,6 +37,7 @@ from functools import partial
 import zenoh
 
 from services.common import msgs
+from services.common.args import positive
 from services.common.bus import BusConfig, add_bus_args, bus_from_args, open_session
 from services.common.msgs import ServiceState, alive_key, encode, key, status_key
 from services.common.process import FixedRate, service_main
@@ -63,14 +64,6 @@ class FuzzyServiceConfig:
     time_scale: float = 1.0  # sim seconds per wall second (the sim's --rate), for the ramps
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return value
 
 
 def _robot_id(text: str) -> str:
@@ -89,11 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--robot-id", type=_robot_id, default=d.robot_id,
                    help=f"robot id in the key expressions (default: {d.robot_id})")
-    p.add_argument("--deadline-ms", type=_positive, default=d.deadline_ms,
+    p.add_argument("--deadline-ms", type=positive, default=d.deadline_ms,
                    help=f"[ms] command freshness deadline before the protective stop (default: {d.deadline_ms:g})")
-    p.add_argument("--time-scale", type=_positive, default=d.time_scale,
+    p.add_argument("--time-scale", type=positive, default=d.time_scale,
                    help="sim seconds per wall second, i.e. the sim's --rate (default: 1)")
-    p.add_argument("--rate-hz", type=_positive, default=d.rate_hz,
+    p.add_argument("--rate-hz", type=positive, default=d.rate_hz,
                    help=f"[Hz] control loop rate (default: {d.rate_hz:g})")
     p.add_argument("--robot", default=None, metavar="FILE",
                    help="robot config file, YAML or TOML (default: the shipped robot)")

@@ -54,6 +54,7 @@ import numpy as np
 import zenoh
 
 from services.common import msgs
+from services.common.args import positive, robots
 from services.common.bus import BusConfig, Publishers, add_bus_args, bus_from_args, open_session
 from services.common.msgs import (
     BadMessage,
@@ -377,24 +378,8 @@ class PlannerNode:
 
 
 # ---- the process -----------------------------------------------------------------------
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0 or not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return value
 
 
-def _robots(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if not 1 <= value <= msgs.MAX_ROBOTS:
-        raise argparse.ArgumentTypeError(f"must be in [1, {msgs.MAX_ROBOTS}], got {value}")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -404,20 +389,20 @@ def build_parser() -> argparse.ArgumentParser:
         description="Global planner service: goal + odom in; A* path, waypoint and progress out.",
     )
     p.add_argument("--scenario", default=d.scenario, help=f"shipped name or scenario YAML (default: {d.scenario})")
-    p.add_argument("--robots", type=_robots, default=d.robots, help=f"robots 0..N-1 (default: {d.robots})")
-    p.add_argument("--rate", type=_positive, default=d.rate,
+    p.add_argument("--robots", type=robots, default=d.robots, help=f"robots 0..N-1 (default: {d.robots})")
+    p.add_argument("--rate", type=positive, default=d.rate,
                    help=f"the sim's time scale, sim s per wall s (default: {d.rate:g})")
-    p.add_argument("--rate-hz", type=_positive, default=d.rate_hz,
+    p.add_argument("--rate-hz", type=positive, default=d.rate_hz,
                    help=f"[Hz sim] waypoint and progress rate (default: {d.rate_hz:g})")
-    p.add_argument("--lookahead", type=_positive, default=d.lookahead,
+    p.add_argument("--lookahead", type=positive, default=d.lookahead,
                    help=f"[m] local goal distance along the path (default: {d.lookahead:g})")
-    p.add_argument("--goal-tol", type=_positive, default=d.goal_tol,
+    p.add_argument("--goal-tol", type=positive, default=d.goal_tol,
                    help=f"[m] goal reached within this distance (default: {d.goal_tol:g})")
-    p.add_argument("--stuck-s", type=_positive, default=d.stuck_s,
+    p.add_argument("--stuck-s", type=positive, default=d.stuck_s,
                    help=f"[s sim] re-plan after this long without progress (default: {d.stuck_s:g})")
-    p.add_argument("--odom-timeout-ms", type=_positive, default=d.odom_timeout_ms,
+    p.add_argument("--odom-timeout-ms", type=positive, default=d.odom_timeout_ms,
                    help=f"[ms] no waypoints on older odometry (default: {d.odom_timeout_ms:g})")
-    p.add_argument("--resolution", type=_positive, default=d.resolution,
+    p.add_argument("--resolution", type=positive, default=d.resolution,
                    help=f"[m] planning grid cell (default: {d.resolution:g})")
     p.add_argument("--robot", default=None, metavar="FILE", help="robot config file (default: the shipped robot)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))

@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import queue
 import sys
 from collections import deque
@@ -59,6 +58,7 @@ import numpy as np
 import zenoh
 
 from services.common import msgs
+from services.common.args import positive, robots
 from services.common.bus import BusConfig, Publishers, add_bus_args, bus_from_args, open_session
 from services.common.msgs import (
     BadMessage,
@@ -365,24 +365,8 @@ def load_policy(directory: str | Path):
 
 
 # ---- the process -----------------------------------------------------------------------
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0 or not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return value
 
 
-def _robots(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if not 1 <= value <= msgs.MAX_ROBOTS:
-        raise argparse.ArgumentTypeError(f"must be in [1, {msgs.MAX_ROBOTS}], got {value}")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -395,16 +379,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=METHODS, default=d.method, help=f"local planner (default: {d.method})")
     p.add_argument("--policy", default=d.policy, metavar="DIR",
                    help="proposed: policy directory with policy.pt and policy.json (default: services/policy/trained)")
-    p.add_argument("--robots", type=_robots, default=d.robots, help=f"robots 0..N-1 (default: {d.robots})")
-    p.add_argument("--rate", type=_positive, default=d.rate,
+    p.add_argument("--robots", type=robots, default=d.robots, help=f"robots 0..N-1 (default: {d.robots})")
+    p.add_argument("--rate", type=positive, default=d.rate,
                    help=f"the sim's time scale, sim s per wall s (default: {d.rate:g})")
     p.add_argument("--trigger", choices=TRIGGERS, default=d.trigger,
                    help=f"scan: answer each new scan at once; timer: every --control-hz tick (default: {d.trigger})")
-    p.add_argument("--control-hz", type=_positive, default=d.control_hz,
+    p.add_argument("--control-hz", type=positive, default=d.control_hz,
                    help=f"[Hz sim] timer trigger: command rate (default: {d.control_hz:g})")
-    p.add_argument("--deadline-ms", type=_positive, default=d.deadline_ms,
+    p.add_argument("--deadline-ms", type=positive, default=d.deadline_ms,
                    help=f"[ms] inputs older than this are stale: no command (default: {d.deadline_ms:g})")
-    p.add_argument("--waypoint-timeout-ms", type=_positive, default=d.waypoint_timeout_ms,
+    p.add_argument("--waypoint-timeout-ms", type=positive, default=d.waypoint_timeout_ms,
                    help=f"[ms] no waypoint for this long: idle (default: {d.waypoint_timeout_ms:g})")
     p.add_argument("--robot", default=None, metavar="FILE", help="robot config file (default: the shipped robot)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))

@@ -60,6 +60,7 @@ import numpy as np
 import zenoh
 
 from services.common import msgs
+from services.common.args import integer, positive
 from services.common.bus import BusConfig, Publishers, add_bus_args, bus_from_args, open_session
 from services.common.latency import LatencyWindow
 from services.common.kinematics import wrap_angle
@@ -412,26 +413,8 @@ def _static_obstacles(scn: Scenario) -> tuple[list[tuple[float, float, float]], 
 
 
 # ---- the process -----------------------------------------------------------------------
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0 or not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
-    return value
 
 
-def _count(lo: int, hi: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-        if not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {value}")
-        return value
-    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -442,22 +425,22 @@ def build_parser() -> argparse.ArgumentParser:
         "scan, points, collisions and obstacles out, with a stale-command watchdog.",
     )
     p.add_argument("--scenario", default=d.scenario, help=f"shipped name or scenario YAML (default: {d.scenario})")
-    p.add_argument("--robots", type=_count(1, msgs.MAX_ROBOTS), default=d.robots,
+    p.add_argument("--robots", type=integer(1, msgs.MAX_ROBOTS), default=d.robots,
                    help=f"robots 0..N-1, all in one world (default: {d.robots})")
-    p.add_argument("--task", type=_count(0, 1_000_000), default=d.task,
+    p.add_argument("--task", type=integer(0, 1_000_000), default=d.task,
                    help=f"robot i starts at task (TASK + i) of the scenario (default: {d.task})")
-    p.add_argument("--rate", type=_positive, default=d.rate,
+    p.add_argument("--rate", type=positive, default=d.rate,
                    help=f"sim seconds per wall second, 1 = real time (default: {d.rate:g})")
     p.add_argument("--lockstep", action="store_true",
                    help="step only when every robot has a new wheel command (or every --tick-ms)")
-    p.add_argument("--tick-ms", type=_positive, default=d.tick_ms,
+    p.add_argument("--tick-ms", type=positive, default=d.tick_ms,
                    help=f"[ms] lockstep: step anyway after this long (default: {d.tick_ms:g})")
-    p.add_argument("--dt", type=_positive, default=d.dt, help=f"[s] sim time per step (default: {d.dt:g})")
-    p.add_argument("--scan-every", type=_count(1, 1000), default=d.scan_every,
+    p.add_argument("--dt", type=positive, default=d.dt, help=f"[s] sim time per step (default: {d.dt:g})")
+    p.add_argument("--scan-every", type=integer(1, 1000), default=d.scan_every,
                    help=f"steps per scan (default: {d.scan_every})")
-    p.add_argument("--deadline-ms", type=_positive, default=d.deadline_ms,
+    p.add_argument("--deadline-ms", type=positive, default=d.deadline_ms,
                    help=f"[ms] wheel commands older than this stop the wheels (default: {d.deadline_ms:g})")
-    p.add_argument("--physics-hz", type=_positive, default=d.physics_hz,
+    p.add_argument("--physics-hz", type=positive, default=d.physics_hz,
                    help=f"[Hz] physics substep rate (default: {d.physics_hz:g})")
     p.add_argument("--seed", type=int, default=d.seed, help=f"sensor noise seed (default: {d.seed})")
     p.add_argument("--robot", default=None, metavar="FILE", help="robot config file (default: the shipped robot)")
