@@ -19,6 +19,7 @@ from typing import Any
 import zenoh
 
 from services.common.bus import BusConfigError
+from services.common.msgs import alive_key
 from services.common.robot import ConfigError
 
 log = logging.getLogger(__name__)
@@ -92,3 +93,17 @@ class FixedRate:
         now = time.monotonic()
         self._next = due if now - due <= self.period else now
         return True
+
+
+def sync_tokens(session: zenoh.Session, tokens: dict[str, Any], service: str, robot_ids: list[str]) -> None:
+    """Hold one liveliness token ``swervenav/alive/<service>/<robot>`` per robot served.
+
+    Undeclares the tokens of robots no longer served (after a reset) and declares the
+    new ones; ``tokens`` (robot id -> token) is updated in place.
+    """
+    ids = set(robot_ids)
+    for rid in list(tokens):
+        if rid not in ids:
+            tokens.pop(rid).undeclare()
+    for rid in sorted(ids - set(tokens)):
+        tokens[rid] = session.liveliness().declare_token(alive_key(service, rid))

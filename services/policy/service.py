@@ -75,12 +75,11 @@ from services.common.msgs import (
     ServiceState,
     Status,
     Waypoint,
-    alive_key,
     encode,
     key,
     status_key,
 )
-from services.common.process import FixedRate, service_main
+from services.common.process import FixedRate, service_main, sync_tokens
 from services.common.robot import ConfigError, RobotConfig
 from services.planner.local import LocalContext, make_local_planner, to_body
 from services.sim.lidar import LidarConfig, denormalise
@@ -448,12 +447,8 @@ class PolicyService:
             self.node.handle(key_expr, payload, received)
 
     def _sync_tokens(self, session: zenoh.Session) -> None:
-        ids = set(self.node.robot_ids())
-        for rid in list(self._tokens):
-            if rid not in ids:
-                self._tokens.pop(rid).undeclare()
-        for rid in sorted(ids - set(self._tokens)):
-            self._tokens[rid] = session.liveliness().declare_token(alive_key(SERVICE, rid))
+        """One liveliness token per robot served (after a reset changed them)."""
+        sync_tokens(session, self._tokens, SERVICE, self.node.robot_ids())
 
     def serve(self, session: zenoh.Session, stop_event: threading.Event) -> None:
         handles: list[object] = [

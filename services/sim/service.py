@@ -81,12 +81,11 @@ from services.common.msgs import (
     Status,
     WheelCmd,
     WheelState,
-    alive_key,
     encode,
     key,
     status_key,
 )
-from services.common.process import FixedRate, service_main
+from services.common.process import FixedRate, service_main, sync_tokens
 from services.common.robot import ConfigError, RobotConfig
 from services.sim.lidar import LidarConfig, beams_body, normalise, reduce_scan
 from services.sim.scenario import Scenario, load_scenario
@@ -499,13 +498,8 @@ class SimService:
             self.node.handle(key_expr, payload, received, wall)
 
     def _sync_tokens(self, session: zenoh.Session) -> None:
-        """One liveliness token per robot in the world (after a reset changed them)."""
-        ids = set(self.node.robot_ids())
-        for rid in list(self._tokens):
-            if rid not in ids:
-                self._tokens.pop(rid).undeclare()
-        for rid in sorted(ids - set(self._tokens)):
-            self._tokens[rid] = session.liveliness().declare_token(alive_key(SERVICE, rid))
+        """One liveliness token per robot served (after a reset changed them)."""
+        sync_tokens(session, self._tokens, SERVICE, self.node.robot_ids())
 
     def publish(self, session: zenoh.Session, out: list[tuple[str, Message]]) -> None:
         if self._publishers is None:
