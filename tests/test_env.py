@@ -28,7 +28,8 @@ def test_step_info_and_bounds():
     for _ in range(30):
         obs, r, term, trunc, info = env.step(np.array([0.8, 0.0, 0.0], dtype=np.float32))
         assert env.observation_space.contains(obs)
-        assert r == pytest.approx(info["progress"] + info["safety"] + info["stability"] + info["terminal"])
+        assert r == pytest.approx(info["progress"] + info["safety"] + info["stability"] + info["terminal"] + info["time"])
+        assert info["time"] == 0.0  # the method's reward: no time cost
         assert info["mode"] in ("SM", "OM", "LM", "RM") and "is_success" in info and "drag" in info
         total += info["progress"]
         if term or trunc:
@@ -80,6 +81,17 @@ def test_reward_terms_by_hand():
     done = reward_terms(cfg, np.array([0.3]), np.array([0.1]), np.array([2.0]), np.zeros((1, 2)), np.zeros(1),
                         np.array([True]), np.array([False]))
     assert done["terminal"][0] == cfg.r_goal and done["safety"][0] == 0.0
+
+
+def test_shaped_reward_by_hand():
+    """Shaping (not the method's): a cost per step and a separate |wz| weight; ax, ay keep l_st."""
+    cfg = TaskConfig(w_time=0.02, w_yaw=0.1)
+    t = reward_terms(cfg, np.array([2.0, 2.0]), np.array([1.9, 2.0]), np.array([2.0, 2.0]),
+                     np.array([[3.0, 0.0], [0.0, 0.0]]), np.array([0.2, -0.3]), np.array([False, False]),
+                     np.array([False, False]))
+    assert t["time"] == pytest.approx([-0.02, -0.02])
+    assert t["stability"] == pytest.approx([-0.5 * (3.0 / cfg.accel_scale) ** 2 - 0.1 * 0.2, -0.1 * 0.3])
+    assert sum(t.values()) == pytest.approx([0.05 - 0.5 - 0.02 - 0.02, -0.03 - 0.02])
 
 
 def test_vector_env_resets_finished_episodes():

@@ -152,3 +152,29 @@ def test_deployed_numpy_forward_matches_torch():
     ref = actor.deterministic(torch.from_numpy(obs)).numpy()
     np.testing.assert_allclose(pol.act(obs), ref, atol=1e-5)
     np.testing.assert_allclose(pol.act(obs[0]), ref[0], atol=1e-5)
+
+
+@pytest.mark.parametrize("flag", ["--time-penalty", "--yaw-weight"])
+@pytest.mark.parametrize("value", ["-0.1", "nan", "inf"])
+def test_train_rejects_bad_shaping_weights(tmp_path, capsys, flag, value):
+    from services.cli import main
+
+    assert main(["train", flag, value, "--out", str(tmp_path / "run"), "--no-progress"]) == 2
+    assert flag in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()  # refused before anything was written
+
+
+def test_shaping_reaches_the_env_and_the_saved_config(tmp_path):
+    """The run's config records the shaping, and the trainer's env computes it."""
+    import json
+
+    from services.policy.train import Trainer, TrainConfig
+
+    cfg = TrainConfig(episodes=1, envs=2, layouts=2, tasks_per_layout=2, time_penalty=0.02, yaw_weight=0.1,
+                      sac=SACConfig(hidden=16))
+    tr = Trainer(cfg, tmp_path, progress=False)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["time_penalty"] == 0.02 and saved["yaw_weight"] == 0.1
+    assert tr.env.cfg.w_time == 0.02 and tr.env.cfg.w_yaw == 0.1
+    _, _, _, _, info = tr.env.step(np.zeros((2, 3), dtype=np.float32))
+    assert info["time"] == pytest.approx([-0.02, -0.02])

@@ -23,6 +23,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--velocity-in-state", action="store_true",
                    help="variant: append the measured body twist to the state (44 values, not the method's 41)")
+    p.add_argument("--time-penalty", type=float, default=0.0, metavar="W",
+                   help="reward shaping: cost per step (default 0: the method's reward)")
+    p.add_argument("--yaw-weight", type=float, default=None, metavar="W",
+                   help="reward shaping: weight of |wz| in R_stability (default: l_st = 0.5, the method's)")
     p.set_defaults(func=run_train)
 
     a = sub.add_parser("ablation", help="hierarchical vs pure DRL, same settings and seeds",
@@ -53,8 +57,14 @@ def run_train(args: argparse.Namespace) -> int:
         cfg = TrainConfig.from_dict(json.loads(cfg_file.read_text()))
         out, resume = Path(args.resume), True
     else:
-        cfg, out, resume = (TrainConfig(mode=args.mode, seed=args.seed, velocity_in_state=args.velocity_in_state),
-                            Path(args.out), False)
+        for name in ("time_penalty", "yaw_weight"):
+            v = getattr(args, name)
+            if v is not None and not (v >= 0 and v < float("inf")):
+                print(f"error: --{name.replace('_', '-')} must be a finite number >= 0, got {v}", file=sys.stderr)
+                return 2
+        cfg = TrainConfig(mode=args.mode, seed=args.seed, velocity_in_state=args.velocity_in_state,
+                          time_penalty=args.time_penalty, yaw_weight=args.yaw_weight)
+        out, resume = Path(args.out), False
     if args.episodes is not None:
         cfg.episodes = args.episodes
     if args.envs is not None and not resume:

@@ -63,6 +63,8 @@ class TrainConfig:
     warmup_noise: float = 0.3  # std of the Gaussian noise on the demonstrator's actions
     warmup_hold: int = 10  # random warm-up actions are held this many steps (temporally correlated)
     velocity_in_state: bool = False  # variant: the state also holds the measured body twist (44 values)
+    time_penalty: float = 0.0  # reward shaping: cost per step (0 = the method's reward)
+    yaw_weight: float | None = None  # reward shaping: weight of |wz| (None = l_st = 0.5, the method's)
     bc_steps: int = 0  # behaviour-cloning steps of the actor on the warm-up demonstrations (0 = off)
     critic_warmup: int = 0  # updates of the critics alone right after warm-up (actor frozen)
     demo_envs: int = 2  # envs that keep running the demonstrator after warm-up (0 = none)
@@ -93,7 +95,8 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
-        self.task_cfg = TaskConfig(max_steps=cfg.max_steps, velocity_in_state=cfg.velocity_in_state)
+        self.task_cfg = TaskConfig(max_steps=cfg.max_steps, velocity_in_state=cfg.velocity_in_state,
+                                   w_time=cfg.time_penalty, w_yaw=cfg.yaw_weight)
         pool = layout_pool(_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
                                                          cfg.seed, cfg.difficulty), progress=progress)
         self.env = FastVecNav(cfg.envs, cfg.mode, pool=pool, task_config=self.task_cfg, seed=cfg.seed,

@@ -24,6 +24,18 @@ with r_obs the smallest LiDAR clearance from the footprint. *Our reading*:
   stand still (measured: 0 successes in 400 open-floor episodes);
 - the stability term uses the true (noise-free) accelerations, so that sensor noise
   is not punished.
+
+Shaping beyond the method (the paper names reward shaping as future work), off by
+default and recorded in a run's config when used:
+
+    R_time      = -w_time                                (a cost per step)
+    R_stability = -l_st (ax^2 + ay^2) - w_yaw |wz|       (w_yaw = l_st by default)
+
+At l_st = 0.5 a full-rate turn (0.32 rad/s) costs 0.16 per step, four times the best
+progress per step (0.5 * 0.075 m): SAC learns never to rotate, so a 2.4 m long robot
+that starts across a 2.3 m door can never pass it; and a timeout costing nothing makes
+stopping short of the goal a safe local optimum (measured: 52 % timeouts, median stop
+0.75 m short, at 2.5 m goals).
 """
 
 from __future__ import annotations
@@ -56,6 +68,8 @@ class TaskConfig:
     r_goal: float = 15.0  # terminal bonus on success (our reading)
     r_collision: float = -15.0  # terminal penalty on collision (our reading)
     velocity_in_state: bool = False  # variant: append the measured body twist (44 values, not the method's 41)
+    w_time: float = 0.0  # shaping (not the method's): cost per step, against dawdling (0 = off)
+    w_yaw: float | None = None  # shaping: weight of |wz| in R_stability (None = l_st, the method's)
 
 
 def goal_polar(pose: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -107,6 +121,8 @@ def reward_terms(task: TaskConfig, d_prev: np.ndarray, d: np.ndarray, r_obs: np.
     progress = task.w_progress * (d_prev - d)
     safety = -task.w_safety * np.maximum(task.r_safe - r_obs, 0.0)
     a = np.asarray(accel) / task.accel_scale
-    stability = -task.w_stability * (a[..., 0] ** 2 + a[..., 1] ** 2 + np.abs(wz))
+    w_yaw = task.w_stability if task.w_yaw is None else task.w_yaw
+    stability = -task.w_stability * (a[..., 0] ** 2 + a[..., 1] ** 2) - w_yaw * np.abs(wz)
     terminal = np.where(success, task.r_goal, 0.0) + np.where(collision, task.r_collision, 0.0)
-    return {"progress": progress, "safety": safety, "stability": stability, "terminal": terminal}
+    time_cost = np.full(np.shape(progress), -task.w_time)
+    return {"progress": progress, "safety": safety, "stability": stability, "terminal": terminal, "time": time_cost}
