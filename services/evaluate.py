@@ -261,12 +261,14 @@ def evaluate(method: str, scenarios: list[str], trials: int | None = None, seed:
 
 
 def format_table(results: dict[str, dict]) -> str:
-    rows = ["| Env | Method | PP (m) | AS (m/s) | PE (%) | SR (%) | drag (m/s) | jerk (m/s^3) | SM/OM/LM/RM (%) |",
-            "|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| Env | Method | PP (m) | AS (m/s) | PE (%) | SR (%) | failures: collision / timeout | drag (m/s) | "
+            "jerk (m/s^3) | SM/OM/LM/RM (%) |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
     for env, r in results.items():
         modes = "/".join(f"{100 * r['modes'][m]:.0f}" for m in MODE_NAMES)
         rows.append(f"| {env} | {r['method']} | {r['PP']:.3f} | {r['AS']:.3f} | {r['PE']:.1f} | "
-                    f"{r['SR']:.1f} ({r['successes']}/{r['trials']}) | {r['drag']:.4f} | {r['jerk']:.2f} | {modes} |")
+                    f"{r['SR']:.1f} ({r['successes']}/{r['trials']}) | {r['collisions']} / {r['timeouts']} | "
+                    f"{r['drag']:.4f} | {r['jerk']:.2f} | {modes} |")
     return "\n".join(rows)
 
 

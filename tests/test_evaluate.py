@@ -23,6 +23,7 @@ def test_metrics_by_hand():
     assert r["SR"] == pytest.approx(50.0) and (r["successes"], r["trials"]) == (2, 4)
     assert r["collisions"] == 1 and r["timeouts"] == 1
     assert set(r["modes"]) == {"SM", "OM", "LM", "RM"}
+    assert "| 50.0 (2/4) | 1 / 1 |" in format_table({"S1": r})  # the failures, by kind
 
 
 def test_no_success_gives_nan_metrics_not_a_crash():
