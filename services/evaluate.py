@@ -91,6 +91,7 @@ class PolicyPlanner:
 
         self.policy = Policy.load(directory)
         self.velocity_in_state = bool(self.policy.meta.get("velocity_in_state", False))
+        self.steer_in_state = bool(self.policy.meta.get("steer_in_state", False))
 
     def reset(self) -> None:
         pass
@@ -141,7 +142,8 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
     follower = WaypointFollower(path, lookahead=cfg.lookahead)
     local, action_mode = make_method(method, robot, cfg)
     local.reset()
-    task_cfg = TaskConfig(velocity_in_state=getattr(local, "velocity_in_state", False))
+    task_cfg = TaskConfig(velocity_in_state=getattr(local, "velocity_in_state", False),
+                          steer_in_state=getattr(local, "steer_in_state", False))
     if label is not None:
         label.reset()
     mapper = WheelMapper(robot, action_mode, 1)
@@ -162,7 +164,8 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
             local_goal = follower.local_goal(state.x, state.y)
             d, b = goal_polar(state.pose, local_goal)
             twist = np.asarray(state.twist)[None] if task_cfg.velocity_in_state else None
-            obs = make_obs(robot, lidar, task_cfg, sectors, d, b, world.imu(), twist)[0]
+            steer = np.asarray(state.steer)[None] if task_cfg.steer_in_state else None
+            obs = make_obs(robot, lidar, task_cfg, sectors, d, b, world.imu(), twist, steer)[0]
             hit = ranges < lidar.max_range - 1e-6
             points = (origins + ranges[:, None] * dirs)[hit]
             ctx = LocalContext(to_body(state.pose, local_goal[None])[0], state.twist, points, obs, task_cfg.dt)

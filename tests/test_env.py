@@ -7,7 +7,7 @@ from gymnasium.utils.env_checker import check_env
 
 import services.sim  # noqa: F401  (registers swervenav/Nav-v0)
 from services.sim.env import FastVecNav, NavEnv, PoolConfig, layout_pool
-from services.sim.observation import OBS_DIM, TaskConfig, reward_terms
+from services.sim.observation import OBS_DIM, TaskConfig, make_obs, reward_terms
 
 
 @pytest.mark.parametrize("backend", ["fast", "pybullet"])
@@ -131,3 +131,23 @@ def test_the_velocity_variant_appends_the_measured_twist():
     o, _ = nav.reset(seed=0)
     assert o.shape == (44,) and nav.observation_space.shape == (44,) and nav.observation_space.contains(o)
     assert NavEnv("random").observation_space.shape == (OBS_DIM,)
+
+
+def test_the_steer_variant_appends_the_measured_wheel_angles():
+    """``steer_in_state``: + the four measured steering angles over the range, after the twist."""
+    cfg = TaskConfig(velocity_in_state=True, steer_in_state=True)
+    env = FastVecNav(2, task_config=cfg, pool=layout_pool(None, PoolConfig(layouts=2, tasks_per_layout=2)))
+    obs = env.reset()
+    assert env.obs_dim == 48 and obs.shape == (2, 48)
+    assert obs[:, 44:] == pytest.approx(0.0)  # the wheels start straight
+    for _ in range(5):
+        obs, *_ = env.step(np.tile([0.5, 0.8, 0.0], (2, 1)).astype(np.float32))  # a crab to the left
+    assert obs[:, 44:] == pytest.approx(env.world.steer / env.robot.steer_range, abs=1e-6)
+    assert obs[:, 44:].min() > 0.1  # the wheels turned towards +y, and the state shows it
+    assert obs[:, 41:44] == pytest.approx(np.clip(env.world.twist / env.robot.limits, -1, 1), abs=1e-6)
+    only = TaskConfig(steer_in_state=True)
+    nav = NavEnv("random", task_config=only)
+    o, _ = nav.reset(seed=0)
+    assert o.shape == (45,) and nav.observation_space.contains(o)
+    with pytest.raises(ValueError, match="steer_in_state"):
+        make_obs(env.robot, env.lidar, only, np.ones((1, 36)), np.ones(1), np.zeros(1), np.zeros((1, 3)))

@@ -23,6 +23,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--velocity-in-state", action="store_true",
                    help="variant: append the measured body twist to the state (44 values, not the method's 41)")
+    p.add_argument("--steer-in-state", action="store_true",
+                   help="variant: append the measured wheel steering angles to the state (4 more values)")
     p.add_argument("--time-penalty", type=float, default=0.0, metavar="W",
                    help="reward shaping: cost per step (default 0: the method's reward)")
     p.add_argument("--yaw-weight", type=float, default=None, metavar="W",
@@ -63,6 +65,7 @@ def run_train(args: argparse.Namespace) -> int:
                 print(f"error: --{name.replace('_', '-')} must be a finite number >= 0, got {v}", file=sys.stderr)
                 return 2
         cfg = TrainConfig(mode=args.mode, seed=args.seed, velocity_in_state=args.velocity_in_state,
+                          steer_in_state=args.steer_in_state,
                           time_penalty=args.time_penalty, yaw_weight=args.yaw_weight)
         out, resume = Path(args.out), False
     if args.episodes is not None:

@@ -63,6 +63,7 @@ class TrainConfig:
     warmup_noise: float = 0.3  # std of the Gaussian noise on the demonstrator's actions
     warmup_hold: int = 10  # random warm-up actions are held this many steps (temporally correlated)
     velocity_in_state: bool = False  # variant: the state also holds the measured body twist (44 values)
+    steer_in_state: bool = False  # variant: the state also holds the measured wheel steering angles (+4)
     time_penalty: float = 0.0  # reward shaping: cost per step (0 = the method's reward)
     yaw_weight: float | None = None  # reward shaping: weight of |wz| (None = l_st = 0.5, the method's)
     bc_steps: int = 0  # behaviour-cloning steps of the actor on the warm-up demonstrations (0 = off)
@@ -96,6 +97,7 @@ class Trainer:
         torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
         self.task_cfg = TaskConfig(max_steps=cfg.max_steps, velocity_in_state=cfg.velocity_in_state,
+                                   steer_in_state=cfg.steer_in_state,
                                    w_time=cfg.time_penalty, w_yaw=cfg.yaw_weight)
         pool = layout_pool(_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
                                                          cfg.seed, cfg.difficulty), progress=progress)
@@ -121,7 +123,7 @@ class Trainer:
         meta = {"obs_dim": self.env.obs_dim, "act_dim": self.env.act_dim, "hidden": self.cfg.sac.hidden,
                 "action_mode": self.cfg.mode, "episodes": self.episode, "env_steps": self.env_steps,
                 "updates": self.agent.updates, "seed": self.cfg.seed,
-                "velocity_in_state": self.cfg.velocity_in_state}
+                "velocity_in_state": self.cfg.velocity_in_state, "steer_in_state": self.cfg.steer_in_state}
         return Policy(self.agent.actor, meta)
 
     def save(self) -> None:

@@ -118,7 +118,8 @@ class NavEnv(gym.Env):
         sectors, r_obs = sector_clearances(self.robot, self.lidar, self.world.scan_ranges())
         d, b = goal_polar(state.pose, self.goal)
         twist = np.asarray(self._state.twist)[None] if self.cfg.velocity_in_state else None
-        obs = make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu(), twist)[0]
+        steer = np.asarray(self._state.steer)[None] if self.cfg.steer_in_state else None
+        obs = make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu(), twist, steer)[0]
         return obs, float(d), float(np.min(r_obs))
 
     # ---- gym API -------------------------------------------------------------------
@@ -252,7 +253,8 @@ class FastVecNav:
         sectors, r_obs = reduce_scan(self.robot, self.lidar, self.world.scan_ranges())
         d, b = goal_polar(self.world.pose, self.goal)
         twist = self.world.twist if self.cfg.velocity_in_state else None
-        return make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu(), twist), d, r_obs
+        steer = self.world.steer if self.cfg.steer_in_state else None
+        return make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu(), twist, steer), d, r_obs
 
     def reset(self) -> np.ndarray:
         self._reset_idx(np.arange(self.n))

@@ -68,6 +68,7 @@ class TaskConfig:
     r_goal: float = 15.0  # terminal bonus on success (our reading)
     r_collision: float = -15.0  # terminal penalty on collision (our reading)
     velocity_in_state: bool = False  # variant: append the measured body twist (44 values, not the method's 41)
+    steer_in_state: bool = False  # variant: append the measured wheel steering angles (4 more values)
     w_time: float = 0.0  # shaping (not the method's): cost per step, against dawdling (0 = off)
     w_yaw: float | None = None  # shaping: weight of |wz| in R_stability (None = l_st, the method's)
 
@@ -79,12 +80,16 @@ def goal_polar(pose: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 
 def make_obs(robot: RobotConfig, lidar: LidarConfig, task: TaskConfig, sectors: np.ndarray,
-             dist: np.ndarray, bearing: np.ndarray, imu: np.ndarray, twist: np.ndarray | None = None) -> np.ndarray:
+             dist: np.ndarray, bearing: np.ndarray, imu: np.ndarray, twist: np.ndarray | None = None,
+             steer: np.ndarray | None = None) -> np.ndarray:
     """Assemble the (N, 41) float32 state from sector clearances (N, 36) [m] and the rest.
 
     With ``task.velocity_in_state`` (a variant, not the method's state) three more values
     follow: the measured body twist over the limits, clip(v / v_max, -1, 1), from ``twist``
-    (N, 3) [m/s, m/s, rad/s].
+    (N, 3) [m/s, m/s, rad/s]. With ``task.steer_in_state`` four more follow: the measured
+    wheel steering angles over the mechanical range, clip(d / d_range, -1, 1), from
+    ``steer`` (N, 4) [rad] (fl, fr, rl, rr): where the wheels point is the low level's
+    state, and a command they do not point along is held until they have re-steered.
     """
     sectors = np.atleast_2d(sectors)
     n = sectors.shape[0]
@@ -99,12 +104,16 @@ def make_obs(robot: RobotConfig, lidar: LidarConfig, task: TaskConfig, sectors: 
         if twist is None:
             raise ValueError("this state holds the body twist (velocity_in_state): pass twist")
         out[:, 41:44] = np.clip(np.atleast_2d(twist) / robot.limits, -1.0, 1.0)
+    if task.steer_in_state:
+        if steer is None:
+            raise ValueError("this state holds the wheel steering angles (steer_in_state): pass steer")
+        out[:, -4:] = np.clip(np.atleast_2d(steer) / robot.steer_range, -1.0, 1.0)
     return out
 
 
 def obs_dim(task: TaskConfig) -> int:
-    """Length of the state: 41 (the method's), 44 with ``velocity_in_state``."""
-    return OBS_DIM + 3 if task.velocity_in_state else OBS_DIM
+    """Length of the state: 41 (the method's), +3 with ``velocity_in_state``, +4 with ``steer_in_state``."""
+    return OBS_DIM + 3 * bool(task.velocity_in_state) + 4 * bool(task.steer_in_state)
 
 
 def obs_bounds(task: TaskConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
