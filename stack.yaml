@@ -54,7 +54,7 @@ services:
     module: services.policy
     args: [--method, "{method}", --policy, "{policy}", --robots, "{robots}", --rate, "{rate}"]
     publishes: [cmd_vel]
-    subscribes: [scan, points, imu, odom, waypoint, cancel, reset]
+    subscribes: [scan, points, imu, odom, waypoint, wheel_state, cancel, reset]
 
   dashboard:
     module: dashboard

@@ -463,3 +463,30 @@ def test_policy_service_feeds_a_velocity_variant_policy_the_odometry_twist(tmp_p
     Policy(Actor(44, 3, 32), {"obs_dim": 44, "act_dim": 3, "hidden": 32}).save(tmp_path)  # 44 but not the variant
     with pytest.raises(Exception, match="needs the hierarchical 41 -> 3"):
         load_policy(tmp_path)
+
+
+def test_policy_service_feeds_a_steer_variant_policy_the_wheel_angles(tmp_path):
+    """A policy whose state holds the wheel angles waits for wheel_state and sees it, over the range."""
+    from services.policy.networks import Actor, Policy
+    from services.policy.service import load_policy
+
+    import torch
+
+    torch.manual_seed(0)
+    Policy(Actor(48, 3, 32), {"obs_dim": 48, "act_dim": 3, "hidden": 32, "action_mode": "hierarchical",
+                              "velocity_in_state": True, "steer_in_state": True}).save(tmp_path)
+    node = PolicyNode(PolicyServiceConfig(method="proposed", policy=str(tmp_path)), ROBOT)
+    policy_inputs(node, "0", 0.0)
+    assert node.tick(0.05, 1.0) == [] and node.counters.get("stale.wheel_state") == 1  # no wheel angles: no command
+    steer = (0.3, 0.3, -0.2, -0.2)
+    node.handle(key("0", "wheel_state"), encode(WheelState(1.0, steer, (0.1,) * 4)), 0.0)
+    inputs = {t: m for t, (m, _) in node.robots["0"].latest.items()}
+    obs = node.observation(inputs)
+    assert obs.shape == (1, 48)
+    assert obs[0, 44:] == pytest.approx(np.array(steer) / ROBOT.steer_range, abs=1e-6)
+    assert node.tick(0.06, 1.1)  # now it commands
+    assert load_policy(tmp_path).obs_dim == 48
+    Policy(Actor(48, 3, 32), {"obs_dim": 48, "act_dim": 3, "hidden": 32, "action_mode": "hierarchical",
+                              "velocity_in_state": True}).save(tmp_path)  # 48 values but only the twist variant
+    with pytest.raises(Exception, match="needs the hierarchical 44 -> 3"):
+        load_policy(tmp_path)

@@ -32,7 +32,8 @@ swervenav/<robot>/cmd_vel              CmdVel      policy      fuzzy, dashboard 
 swervenav/<robot>/teleop               CmdVel      dashboard   fuzzy, dashboard      10-20 Hz    stamp, vx, vy, wz, source="teleop", origin=0
 swervenav/<robot>/control              Control     dashboard   fuzzy, dashboard      on change   stamp, mode "auto"|"teleop"
 swervenav/<robot>/wheel_cmd            WheelCmd    fuzzy       sim, dashboard        50 Hz       stamp, steer[4], speed[4], mode, source, origin
-swervenav/<robot>/wheel_state          WheelState  sim         fuzzy, dashboard      40 Hz       stamp, steer[4], speed[4]
+swervenav/<robot>/wheel_state          WheelState  sim         fuzzy, dashboard,     40 Hz       stamp, steer[4], speed[4]
+                                                               policy (steer variant)
 swervenav/<robot>/mode                 ModeMsg     fuzzy       dashboard, policy,    50 Hz       stamp, mode, memberships{SM, OM, LM, RM}
                                                                launcher
 swervenav/<robot>/collision            Collision   sim         dashboard, launcher,  on event    stamp, other
@@ -687,7 +688,7 @@ TOPICS: dict[str, Topic] = {
         _robot_topic("teleop", CmdVel, "dashboard", ("fuzzy", "dashboard"), "10-20 Hz"),
         _robot_topic("control", Control, "dashboard", ("fuzzy", "dashboard"), "on change"),
         _robot_topic("wheel_cmd", WheelCmd, "fuzzy", ("sim", "dashboard"), "50 Hz"),
-        _robot_topic("wheel_state", WheelState, "sim", ("fuzzy", "dashboard"), "40 Hz"),
+        _robot_topic("wheel_state", WheelState, "sim", ("fuzzy", "dashboard", "policy"), "40 Hz"),
         _robot_topic("mode", ModeMsg, "fuzzy", ("dashboard", "policy", "launcher"), "50 Hz"),
         _robot_topic("collision", Collision, "sim", ("dashboard", "launcher", "planner"), "on event"),
         _robot_topic("progress", Progress, "planner", ("launcher", "dashboard"), "10 Hz"),

@@ -83,16 +83,16 @@ from services.common.process import FixedRate, service_main, sync_tokens
 from services.common.robot import ConfigError, RobotConfig
 from services.planner.local import LocalContext, make_local_planner, to_body
 from services.sim.lidar import LidarConfig, denormalise
-from services.sim.observation import TaskConfig, goal_polar, make_obs
+from services.sim.observation import TaskConfig, goal_polar, make_obs, obs_dim
 
 log = logging.getLogger(__name__)
 
 SERVICE = "policy"
 METHODS = ("proposed", "dwa", "teb")
 TRIGGERS = ("scan", "timer")
-SUBSCRIBES = ("scan", "points", "imu", "odom", "waypoint", "cancel", "reset")
+SUBSCRIBES = ("scan", "points", "imu", "odom", "waypoint", "wheel_state", "cancel", "reset")
 PUBLISHES = ("cmd_vel",)
-INPUTS = ("scan", "points", "imu", "odom", "waypoint")  # per-robot data kept with its receive time
+INPUTS = ("scan", "points", "imu", "odom", "waypoint", "wheel_state")  # per-robot data kept with its receive time
 NEEDS = {"proposed": ("scan", "imu", "odom"), "dwa": ("scan", "points", "odom"), "teb": ("scan", "points", "odom")}
 DEFAULT_POLICY = Path(__file__).with_name("trained")
 INBOX_SIZE = 1024
@@ -161,8 +161,12 @@ class PolicyNode:
         self.policy = policy
         if config.method == "proposed" and policy is None:
             self.policy = load_policy(config.policy)
+        self.needs = NEEDS[config.method]
         if self.policy is not None and self.policy.meta.get("velocity_in_state"):
-            self.task = replace(task, velocity_in_state=True)  # the variant state: + the odometry's twist
+            self.task = replace(self.task, velocity_in_state=True)  # the variant state: + the odometry's twist
+        if self.policy is not None and self.policy.meta.get("steer_in_state"):
+            self.task = replace(self.task, steer_in_state=True)  # the variant state: + the wheels' angles
+            self.needs = self.needs + ("wheel_state",)
         self.reset_id = -1
         self.robots: dict[str, RobotInputs] = {}
         self._set_robots(config.robots)
@@ -246,7 +250,7 @@ class PolicyNode:
                 self.counters.add("idle")
                 continue
             inputs: dict[str, Message] = {"waypoint": wp}
-            for topic in NEEDS[self.config.method]:
+            for topic in self.needs:
                 msg = r.fresh(topic, now, self.deadline)
                 if msg is None:
                     self.counters.add(f"stale.{topic}")
@@ -296,8 +300,9 @@ class PolicyNode:
         sectors = denormalise(np.asarray(scan.ranges), lidar)
         d, b = goal_polar(np.array([odom.x, odom.y, odom.yaw]), np.array([wp.x, wp.y]))
         twist = np.array([[odom.vx, odom.vy, odom.wz]]) if self.task.velocity_in_state else None
+        steer = np.asarray(inputs["wheel_state"].steer)[None] if self.task.steer_in_state else None  # type: ignore[union-attr]
         return make_obs(self.robot, lidar, self.task, sectors[None], np.atleast_1d(d), np.atleast_1d(b), imu[None],
-                        twist)
+                        twist, steer)
 
     def imu_mean(self, r: RobotInputs) -> np.ndarray:
         """The IMU over the last control period: the mean of the samples stamped within it.
@@ -356,7 +361,8 @@ def load_policy(directory: str | Path):
     except PolicyError as exc:
         raise ConfigError(str(exc)) from exc
     act_dim = int(policy.meta.get("act_dim", -1))
-    want = 44 if policy.meta.get("velocity_in_state") else 41
+    want = obs_dim(TaskConfig(velocity_in_state=bool(policy.meta.get("velocity_in_state")),
+                              steer_in_state=bool(policy.meta.get("steer_in_state"))))
     if policy.obs_dim != want or act_dim != 3 or policy.action_mode != "hierarchical":
         raise ConfigError(f"{path}: policy maps {policy.obs_dim} -> {act_dim} ({policy.action_mode}); "
                           f"the service needs the hierarchical {want} -> 3 policy")
@@ -453,8 +459,8 @@ class PolicyService:
     def serve(self, session: zenoh.Session, stop_event: threading.Event) -> None:
         handles: list[object] = [
             session.declare_subscriber(msgs.any_robot_key(t), self.on_sample)
-            for t in SUBSCRIBES if t in msgs.ROBOT_TOPICS
-        ]
+            for t in SUBSCRIBES if t in msgs.ROBOT_TOPICS and (t != "wheel_state" or "wheel_state" in self.node.needs)
+        ]  # wheel_state (40 Hz a robot) only for a policy whose state holds the wheel angles
         handles += [session.declare_subscriber(msgs.WORLD_RESET, self.on_sample),
                     session.declare_queryable(msgs.any_status_key(SERVICE), self.on_query)]
         self._sync_tokens(session)
