@@ -124,12 +124,13 @@ def _make_world(backend: str, robot: RobotConfig, scn: Scenario, lidar: LidarCon
 
 def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = EvalConfig(), seed: int = 0,
               robot: RobotConfig | None = None, planner_cache: dict | None = None,
-              record: list | None = None, label=None) -> Trial:
+              record: list | None = None, label=None, state: TaskConfig | None = None) -> Trial:
     """Drive one task end to end and measure it.
 
     ``record`` collects (state, action) per control step, or (state, action, label's
     action over the limits) when a second local planner ``label`` is given (it sees
-    the same context but does not drive: DAgger's expert).
+    the same context but does not drive: DAgger's expert). ``state`` sets which policy
+    state is built and recorded (default: the one the local method needs).
     """
     from services.planner.astar import GlobalPlanner
 
@@ -142,8 +143,8 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
     follower = WaypointFollower(path, lookahead=cfg.lookahead)
     local, action_mode = make_method(method, robot, cfg)
     local.reset()
-    task_cfg = TaskConfig(velocity_in_state=getattr(local, "velocity_in_state", False),
-                          steer_in_state=getattr(local, "steer_in_state", False))
+    task_cfg = state or TaskConfig(velocity_in_state=getattr(local, "velocity_in_state", False),
+                                   steer_in_state=getattr(local, "steer_in_state", False))
     if label is not None:
         label.reset()
     mapper = WheelMapper(robot, action_mode, 1)

@@ -29,3 +29,10 @@ def test_the_clone_fits_dwa_far_better_than_an_untrained_actor():
     before = error()
     fit(actor, obs, act, ImitateConfig(steps=600, batch=128, lr=1e-3), torch.Generator().manual_seed(0))
     assert error() < 0.3 * before
+
+
+def test_the_variant_states_are_recorded_for_a_variant_clone():
+    cfg = ImitateConfig(velocity_in_state=True, steer_in_state=True)
+    obs, act, _ = collect(cfg, 1, np.random.default_rng(5))
+    assert obs.shape[1] == OBS_DIM + 7 and len(act) == len(obs)
+    assert np.abs(obs[:, 44:]).max() > 0.05  # DWA steered the wheels, and the state saw it

@@ -44,6 +44,13 @@ class ImitateConfig:
     hidden: int = 512
     seed: int = 0
     threads: int = 1
+    velocity_in_state: bool = False  # the variant states of `swervenav train` (44 / 45 / 48 values)
+    steer_in_state: bool = False
+
+    def state(self):
+        from services.sim.observation import TaskConfig
+
+        return TaskConfig(velocity_in_state=self.velocity_in_state, steer_in_state=self.steer_in_state)
 
 
 def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=None) -> tuple[np.ndarray, np.ndarray,
@@ -60,11 +67,12 @@ def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=
         scn = random_layout(rng, robot, n_tasks=1, dist_range=(cfg.dist_min, cfg.dist_max))
         record: list = []
         if policy is None:
-            trial = run_trial(scn, 0, "dwa", ecfg, seed=int(rng.integers(2**31)), robot=robot, record=record)
+            trial = run_trial(scn, 0, "dwa", ecfg, seed=int(rng.integers(2**31)), robot=robot, record=record,
+                              state=cfg.state())
             pairs = record
         else:  # the clone drives; DWA says what it would have done in each visited state
             trial = run_trial(scn, 0, "proposed", _with_policy(ecfg, policy), seed=int(rng.integers(2**31)),
-                              robot=robot, record=record, label=make_method("dwa", robot, ecfg)[0])
+                              robot=robot, record=record, label=make_method("dwa", robot, ecfg)[0], state=cfg.state())
             pairs = [(o, lab) for o, _, lab in record]
         ok += trial.success
         for o, a in pairs:
@@ -99,7 +107,7 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True) -> dict:
     import torch
 
     from services.policy.networks import Actor, Policy
-    from services.sim.observation import OBS_DIM
+    from services.sim.observation import obs_dim
 
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -111,8 +119,10 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True) -> dict:
     obs, act, sr = collect(cfg, cfg.episodes, rng)
     log.append({"round": 0, "driver": "dwa", "episodes": cfg.episodes, "samples": len(obs), "success": sr})
     _say(progress, f"DWA: {cfg.episodes} routes, {len(obs)} samples, success {100 * sr:.0f} %")
-    actor = Actor(OBS_DIM, 3, cfg.hidden)
-    meta = {"obs_dim": OBS_DIM, "act_dim": 3, "hidden": cfg.hidden, "action_mode": "hierarchical",
+    n_obs = obs_dim(cfg.state())
+    actor = Actor(n_obs, 3, cfg.hidden)
+    meta = {"obs_dim": n_obs, "act_dim": 3, "hidden": cfg.hidden, "action_mode": "hierarchical",
+            "velocity_in_state": cfg.velocity_in_state, "steer_in_state": cfg.steer_in_state,
             "trained_by": "behaviour cloning of DWA + DAgger (services/policy/imitate.py)"}
     loss = fit(actor, obs, act, cfg, gen)
     _say(progress, f"fit 0: loss {loss:.4f}")
@@ -147,9 +157,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dagger-episodes", type=int, default=d.dagger_episodes)
     p.add_argument("--steps", type=int, default=d.steps)
     p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--velocity-in-state", action="store_true", help="variant state: + the measured body twist")
+    p.add_argument("--steer-in-state", action="store_true", help="variant state: + the measured wheel angles")
     a = p.parse_args(argv)
     cfg = ImitateConfig(episodes=a.episodes, dagger=a.dagger, dagger_episodes=a.dagger_episodes, steps=a.steps,
-                        seed=a.seed)
+                        seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state)
     run(cfg, Path(a.out))
     return 0
 
