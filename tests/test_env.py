@@ -151,3 +151,35 @@ def test_the_steer_variant_appends_the_measured_wheel_angles():
     assert o.shape == (45,) and nav.observation_space.contains(o)
     with pytest.raises(ValueError, match="steer_in_state"):
         make_obs(env.robot, env.lidar, only, np.ones((1, 36)), np.ones(1), np.zeros(1), np.zeros((1, 3)))
+
+
+def test_route_episodes_chase_the_carrot_and_pay_progress_along_the_path():
+    """Routes: the state's goal is the carrot 2 m ahead on the A* path, R_progress the path left."""
+    from services.policy.train import demo_action
+
+    routes = layout_pool(None, PoolConfig(layouts=3, tasks_per_layout=3, dist_range=(6.0, 12.0), seed=1))
+    env = FastVecNav(4, pool=layout_pool(None, PoolConfig(layouts=2, tasks_per_layout=2)), route_pool=routes,
+                     route_frac=1.0, route_steps=150, seed=0)
+    obs = env.reset()
+    assert env.is_route.all()
+    f = env.follower[0]
+    assert f.length > 4.0  # a long route, not the carrot
+    carrot = obs[0, 36] * env.cfg.goal_scale
+    assert carrot == pytest.approx(np.hypot(*(f.point_at(f.s + 2.0) - env.world.pose[0, :2])), abs=1e-4)
+    assert env.d[0] == pytest.approx(carrot + f.length - min(f.s + 2.0, f.length), abs=1e-4)
+    rng = np.random.default_rng(0)
+    for t in range(150):
+        d_prev = env.d.copy()
+        was_route = env.is_route.copy()
+        obs, rew, term, trunc, info = env.step(demo_action(env, obs, rng, 0.0))
+        live = ~(term | trunc)
+        # progress pays the decrease of the distance left along the path
+        assert info["progress"][live] == pytest.approx(env.cfg.w_progress * (d_prev - env.d)[live], abs=1e-9)
+        assert np.all(info["route"] == was_route)
+        assert not np.any(trunc & (t + 1 < 150))  # a route episode lasts route_steps, not max_steps (100)
+    assert env.steps.max() <= 150
+
+
+def test_routes_need_a_pool():
+    with pytest.raises(ValueError, match="route_pool"):
+        FastVecNav(2, pool=layout_pool(None, PoolConfig(layouts=2, tasks_per_layout=2)), route_frac=0.5)

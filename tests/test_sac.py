@@ -178,3 +178,31 @@ def test_shaping_reaches_the_env_and_the_saved_config(tmp_path):
     assert tr.env.cfg.w_time == 0.02 and tr.env.cfg.w_yaw == 0.1
     _, _, _, _, info = tr.env.step(np.zeros((2, 3), dtype=np.float32))
     assert info["time"] == pytest.approx([-0.02, -0.02])
+
+
+def test_train_rejects_a_bad_route_share(tmp_path, capsys):
+    from services.cli import main
+
+    for v in ("1.5", "-0.1", "nan"):
+        assert main(["train", "--routes", v, "--out", str(tmp_path / "run"), "--no-progress"]) == 2
+        assert "--routes" in capsys.readouterr().err
+
+
+def test_resume_upgrades_a_metrics_csv_from_before_the_route_column(tmp_path):
+    import csv
+
+    from services.policy.train import METRIC_FIELDS, _upgrade_csv, read_metrics
+
+    old = [f for f in METRIC_FIELDS if f != "route"]
+    path = tmp_path / "metrics.csv"
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=old)
+        w.writeheader()
+        w.writerow({k: 1 for k in old})
+    _upgrade_csv(path)
+    with path.open(newline="") as f:
+        r = csv.DictReader(f)
+        assert tuple(r.fieldnames) == METRIC_FIELDS
+        rows = list(r)
+    assert rows[0]["route"] == "0" and rows[0]["success"] == "1"
+    assert read_metrics(path)["route"].tolist() == [0.0]

@@ -25,6 +25,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="variant: append the measured body twist to the state (44 values, not the method's 41)")
     p.add_argument("--steer-in-state", action="store_true",
                    help="variant: append the measured wheel steering angles to the state (4 more values)")
+    p.add_argument("--routes", type=float, default=None, metavar="FRAC",
+                   help="share of episodes that are A* routes with a 2 m carrot, the evaluation's task "
+                        "(default 0; with --resume: change it for the rest of the run)")
     p.add_argument("--time-penalty", type=float, default=0.0, metavar="W",
                    help="reward shaping: cost per step (default 0: the method's reward)")
     p.add_argument("--yaw-weight", type=float, default=None, metavar="W",
@@ -51,6 +54,9 @@ def run_train(args: argparse.Namespace) -> int:
 
     for name in ("episodes", "envs", "updates_per_step", "time_limit"):
         _positive(name.replace("_", "-"), getattr(args, name))
+    if args.routes is not None and not 0.0 <= args.routes <= 1.0:  # (NaN fails too)
+        print(f"error: --routes must be a share in [0, 1], got {args.routes}", file=sys.stderr)
+        return 2
     if args.resume:
         cfg_file = Path(args.resume) / "config.json"
         if not cfg_file.is_file():
@@ -70,6 +76,8 @@ def run_train(args: argparse.Namespace) -> int:
         out, resume = Path(args.out), False
     if args.episodes is not None:
         cfg.episodes = args.episodes
+    if args.routes is not None:
+        cfg.route_frac = args.routes
     if args.envs is not None and not resume:
         cfg.envs = args.envs
     if args.updates_per_step is not None:

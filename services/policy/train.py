@@ -39,7 +39,8 @@ from services.policy.sac import SAC, ReplayBuffer, SACConfig
 from services.sim.env import FastVecNav, PoolConfig, layout_pool
 from services.sim.observation import TaskConfig
 
-METRIC_FIELDS = ("episode", "env_steps", "updates", "wall_s", "level", "demo", "return", "success", "collision", "length",
+METRIC_FIELDS = ("episode", "env_steps", "updates", "wall_s", "level", "demo", "route", "return", "success", "collision",
+                 "length",
                  "drag", "jerk", "q", "alpha", "entropy", "mode_SM", "mode_OM", "mode_LM", "mode_RM")
 
 
@@ -64,6 +65,11 @@ class TrainConfig:
     warmup_hold: int = 10  # random warm-up actions are held this many steps (temporally correlated)
     velocity_in_state: bool = False  # variant: the state also holds the measured body twist (44 values)
     steer_in_state: bool = False  # variant: the state also holds the measured wheel steering angles (+4)
+    route_frac: float = 0.0  # share of episodes that are A* routes with a carrot (the evaluation's task); 0 = off
+    route_min: float = 3.0  # [m] straight-line start-goal distance of a route
+    route_max: float = 12.0
+    route_steps: int = 300  # steps per route episode
+    route_lookahead: float = 2.0  # [m] carrot distance along the path (the evaluation's)
     time_penalty: float = 0.0  # reward shaping: cost per step (0 = the method's reward)
     yaw_weight: float | None = None  # reward shaping: weight of |wz| (None = l_st = 0.5, the method's)
     bc_steps: int = 0  # behaviour-cloning steps of the actor on the warm-up demonstrations (0 = off)
@@ -101,8 +107,14 @@ class Trainer:
                                    w_time=cfg.time_penalty, w_yaw=cfg.yaw_weight)
         pool = layout_pool(_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
                                                          cfg.seed, cfg.difficulty), progress=progress)
+        routes = None
+        if cfg.route_frac > 0:  # other layouts than the point-goal pool, with longer tasks
+            routes = layout_pool(_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.route_min, cfg.route_max),
+                                                      cfg.seed + 1, cfg.difficulty), progress=progress)
         self.env = FastVecNav(cfg.envs, cfg.mode, pool=pool, task_config=self.task_cfg, seed=cfg.seed,
-                              controller=ControllerSettings(paper_exact=cfg.paper_exact_fuzzy))
+                              controller=ControllerSettings(paper_exact=cfg.paper_exact_fuzzy),
+                              route_pool=routes, route_frac=cfg.route_frac, route_steps=cfg.route_steps,
+                              route_lookahead=cfg.route_lookahead)
         self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac)
         self.buffer = ReplayBuffer(self.env.obs_dim, self.env.act_dim, cfg.sac.buffer_size)
         self.gen = torch.Generator().manual_seed(cfg.seed)
@@ -153,6 +165,8 @@ class Trainer:
         n = cfg.envs
         csv_path = self.out / "metrics.csv"
         new_file = not csv_path.exists() or self.episode == 0
+        if not new_file:
+            _upgrade_csv(csv_path)
         fcsv = csv_path.open("w" if new_file else "a", newline="")
         writer = csv.DictWriter(fcsv, fieldnames=METRIC_FIELDS)
         if new_file:
@@ -223,7 +237,8 @@ class Trainer:
                     ep_demo[i] = is_demo(i)  # what drives env i's next episode
                     if not row["demo"]:  # the demonstrator's episodes neither count nor raise the level
                         recent.append(row["success"])
-                        self._curriculum(row["success"])
+                        if not row["route"]:  # the curriculum moves the point goals only
+                            self._curriculum(row["success"])
                         for k in ("return", "success", "drag", "jerk", "q", "alpha"):
                             tb.add_scalar(f"episode/{k}", row[k], self.episode)
                     ep_ret[i], ep_len[i], ep_drag[i], ep_jerk[i], ep_modes[i] = 0, 0, 0, 0, 0
@@ -304,7 +319,7 @@ class Trainer:
         shares = ep_modes[i] / length
         return {"episode": self.episode, "env_steps": self.env_steps, "updates": self.agent.updates,
                 "wall_s": round(self._wall(), 2), "level": self.level, "return": float(ep_ret[i]), "success": int(info["is_success"][i]),
-                "collision": int(info["collision"][i]), "length": length, "drag": float(ep_drag[i] / length),
+                "collision": int(info["collision"][i]), "route": int(info["route"][i]), "length": length, "drag": float(ep_drag[i] / length),
                 "jerk": float(ep_jerk[i] / length), "q": self.last_stats["q"], "alpha": self.last_stats["alpha"],
                 "entropy": self.last_stats["entropy"],
                 **{f"mode_{m}": float(s) for m, s in zip(("SM", "OM", "LM", "RM"), shares)}}
@@ -367,10 +382,24 @@ def _progress(total: int, initial: int, enabled: bool):
     return tqdm(total=total, initial=initial, desc="episodes", disable=not enabled, dynamic_ncols=True)
 
 
+def _upgrade_csv(csv_path: Path) -> None:
+    """Rewrite a metrics CSV from before a column was added (resume): missing columns read 0."""
+    with csv_path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        if tuple(reader.fieldnames or ()) == METRIC_FIELDS:
+            return
+        rows = list(reader)
+    with csv_path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=METRIC_FIELDS, extrasaction="ignore")
+        w.writeheader()
+        w.writerows({k: r.get(k) or 0 for k in METRIC_FIELDS} for r in rows)
+
+
 def read_metrics(csv_path: str | Path) -> dict[str, np.ndarray]:
     with open(csv_path, newline="") as f:
         rows = list(csv.DictReader(f))
-    return {k: np.array([float(r[k]) for r in rows]) for k in METRIC_FIELDS} if rows else {k: np.array([]) for k in METRIC_FIELDS}
+    # (a column a run from before it was added lacks reads as zeros)
+    return {k: np.array([float(r.get(k) or 0.0) for r in rows]) for k in METRIC_FIELDS}
 
 
 def smooth(x: np.ndarray, window: int = 50) -> np.ndarray:

@@ -14,7 +14,15 @@
   ``backend="fast"`` (numpy, :mod:`services.sim.fast`) or ``"pybullet"``.
 
 :class:`FastVecNav` runs N such episodes at once on the fast backend with automatic
-resets from a pool of random layouts; the trainer uses it.
+resets from a pool of random layouts; the trainer uses it. With a ``route_pool`` a share
+of its episodes are *routes*, the evaluation's task on training layouts: A* plans the
+start-goal path, the policy's goal is the carrot ``route_lookahead`` ahead along it
+(:class:`services.planner.follower.WaypointFollower`), and the goal distance of
+R_progress is the distance left along the path,
+
+    d_route = |p - carrot| + (L - s_carrot)        (= |p - goal| once the carrot is the goal)
+
+so the reward pays progress along the route; success is the final goal within 0.2 m.
 """
 
 from __future__ import annotations
@@ -205,9 +213,18 @@ class FastVecNav:
     def __init__(self, n: int, action_mode: str = "hierarchical", pool: list[Scenario] | None = None,
                  pool_config: PoolConfig = PoolConfig(), robot: RobotConfig | None = None,
                  lidar: LidarConfig = LidarConfig(), task_config: TaskConfig = TaskConfig(),
-                 controller: ControllerSettings = ControllerSettings(), seed: int = 0):
+                 controller: ControllerSettings = ControllerSettings(), seed: int = 0,
+                 route_pool: list[Scenario] | None = None, route_frac: float = 0.0, route_steps: int = 300,
+                 route_lookahead: float = 2.0):
         self.robot = robot or default_robot()
         self.lidar, self.cfg, self.n = lidar, task_config, n
+        if route_frac > 0 and not route_pool:
+            raise ValueError("route_frac > 0 needs a route_pool of layouts")
+        self.route_pool, self.route_frac = route_pool or [], float(route_frac)
+        self.route_steps, self.route_lookahead = int(route_steps), float(route_lookahead)
+        self.follower: list = [None] * n  # WaypointFollower of a route episode, None for a point goal
+        self.final_goal = np.zeros((n, 2))  # [m] the route's end (= goal for point goals)
+        self._planners: dict[int, object] = {}
         self.rng = np.random.default_rng(seed)
         self.pool = pool if pool is not None else layout_pool(self.robot, pool_config)
         self.obs_dim, self.act_dim = obs_dim(task_config), ACTION_DIMS[action_mode]
@@ -220,22 +237,51 @@ class FastVecNav:
         self.goal_range: tuple[float, float] | None = None  # curriculum: near goals around the start
         self._reset_idx(np.arange(n), rebuild=False)
 
+    @property
+    def is_route(self) -> np.ndarray:
+        return np.array([f is not None for f in self.follower])
+
+    def _route(self, i: int) -> tuple[Scenario, np.ndarray] | None:
+        """A route episode for env i (a planned pool task), or None if this reset is a point goal."""
+        from services.planner.astar import GlobalPlanner, PlanningError
+        from services.planner.follower import WaypointFollower
+
+        self.follower[i] = None
+        if not self.route_pool or self.rng.random() >= self.route_frac:
+            return None
+        k = int(self.rng.integers(len(self.route_pool)))
+        scn = self.route_pool[k]
+        task = scn.tasks[int(self.rng.integers(len(scn.tasks)))]
+        gp = self._planners.get(k) or self._planners.setdefault(k, GlobalPlanner(scn, self.robot))
+        try:
+            path = gp.plan(task.start[:2], task.goal)
+        except PlanningError:
+            return None  # (the generator checks reachability; a snap failure falls back to a point goal)
+        self.follower[i] = WaypointFollower(path, lookahead=self.route_lookahead)
+        return scn, np.asarray(task.start, dtype=float)
+
     def _reset_idx(self, idx: np.ndarray, rebuild: bool = True) -> None:
         starts = np.zeros((len(idx), 3))
         for k, i in enumerate(idx):
-            scn = self.pool[int(self.rng.integers(len(self.pool)))]
+            route = self._route(int(i))
+            if route is not None:
+                scn, starts[k] = route
+                self.goal[i] = self.final_goal[i] = self.follower[i].points[-1]
+            else:
+                scn = self.pool[int(self.rng.integers(len(self.pool)))]
+                task = scn.tasks[int(self.rng.integers(len(scn.tasks)))]
+                starts[k], self.goal[i] = task.start, task.goal
+                if self.goal_range is not None:
+                    self.goal[i] = self._near_goal(scn, np.asarray(task.start[:2]), np.asarray(task.goal))
+                self.final_goal[i] = self.goal[i]
             if rebuild:
                 self.world.scenarios[i] = scn
-            task = scn.tasks[int(self.rng.integers(len(scn.tasks)))]
-            starts[k], self.goal[i] = task.start, task.goal
-            if self.goal_range is not None:
-                self.goal[i] = self._near_goal(scn, np.asarray(task.start[:2]), np.asarray(task.goal))
         if rebuild:
             self.world.set_scenarios(self.world.scenarios)
         self.world.reset(idx, starts)
         self.mapper.reset(idx)
         self.steps[idx] = 0
-        self.d[idx] = goal_polar(self.world.pose[idx], self.goal[idx])[0]
+        self.d[idx] = self._targets()[1][idx]
 
     def _near_goal(self, scn: Scenario, start: np.ndarray, fallback: np.ndarray) -> np.ndarray:
         """A free goal at a distance in ``goal_range`` from ``start`` with a clear straight line."""
@@ -249,12 +295,25 @@ class FastVecNav:
                 return g
         return fallback
 
+    def _targets(self) -> tuple[np.ndarray, np.ndarray]:
+        """(goal the policy sees (N, 2), goal distance of the reward (N,)): d_route on routes."""
+        target, extra = self.goal.copy(), np.zeros(self.n)
+        for i, f in enumerate(self.follower):
+            if f is not None:
+                x, y = self.world.pose[i, :2]
+                target[i] = f.local_goal(x, y)
+                extra[i] = f.length - min(f.s + f.lookahead, f.length)
+        return target, np.hypot(*(target - self.world.pose[:, :2]).T) + extra
+
     def observe(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """-> (state (N, obs_dim), goal distance of the reward (N,), min clearance (N,))."""
         sectors, r_obs = reduce_scan(self.robot, self.lidar, self.world.scan_ranges())
-        d, b = goal_polar(self.world.pose, self.goal)
+        target, d_reward = self._targets()
+        d, b = goal_polar(self.world.pose, target)  # the state holds the carrot's polar, as in the evaluation
         twist = self.world.twist if self.cfg.velocity_in_state else None
         steer = self.world.steer if self.cfg.steer_in_state else None
-        return make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu(), twist, steer), d, r_obs
+        obs = make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu(), twist, steer)
+        return obs, d_reward, r_obs
 
     def reset(self) -> np.ndarray:
         self._reset_idx(np.arange(self.n))
@@ -269,16 +328,18 @@ class FastVecNav:
         self.world.step(steer, speed, self.cfg.dt)
         self.steps += 1
         obs, d, r_obs = self.observe()
-        success = d <= self.cfg.goal_tol
+        success = np.hypot(*(self.final_goal - self.world.pose[:, :2]).T) <= self.cfg.goal_tol
         collision = self.world.collided.copy()
+        route = self.is_route
         terms = reward_terms(self.cfg, self.d, d, r_obs, self.world.accel, self.world.twist[:, 2], success, collision)
         reward = sum(terms.values())
         self.d = d
         terminated = success | collision
-        truncated = ~terminated & (self.steps >= self.cfg.max_steps)
+        truncated = ~terminated & (self.steps >= np.where(route, self.route_steps, self.cfg.max_steps))
         info = {**terms, "is_success": success, "collision": collision,
                 "drag": np.sqrt(np.sum(self.world.drag**2, axis=1)), "mode": self.mapper.last_mode.copy(),
-                "twist": self.world.twist.copy(), "accel": self.world.accel.copy(), "final_obs": obs.copy()}
+                "twist": self.world.twist.copy(), "accel": self.world.accel.copy(), "final_obs": obs.copy(),
+                "route": route}
         done = terminated | truncated
         if done.any():
             self._reset_idx(np.flatnonzero(done))
