@@ -206,3 +206,11 @@ def test_resume_upgrades_a_metrics_csv_from_before_the_route_column(tmp_path):
         rows = list(r)
     assert rows[0]["route"] == "0" and rows[0]["success"] == "1"
     assert read_metrics(path)["route"].tolist() == [0.0]
+
+
+def test_resume_refuses_to_change_the_state_or_the_reward(tmp_path, capsys):
+    from services.cli import main
+
+    for flags in (["--steer-in-state"], ["--time-penalty", "0.02"], ["--yaw-weight", "0.1"]):
+        assert main(["train", "--resume", str(tmp_path), *flags, "--no-progress"]) == 2
+        assert "cannot change on --resume" in capsys.readouterr().err

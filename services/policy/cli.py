@@ -18,7 +18,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="runs/train", help="output directory")
     p.add_argument("--envs", type=int, default=None, help="parallel episodes (default 8)")
     p.add_argument("--updates-per-step", type=int, default=None, help="SAC updates per vectorised step")
-    p.add_argument("--time-limit", type=float, default=None, help="stop after this many minutes")
+    p.add_argument("--time-limit", type=float, default=None,
+                   help="stop once the run has trained this many minutes (with --resume: in all, the earlier time too)")
     p.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--velocity-in-state", action="store_true",
@@ -28,7 +29,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--routes", type=float, default=None, metavar="FRAC",
                    help="share of episodes that are A* routes with a 2 m carrot, the evaluation's task "
                         "(default 0; with --resume: change it for the rest of the run)")
-    p.add_argument("--time-penalty", type=float, default=0.0, metavar="W",
+    p.add_argument("--time-penalty", type=float, default=None, metavar="W",
                    help="reward shaping: cost per step (default 0: the method's reward)")
     p.add_argument("--yaw-weight", type=float, default=None, metavar="W",
                    help="reward shaping: weight of |wz| in R_stability (default: l_st = 0.5, the method's)")
@@ -57,6 +58,13 @@ def run_train(args: argparse.Namespace) -> int:
     if args.routes is not None and not 0.0 <= args.routes <= 1.0:  # (NaN fails too)
         print(f"error: --routes must be a share in [0, 1], got {args.routes}", file=sys.stderr)
         return 2
+    fixed = [f for f, v in (("--velocity-in-state", args.velocity_in_state), ("--steer-in-state", args.steer_in_state),
+                            ("--time-penalty", args.time_penalty is not None), ("--yaw-weight", args.yaw_weight is not None))
+             if v]
+    if args.resume and fixed:  # the replay buffer holds states and rewards of the run's own definition
+        print(f"error: {', '.join(fixed)} cannot change on --resume (the run's state and reward are fixed)",
+              file=sys.stderr)
+        return 2
     if args.resume:
         cfg_file = Path(args.resume) / "config.json"
         if not cfg_file.is_file():
@@ -72,7 +80,7 @@ def run_train(args: argparse.Namespace) -> int:
                 return 2
         cfg = TrainConfig(mode=args.mode, seed=args.seed, velocity_in_state=args.velocity_in_state,
                           steer_in_state=args.steer_in_state,
-                          time_penalty=args.time_penalty, yaw_weight=args.yaw_weight)
+                          time_penalty=args.time_penalty or 0.0, yaw_weight=args.yaw_weight)
         out, resume = Path(args.out), False
     if args.episodes is not None:
         cfg.episodes = args.episodes
