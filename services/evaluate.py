@@ -20,7 +20,11 @@ Metrics (the method's definitions):
 - AS: travelled distance / time [m/s]; PE: L* / travelled distance [%]
   (over successful trials).
 - drag: mean per-step robot drag [m/s] (kinematics.total_drag of the measured
-  wheels); jerk: mean |d a / dt| of the body [m/s^3]; modes: share of steps per mode.
+  wheels); jerk: mean |d a / dt| of the body [m/s^3]; modes: share of steps per mode;
+  realised: how much of the local layer's command the robot executes,
+  sum_t |v_measured(t)|_1 / sum_t |v_commanded(t)|_1 over a trial (the fuzzy layer
+  projects a command onto one mode and holds the wheels while they re-steer; NaN for
+  ``pure``, whose commands are wheel commands).
 """
 
 from __future__ import annotations
@@ -81,6 +85,7 @@ class Trial:
     jerk: float  # [m/s^3] mean
     modes: dict[str, float] = field(default_factory=dict)
     trajectory: list[list[float]] = field(default_factory=list)  # [x, y, mode index]
+    realised: float = float("nan")  # share of the commanded |twist| the robot executed
 
 
 class PolicyPlanner:
@@ -155,6 +160,7 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
     with _make_world(cfg.backend, robot, scn, lidar, seed) as world:
         state = world.reset(task.start)
         travelled, drag_sum, jerk_sum, steps = 0.0, 0.0, 0.0, 0
+        commanded, executed = 0.0, 0.0  # sums of |twist|_1 [m/s + rad/s]
         prev_acc = np.zeros(2)
         mode_counts = np.zeros(len(MODE_NAMES))
         traj = [[state.x, state.y, 0]]
@@ -185,6 +191,9 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
             drag_sum += float(np.sqrt(np.sum(state.drag**2)))
             acc = np.array([state.ax, state.ay])
             jerk_sum += float(np.linalg.norm(acc - prev_acc)) / task_cfg.dt
+            if action_mode == "hierarchical":
+                commanded += float(np.abs(np.clip(action, -1.0, 1.0) * robot.limits).sum())
+                executed += float(np.abs(state.twist).sum())
             prev_acc = acc
             m = int(mapper.last_mode[0])
             if m >= 0:
@@ -201,7 +210,8 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
     shares = {n: float(c / max(steps, 1)) for n, c in zip(MODE_NAMES, mode_counts)}
     return Trial(scn.name, task_index, method, bool(success), collision, bool(not success and collision is None),
                  float(err), float(t), float(travelled), float(path.length), drag_sum / max(steps, 1),
-                 jerk_sum / max(steps, 1), shares, traj)
+                 jerk_sum / max(steps, 1), shares, traj,
+                 realised=executed / commanded if commanded > 0 else float("nan"))
 
 
 def aggregate(trials: list[Trial], method: str) -> dict:
@@ -219,6 +229,7 @@ def aggregate(trials: list[Trial], method: str) -> dict:
         "trials": n,
         "drag": float(np.mean([t.drag for t in trials])) if trials else nan,
         "jerk": float(np.mean([t.jerk for t in trials])) if trials else nan,
+        "realised": float(np.nanmean(real)) if (real := [t.realised for t in trials if np.isfinite(t.realised)]) else nan,
         "modes": modes,
         "collisions": sum(t.collision is not None for t in trials),
         "timeouts": sum(t.timeout for t in trials),
@@ -266,13 +277,13 @@ def evaluate(method: str, scenarios: list[str], trials: int | None = None, seed:
 
 def format_table(results: dict[str, dict]) -> str:
     rows = ["| Env | Method | PP (m) | AS (m/s) | PE (%) | SR (%) | failures: collision / timeout | drag (m/s) | "
-            "jerk (m/s^3) | SM/OM/LM/RM (%) |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+            "jerk (m/s^3) | realised (%) | SM/OM/LM/RM (%) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     for env, r in results.items():
         modes = "/".join(f"{100 * r['modes'][m]:.0f}" for m in MODE_NAMES)
         rows.append(f"| {env} | {r['method']} | {r['PP']:.3f} | {r['AS']:.3f} | {r['PE']:.1f} | "
                     f"{r['SR']:.1f} ({r['successes']}/{r['trials']}) | {r['collisions']} / {r['timeouts']} | "
-                    f"{r['drag']:.4f} | {r['jerk']:.2f} | {modes} |")
+                    f"{r['drag']:.4f} | {r['jerk']:.2f} | {100 * r.get('realised', float('nan')):.0f} | {modes} |")
     return "\n".join(rows)
 
 

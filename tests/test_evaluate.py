@@ -24,6 +24,17 @@ def test_metrics_by_hand():
     assert r["collisions"] == 1 and r["timeouts"] == 1
     assert set(r["modes"]) == {"SM", "OM", "LM", "RM"}
     assert "| 50.0 (2/4) | 1 / 1 |" in format_table({"S1": r})  # the failures, by kind
+    assert math.isnan(r["realised"])  # hand-made trials carry no commands
+
+
+def test_realised_share_of_the_command_from_a_real_trial():
+    """DWA on the fast backend: the robot executes a real, partial share of what DWA commands."""
+    from services.evaluate import EvalConfig, run_trial
+    from services.sim.scenario import load_scenario
+
+    t = run_trial(load_scenario("S2"), 29, "dwa", EvalConfig(backend="fast"), seed=0)
+    assert 0.3 < t.realised < 1.05
+    assert aggregate([t], "dwa")["realised"] == pytest.approx(t.realised)
 
 
 def test_no_success_gives_nan_metrics_not_a_crash():
