@@ -160,6 +160,8 @@ def test_route_episodes_chase_the_carrot_and_pay_progress_along_the_path():
     routes = layout_pool(None, PoolConfig(layouts=3, tasks_per_layout=3, dist_range=(6.0, 12.0), seed=1))
     env = FastVecNav(4, pool=layout_pool(None, PoolConfig(layouts=2, tasks_per_layout=2)), route_pool=routes,
                      route_frac=1.0, route_steps=150, seed=0)
+    for i in range(4):  # the world holds the route's own layout from the very first episode, reset() or not
+        assert any(env.world.scenarios[i] is r for r in routes)
     obs = env.reset()
     assert env.is_route.all()
     f = env.follower[0]

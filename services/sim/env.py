@@ -235,7 +235,7 @@ class FastVecNav:
         self.steps = np.zeros(n, dtype=int)
         self.d = np.zeros(n)
         self.goal_range: tuple[float, float] | None = None  # curriculum: near goals around the start
-        self._reset_idx(np.arange(n), rebuild=False)
+        self._reset_idx(np.arange(n), rebuild=bool(self.route_pool))  # a route installs its own layout
 
     @property
     def is_route(self) -> np.ndarray:
