@@ -6,6 +6,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import services.sim  # noqa: F401  (registers swervenav/Nav-v0)
+from services.common.robot import default_robot
 from services.sim.env import FastVecNav, NavEnv, PoolConfig, layout_pool
 from services.sim.observation import OBS_DIM, TaskConfig, make_obs, reward_terms
 
@@ -28,7 +29,8 @@ def test_step_info_and_bounds():
     for _ in range(30):
         obs, r, term, trunc, info = env.step(np.array([0.8, 0.0, 0.0], dtype=np.float32))
         assert env.observation_space.contains(obs)
-        assert r == pytest.approx(info["progress"] + info["safety"] + info["stability"] + info["terminal"] + info["time"])
+        assert r == pytest.approx(info["progress"] + info["safety"] + info["stability"] + info["terminal"] + info["time"]
+                                  + info["realise"])
         assert info["time"] == 0.0  # the method's reward: no time cost
         assert info["mode"] in ("SM", "OM", "LM", "RM") and "is_success" in info and "drag" in info
         total += info["progress"]
@@ -185,3 +187,21 @@ def test_route_episodes_chase_the_carrot_and_pay_progress_along_the_path():
 def test_routes_need_a_pool():
     with pytest.raises(ValueError, match="route_pool"):
         FastVecNav(2, pool=layout_pool(None, PoolConfig(layouts=2, tasks_per_layout=2)), route_frac=0.5)
+
+
+def test_realise_cost_prices_what_the_motion_mode_drops():
+    """R_realise: a pure translation or a pure spin is driven as asked (0); a crab with a turn loses the turn."""
+    from services.sim.env import WheelMapper, realise_cost
+
+    robot = default_robot()
+    wheels = WheelMapper(robot, "hierarchical", 3)
+    a = np.array([[1.0, 0.0, 0.0], [0.5, 0.5, 0.8], [0.0, 0.0, 1.0]])
+    cost = realise_cost(TaskConfig(w_realise=0.1), wheels, a)
+    assert cost[0] == pytest.approx(0.0) and cost[2] == pytest.approx(0.0)
+    assert cost[1] == pytest.approx(-0.1 * 0.8, abs=1e-6)  # OM drives (vx, vy) and drops wz = 0.8
+    assert np.all(realise_cost(TaskConfig(), wheels, a) == 0.0)  # off by default: the method's reward
+    env = NavEnv("S2", task=1, task_config=TaskConfig(w_realise=0.1))
+    env.reset(seed=0)
+    _, r, _, _, info = env.step(np.array([0.5, 0.5, 0.8], dtype=np.float32))
+    assert info["realise"] < 0.0
+    assert r == pytest.approx(sum(info[k] for k in ("progress", "safety", "stability", "terminal", "time", "realise")))

@@ -71,6 +71,7 @@ class TrainConfig:
     route_steps: int = 300  # steps per route episode
     route_lookahead: float = 2.0  # [m] carrot distance along the path (the evaluation's)
     time_penalty: float = 0.0  # reward shaping: cost per step (0 = the method's reward)
+    realise_weight: float = 0.0  # reward shaping: cost of the command's part the motion mode drops (0 = off)
     yaw_weight: float | None = None  # reward shaping: weight of |wz| (None = l_st = 0.5, the method's)
     bc_steps: int = 0  # behaviour-cloning steps of the actor on the warm-up demonstrations (0 = off)
     critic_warmup: int = 0  # updates of the critics alone right after warm-up (actor frozen)
@@ -104,7 +105,7 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.task_cfg = TaskConfig(max_steps=cfg.max_steps, velocity_in_state=cfg.velocity_in_state,
                                    steer_in_state=cfg.steer_in_state,
-                                   w_time=cfg.time_penalty, w_yaw=cfg.yaw_weight)
+                                   w_time=cfg.time_penalty, w_yaw=cfg.yaw_weight, w_realise=cfg.realise_weight)
         pool = layout_pool(_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
                                                          cfg.seed, cfg.difficulty), progress=progress)
         routes = None

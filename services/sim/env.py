@@ -74,6 +74,18 @@ class WheelMapper:
         return steer, speed
 
 
+def realise_cost(cfg: TaskConfig, wheels: "WheelMapper", action: np.ndarray) -> np.ndarray:
+    """R_realise (N,): -w_realise |a - P(a)|_1, P(a) the twist the fuzzy layer's mode drives for a."""
+    a = np.clip(np.nan_to_num(np.atleast_2d(np.asarray(action, dtype=float))), -1.0, 1.0)
+    if cfg.w_realise == 0.0 or wheels.action_mode != "hierarchical":
+        return np.zeros(len(a))
+    from services.fuzzy.controller import target_wheels_batch
+
+    limits = wheels.robot.limits
+    driven = target_wheels_batch(wheels.fuzzy.selector, a * limits)[4] / limits
+    return -cfg.w_realise * np.abs(a - driven).sum(axis=1)
+
+
 def sector_clearances(robot: RobotConfig, lidar: LidarConfig, ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return reduce_scan(robot, lidar, ranges)
 
@@ -168,6 +180,7 @@ class NavEnv(gym.Env):
         terms = reward_terms(self.cfg, np.array(self._d), np.array(d), np.array(r_obs),
                              np.array([state.ax, state.ay]), np.array(state.wz),
                              np.array(success), np.array(collision))
+        terms["realise"] = realise_cost(self.cfg, self.mapper, a)[0]
         self._d = d
         reward = float(sum(float(v) for v in terms.values()))
         terminated = bool(success or collision)
@@ -332,6 +345,7 @@ class FastVecNav:
         collision = self.world.collided.copy()
         route = self.is_route
         terms = reward_terms(self.cfg, self.d, d, r_obs, self.world.accel, self.world.twist[:, 2], success, collision)
+        terms["realise"] = realise_cost(self.cfg, self.mapper, action)
         reward = sum(terms.values())
         self.d = d
         terminated = success | collision

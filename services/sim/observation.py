@@ -30,12 +30,16 @@ default and recorded in a run's config when used:
 
     R_time      = -w_time                                (a cost per step)
     R_stability = -l_st (ax^2 + ay^2) - w_yaw |wz|       (w_yaw = l_st by default)
+    R_realise   = -w_realise sum_k |a_k - P(a)_k|         (P: the mode's projection, in action units)
 
 At l_st = 0.5 a full-rate turn (0.32 rad/s) costs 0.16 per step, four times the best
 progress per step (0.5 * 0.075 m): SAC learns never to rotate, so a 2.4 m long robot
 that starts across a 2.3 m door can never pass it; and a timeout costing nothing makes
 stopping short of the goal a safe local optimum (measured: 52 % timeouts, median stop
-0.75 m short, at 2.5 m goals).
+0.75 m short, at 2.5 m goals). R_realise (computed by the env, which knows the fuzzy
+layer) prices what the low level will drop: SM drops vy, OM drops wz, LM keeps vy, RM
+keeps wz; DWA samples only such realisable twists, and the robot executes 79 % of its
+commands against 37 % of the SAC policy's.
 """
 
 from __future__ import annotations
@@ -71,6 +75,7 @@ class TaskConfig:
     steer_in_state: bool = False  # variant: append the measured wheel steering angles (4 more values)
     w_time: float = 0.0  # shaping (not the method's): cost per step, against dawdling (0 = off)
     w_yaw: float | None = None  # shaping: weight of |wz| in R_stability (None = l_st, the method's)
+    w_realise: float = 0.0  # shaping: cost of the part of a command the chosen motion mode cannot drive (0 = off)
 
 
 def goal_polar(pose: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
