@@ -33,7 +33,7 @@ swervenav/<robot>/teleop               CmdVel      dashboard   fuzzy, dashboard 
 swervenav/<robot>/control              Control     dashboard   fuzzy, dashboard      on change   stamp, mode "auto"|"teleop"
 swervenav/<robot>/wheel_cmd            WheelCmd    fuzzy       sim, dashboard        50 Hz       stamp, steer[4], speed[4], mode, source, origin
 swervenav/<robot>/wheel_state          WheelState  sim         fuzzy, dashboard,     40 Hz       stamp, steer[4], speed[4]
-                                                               policy (steer variant)
+                                                               policy
 swervenav/<robot>/mode                 ModeMsg     fuzzy       dashboard, policy,    50 Hz       stamp, mode, memberships{SM, OM, LM, RM}
                                                                launcher
 swervenav/<robot>/collision            Collision   sim         dashboard, launcher,  on event    stamp, other

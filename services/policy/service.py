@@ -459,8 +459,8 @@ class PolicyService:
     def serve(self, session: zenoh.Session, stop_event: threading.Event) -> None:
         handles: list[object] = [
             session.declare_subscriber(msgs.any_robot_key(t), self.on_sample)
-            for t in SUBSCRIBES if t in msgs.ROBOT_TOPICS and (t != "wheel_state" or "wheel_state" in self.node.needs)
-        ]  # wheel_state (40 Hz a robot) only for a policy whose state holds the wheel angles
+            for t in SUBSCRIBES if t in msgs.ROBOT_TOPICS
+        ]
         handles += [session.declare_subscriber(msgs.WORLD_RESET, self.on_sample),
                     session.declare_queryable(msgs.any_status_key(SERVICE), self.on_query)]
         self._sync_tokens(session)
