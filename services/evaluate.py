@@ -44,7 +44,7 @@ from services.planner.follower import WaypointFollower
 from services.planner.local import LocalContext, make_local_planner, to_body
 from services.sim.env import WheelMapper
 from services.sim.lidar import LidarConfig, beams_body, reduce_scan
-from services.sim.observation import TaskConfig, goal_polar, make_obs
+from services.sim.observation import TaskConfig, goal_polar, make_obs, policy_state
 from services.sim.scenario import SHIPPED, Scenario, load_scenario
 
 METHODS = ("proposed", "pure", "dwa", "teb")
@@ -95,8 +95,7 @@ class PolicyPlanner:
         from services.policy.networks import Policy
 
         self.policy = Policy.load(directory)
-        self.velocity_in_state = bool(self.policy.meta.get("velocity_in_state", False))
-        self.steer_in_state = bool(self.policy.meta.get("steer_in_state", False))
+        self.state = policy_state(self.policy.meta)  # the state this policy was trained on
 
     def reset(self) -> None:
         pass
@@ -148,8 +147,7 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
     follower = WaypointFollower(path, lookahead=cfg.lookahead)
     local, action_mode = make_method(method, robot, cfg)
     local.reset()
-    task_cfg = state or TaskConfig(velocity_in_state=getattr(local, "velocity_in_state", False),
-                                   steer_in_state=getattr(local, "steer_in_state", False))
+    task_cfg = state or getattr(local, "state", TaskConfig())
     if label is not None:
         label.reset()
     mapper = WheelMapper(robot, action_mode, 1)
@@ -229,7 +227,7 @@ def aggregate(trials: list[Trial], method: str) -> dict:
         "trials": n,
         "drag": float(np.mean([t.drag for t in trials])) if trials else nan,
         "jerk": float(np.mean([t.jerk for t in trials])) if trials else nan,
-        "realised": float(np.nanmean(real)) if (real := [t.realised for t in trials if np.isfinite(t.realised)]) else nan,
+        "realised": float(np.mean(real)) if (real := [t.realised for t in trials if np.isfinite(t.realised)]) else nan,
         "modes": modes,
         "collisions": sum(t.collision is not None for t in trials),
         "timeouts": sum(t.timeout for t in trials),
@@ -283,7 +281,7 @@ def format_table(results: dict[str, dict]) -> str:
         modes = "/".join(f"{100 * r['modes'][m]:.0f}" for m in MODE_NAMES)
         rows.append(f"| {env} | {r['method']} | {r['PP']:.3f} | {r['AS']:.3f} | {r['PE']:.1f} | "
                     f"{r['SR']:.1f} ({r['successes']}/{r['trials']}) | {r['collisions']} / {r['timeouts']} | "
-                    f"{r['drag']:.4f} | {r['jerk']:.2f} | {100 * r.get('realised', float('nan')):.0f} | {modes} |")
+                    f"{r['drag']:.4f} | {r['jerk']:.2f} | {100 * r['realised']:.0f} | {modes} |")
     return "\n".join(rows)
 
 

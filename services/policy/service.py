@@ -51,7 +51,7 @@ import sys
 from collections import deque
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -83,7 +83,7 @@ from services.common.process import FixedRate, service_main, sync_tokens
 from services.common.robot import ConfigError, RobotConfig
 from services.planner.local import LocalContext, make_local_planner, to_body
 from services.sim.lidar import LidarConfig, denormalise
-from services.sim.observation import TaskConfig, goal_polar, make_obs, obs_dim
+from services.sim.observation import TaskConfig, goal_polar, make_obs, obs_dim, policy_state
 
 log = logging.getLogger(__name__)
 
@@ -162,11 +162,10 @@ class PolicyNode:
         if config.method == "proposed" and policy is None:
             self.policy = load_policy(config.policy)
         self.needs = NEEDS[config.method]
-        if self.policy is not None and self.policy.meta.get("velocity_in_state"):
-            self.task = replace(self.task, velocity_in_state=True)  # the variant state: + the odometry's twist
-        if self.policy is not None and self.policy.meta.get("steer_in_state"):
-            self.task = replace(self.task, steer_in_state=True)  # the variant state: + the wheels' angles
-            self.needs = self.needs + ("wheel_state",)
+        if self.policy is not None:  # a variant state: + the odometry's twist, + the wheels' angles
+            self.task = policy_state(self.policy.meta, self.task)
+            if self.task.steer_in_state:
+                self.needs = self.needs + ("wheel_state",)
         self.reset_id = -1
         self.robots: dict[str, RobotInputs] = {}
         self._set_robots(config.robots)
@@ -361,8 +360,7 @@ def load_policy(directory: str | Path):
     except PolicyError as exc:
         raise ConfigError(str(exc)) from exc
     act_dim = int(policy.meta.get("act_dim", -1))
-    want = obs_dim(TaskConfig(velocity_in_state=bool(policy.meta.get("velocity_in_state")),
-                              steer_in_state=bool(policy.meta.get("steer_in_state"))))
+    want = obs_dim(policy_state(policy.meta))
     if policy.obs_dim != want or act_dim != 3 or policy.action_mode != "hierarchical":
         raise ConfigError(f"{path}: policy maps {policy.obs_dim} -> {act_dim} ({policy.action_mode}); "
                           f"the service needs the hierarchical {want} -> 3 policy")

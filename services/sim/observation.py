@@ -45,7 +45,7 @@ commands against 37 % of the SAC policy's.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -76,6 +76,12 @@ class TaskConfig:
     w_time: float = 0.0  # shaping (not the method's): cost per step, against dawdling (0 = off)
     w_yaw: float | None = None  # shaping: weight of |wz| in R_stability (None = l_st, the method's)
     w_realise: float = 0.0  # shaping: cost of the part of a command the chosen motion mode cannot drive (0 = off)
+
+
+def policy_state(meta: dict, task: TaskConfig = TaskConfig()) -> TaskConfig:
+    """``task`` with the state variant a trained policy's ``policy.json`` (``meta``) names."""
+    return replace(task, velocity_in_state=bool(meta.get("velocity_in_state", False)),
+                   steer_in_state=bool(meta.get("steer_in_state", False)))
 
 
 def goal_polar(pose: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
