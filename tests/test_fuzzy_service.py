@@ -11,6 +11,7 @@ from typing import Callable
 
 import msgpack
 import pytest
+import zenoh
 
 from services.fuzzy.controller import ControllerSettings
 
@@ -134,7 +135,11 @@ class Harness:
             session.declare_subscriber(msgs.key(self.robot, "mode"),
                                        lambda s: self._record(self.mode, ModeMsg, s)),
         ]
-        self.pub = {t: session.declare_publisher(msgs.key(self.robot, t)) for t in ("cmd_vel", "teleop", "control")}
+        # BLOCK: the test's own sends are never dropped in Zenoh's queues, so a missing
+        # answer is the service's doing.
+        block = zenoh.CongestionControl.BLOCK
+        self.pub = {t: session.declare_publisher(msgs.key(self.robot, t), congestion_control=block)
+                    for t in ("cmd_vel", "teleop", "control")}
         self._pump_stop = threading.Event()
         self._pump = threading.Thread(target=self._pump_loop, daemon=True)
 
@@ -365,21 +370,25 @@ def test_missing_robot_file_is_an_error(tmp_path, zenoh_router, capsys):
     assert rc == 2 and "not found" in capsys.readouterr().err
 
 
-def test_a_full_inbox_drops_and_counts():
+def test_a_full_inbox_evicts_the_oldest_commands_counts_them_and_keeps_the_newest():
     config = service.FuzzyServiceConfig(robot_id="q")
     svc = service.FuzzyService(config, default_robot())
 
-    class Sample:  # what the callback reads of a zenoh.Sample
-        class payload:  # noqa: N801
-            @staticmethod
-            def to_bytes() -> bytes:
-                return encode(CmdVel(0.0, 0.1, 0.0, 0.0))
+    def sample(origin: float):  # what the callback reads of a zenoh.Sample
+        class Sample:
+            class payload:  # noqa: N801
+                @staticmethod
+                def to_bytes() -> bytes:
+                    return encode(CmdVel(0.0, 0.1, 0.0, 0.0, origin=origin))
+        return Sample
 
-    for _ in range(service.INBOX_SIZE + 3):
-        svc.on_sample("cmd_vel", Sample)
+    for i in range(service.INBOX_SIZE + 3):
+        svc.on_sample("cmd_vel", sample(1.0 + i))
     assert svc.node.drops.get("queue_full") == 3
     svc.drain()
-    assert svc.node.counters.get("received.cmd_vel") == service.INBOX_SIZE and svc.inbox.empty()
+    assert svc.node.counters.get("received.cmd_vel") == service.INBOX_SIZE and len(svc.inbox) == 0
+    newest = svc.node.arbiter.select(time.monotonic())
+    assert newest is not None and newest.origin == service.INBOX_SIZE + 3.0
 
 
 def test_estop_latches_a_stop_until_released(node):

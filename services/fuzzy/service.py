@@ -14,8 +14,9 @@ queryable       swervenav/<robot>/status/fuzzy       Status: counters and parame
 liveliness      swervenav/alive/fuzzy/<robot>        while the service runs
 ==============  ===================================  ==========================================
 
-Zenoh callbacks only copy the payload and its receive time into a bounded queue (full:
-counted as ``dropped.queue_full``); the loop drains it, validates, and ticks: every
+Zenoh callbacks only copy the payload and its receive time into a bounded
+:class:`~services.common.inbox.Inbox` (full: the busiest key's oldest sample is evicted,
+never the newest command, counted as ``dropped.queue_full``); the loop drains it, validates, and ticks: every
 ``--rate-hz`` period, and at once when a command, control or e-stop message arrives
 (so a new cmd_vel reaches the wheels without waiting for the next tick; the ramps use
 the real time between ticks). With no
@@ -27,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import queue
 import sys
 import threading
 import time
@@ -38,6 +38,7 @@ import zenoh
 
 from services.common import msgs
 from services.common.args import positive
+from services.common.inbox import Inbox
 from services.common.bus import BusConfig, add_bus_args, bus_from_args, open_session
 from services.common.msgs import ServiceState, alive_key, encode, key, status_key
 from services.common.process import FixedRate, service_main
@@ -107,7 +108,7 @@ class FuzzyService:
         self.config = config
         self.robot = robot
         self.node = FuzzyNode(robot, config.deadline_ms / 1e3, config.rate_hz, time_scale=config.time_scale)
-        self.inbox: queue.Queue[tuple[str, bytes, float]] = queue.Queue(INBOX_SIZE)
+        self.inbox: Inbox[tuple[str, bytes, float]] = Inbox(INBOX_SIZE)
         self.wake = threading.Event()  # a command arrived: tick now
         self.state: ServiceState = "starting"
         self.params: dict[str, bool | int | float | str] = {
@@ -120,9 +121,8 @@ class FuzzyService:
 
     # ---- Zenoh callbacks (Zenoh's threads: copy and return) -----------------------
     def on_sample(self, topic: str, sample: zenoh.Sample) -> None:
-        try:
-            self.inbox.put_nowait((topic, sample.payload.to_bytes(), time.monotonic()))
-        except queue.Full:
+        # Full: the busiest key's oldest sample is evicted, never the newest command.
+        if self.inbox.put(topic, (topic, sample.payload.to_bytes(), time.monotonic())):
             self.node.drops.drop("queue_full")
         if topic in WAKE_TOPICS:
             self.wake.set()
@@ -133,11 +133,7 @@ class FuzzyService:
 
     # ---- loop --------------------------------------------------------------------
     def drain(self) -> None:
-        for _ in range(INBOX_SIZE):
-            try:
-                topic, payload, received = self.inbox.get_nowait()
-            except queue.Empty:
-                return
+        for topic, payload, received in self.inbox.drain():
             self.node.handle(topic, payload, received)
 
     def serve(self, session: zenoh.Session, stop_event: threading.Event) -> None:

@@ -44,7 +44,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import queue
 import sys
 import threading
 import time
@@ -55,6 +54,7 @@ import zenoh
 
 from services.common import msgs
 from services.common.args import positive, robots
+from services.common.inbox import Inbox
 from services.common.bus import BusConfig, Publishers, add_bus_args, bus_from_args, open_session
 from services.common.msgs import (
     BadMessage,
@@ -421,7 +421,7 @@ class PlannerService:
     def __init__(self, config: PlannerServiceConfig, node: PlannerNode):
         self.config = config
         self.node = node
-        self.inbox: queue.Queue[tuple[str, bytes, float]] = queue.Queue(INBOX_SIZE)
+        self.inbox: Inbox[tuple[str, bytes, float]] = Inbox(INBOX_SIZE)
         self.state: ServiceState = "starting"
         self.params: dict[str, bool | int | float | str] = {
             "scenario": config.scenario, "robots": config.robots, "rate": float(config.rate),
@@ -433,9 +433,9 @@ class PlannerService:
         self._tokens: dict[str, object] = {}
 
     def on_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic()))
-        except queue.Full:
+        key_expr = str(sample.key_expr)
+        # Full: the busiest key's oldest sample is evicted, never the newest one.
+        if self.inbox.put(key_expr, (key_expr, sample.payload.to_bytes(), time.monotonic())):
             self.node.drops.drop("queue_full")
 
     def on_query(self, query: zenoh.Query) -> None:
@@ -447,11 +447,7 @@ class PlannerService:
                 query.reply(k, encode(self.node.status(rid, stamp, self.state, params)))
 
     def drain(self) -> None:
-        for _ in range(INBOX_SIZE):
-            try:
-                key_expr, payload, received = self.inbox.get_nowait()
-            except queue.Empty:
-                return
+        for key_expr, payload, received in self.inbox.drain():
             self.node.handle(key_expr, payload, received)
 
     def _sync_tokens(self, session: zenoh.Session) -> None:

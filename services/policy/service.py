@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import queue
 import sys
 from collections import deque
 import threading
@@ -59,6 +58,7 @@ import zenoh
 
 from services.common import msgs
 from services.common.args import positive, robots
+from services.common.inbox import Inbox
 from services.common.bus import BusConfig, Publishers, add_bus_args, bus_from_args, open_session
 from services.common.msgs import (
     BadMessage,
@@ -411,7 +411,7 @@ class PolicyService:
     def __init__(self, config: PolicyServiceConfig, node: PolicyNode):
         self.config = config
         self.node = node
-        self.inbox: queue.Queue[tuple[str, bytes, float]] = queue.Queue(INBOX_SIZE)
+        self.inbox: Inbox[tuple[str, bytes, float]] = Inbox(INBOX_SIZE)
         self.wake = threading.Event()  # scan trigger: a scan arrived
         self.state: ServiceState = "starting"
         self.params: dict[str, bool | int | float | str] = {
@@ -427,9 +427,8 @@ class PolicyService:
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         key_expr = str(sample.key_expr)
-        try:
-            self.inbox.put_nowait((key_expr, sample.payload.to_bytes(), time.monotonic()))
-        except queue.Full:
+        # Full: the busiest key's oldest sample is evicted, never the newest one.
+        if self.inbox.put(key_expr, (key_expr, sample.payload.to_bytes(), time.monotonic())):
             self.node.drops.drop("queue_full")
         if key_expr.endswith("/scan"):
             self.wake.set()
@@ -443,11 +442,7 @@ class PolicyService:
                 query.reply(k, encode(self.node.status(rid, stamp, self.state, params)))
 
     def drain(self) -> None:
-        for _ in range(INBOX_SIZE):
-            try:
-                key_expr, payload, received = self.inbox.get_nowait()
-            except queue.Empty:
-                return
+        for key_expr, payload, received in self.inbox.drain():
             self.node.handle(key_expr, payload, received)
 
     def _sync_tokens(self, session: zenoh.Session) -> None:

@@ -41,7 +41,8 @@ WATCHDOG: a wheel command is applied while it is fresh (received within
 ``--deadline-ms``, local monotonic time); after that every wheel speed is 0 (the
 steering angles stay where they were commanded) until a fresh command arrives.
 
-Zenoh callbacks only copy the payload into a bounded queue (full: ``dropped.queue_full``);
+Zenoh callbacks only copy the payload into a bounded :class:`~services.common.inbox.Inbox`
+(full: the busiest key's oldest sample is evicted and counted, ``dropped.queue_full``);
 the loop validates (bad payloads are counted by reason, never applied) and steps.
 """
 
@@ -50,7 +51,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import queue
 import sys
 import threading
 import time
@@ -61,6 +61,7 @@ import zenoh
 
 from services.common import msgs
 from services.common.args import integer, positive
+from services.common.inbox import Inbox
 from services.common.bus import BusConfig, Publishers, add_bus_args, bus_from_args, open_session
 from services.common.latency import LatencyWindow
 from services.common.kinematics import wrap_angle
@@ -460,7 +461,7 @@ class SimService:
     def __init__(self, config: SimServiceConfig, node: SimNode):
         self.config = config
         self.node = node
-        self.inbox: queue.Queue[tuple[str, bytes, float, float]] = queue.Queue(INBOX_SIZE)
+        self.inbox: Inbox[tuple[str, bytes, float, float]] = Inbox(INBOX_SIZE)
         self.wake = threading.Event()  # lockstep: a command arrived
         self.state: ServiceState = "starting"
         self.params: dict[str, bool | int | float | str] = {
@@ -474,9 +475,9 @@ class SimService:
 
     # ---- Zenoh callbacks (Zenoh's threads: copy and return) ---------------------------
     def on_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            self.inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.monotonic(), time.time()))
-        except queue.Full:
+        key_expr = str(sample.key_expr)
+        # Full: the busiest key's oldest sample is evicted, never the newest command.
+        if self.inbox.put(key_expr, (key_expr, sample.payload.to_bytes(), time.monotonic(), time.time())):
             self.node.drops.drop("queue_full")
         self.wake.set()
 
@@ -490,11 +491,7 @@ class SimService:
 
     # ---- loop ------------------------------------------------------------------------
     def drain(self) -> None:
-        for _ in range(INBOX_SIZE):
-            try:
-                key_expr, payload, received, wall = self.inbox.get_nowait()
-            except queue.Empty:
-                return
+        for key_expr, payload, received, wall in self.inbox.drain():
             self.node.handle(key_expr, payload, received, wall)
 
     def _sync_tokens(self, session: zenoh.Session) -> None:
