@@ -8,6 +8,10 @@
   gradient steps per second of ``model.train`` on a filled buffer. SB3 is installed
   only for this benchmark (``pip install stable-baselines3``); without it the SB3
   figures are reported as missing.
+- Shield: one :meth:`services.planner.shield.SafetyShield.filter` call on a real S2
+  scan with a wall 1 m ahead of the bumper, for a command it passes (one roll-out) and
+  one it replaces (the fall-back set), beside one DWA step on the same context (the
+  planner whose footprint check it borrows).
 """
 
 from __future__ import annotations
@@ -58,6 +62,37 @@ def _sb3_updates(n: int) -> float | None:
     return n / (time.perf_counter() - t0)
 
 
+def _shield_context():
+    from services.common.robot import default_robot
+    from services.planner.local import LocalContext
+    from services.sim.fast import FastSingle
+    from services.sim.lidar import LidarConfig, beams_body
+    from services.sim.scenario import load_scenario
+
+    robot, lidar, scn = default_robot(), LidarConfig(), load_scenario("S2")
+    with FastSingle(robot, scn, lidar, seed=0) as world:
+        world.reset(scn.tasks[0].start)
+        ranges = world.scan_ranges()
+    origins, dirs = beams_body(robot, lidar)
+    points = (origins + ranges[:, None] * dirs)[ranges < lidar.max_range - 1e-6]
+    x = robot.footprint_length / 2 + 1.0
+    wall = np.stack([np.full(61, x), np.linspace(-3.0, 3.0, 61)], axis=1)
+    return robot, LocalContext(np.array([6.0, 0.0]), np.array([0.5, 0.0, 0.0]), np.vstack([points, wall]), None, 0.1)
+
+
+def _shield_latency(n: int) -> dict:
+    from services.planner.dwa import DWAPlanner
+    from services.planner.shield import SafetyShield
+
+    robot, ctx = _shield_context()
+    shield, dwa = SafetyShield(robot), DWAPlanner(robot)
+    passed = time_calls(lambda: shield.filter(ctx, np.zeros(3)), n, warmup=5)
+    replaced = time_calls(lambda: shield.filter(ctx, np.array([0.75, 0.0, 0.0])), n, warmup=5)
+    dwa_step = time_calls(lambda: dwa.act(ctx), n, warmup=5)
+    return {"shield_pass_us": float(np.median(passed) * 1e6), "shield_replace_us": float(np.median(replaced) * 1e6),
+            "dwa_step_us": float(np.median(dwa_step) * 1e6), "points": len(ctx.points)}
+
+
 def measure(quick: bool = False) -> dict:
     torch.set_num_threads(2)
     policy = Policy(Actor(OBS_DIM, 3), {"obs_dim": OBS_DIM, "act_dim": 3})
@@ -67,7 +102,8 @@ def measure(quick: bool = False) -> dict:
     ours = _ours_updates(n)
     sb3 = _sb3_updates(n)
     med = float(np.median(lat) * 1e6)
-    return {"median_us": med, "p99_us": float(np.percentile(lat, 99) * 1e6), "speedup_vs_paper": PAPER_MS * 1e3 / med,
+    shield = _shield_latency(20 if quick else 200)
+    return {**shield, "median_us": med, "p99_us": float(np.percentile(lat, 99) * 1e6), "speedup_vs_paper": PAPER_MS * 1e3 / med,
             "update_per_s": ours, "sb3_update_per_s": sb3,
             "update_ratio_vs_sb3": (ours / sb3) if sb3 else None}
 
@@ -79,5 +115,9 @@ def render(f: dict) -> str:
         ("inference, median [us]", f"{f['median_us']:.1f}", f"{PAPER_MS * 1e3:.0f} (paper)", f"{f['speedup_vs_paper']:.0f}x"),
         ("inference, p99 [us]", f"{f['p99_us']:.1f}", "", ""),
         ("SAC updates/s (2x512, batch 128)", f"{f['update_per_s']:.1f}", sb3, ratio),
+        (f"shield, command passed [us] ({f['points']} points)", f"{f['shield_pass_us']:.0f}",
+         f"{f['dwa_step_us']:.0f} (DWA step)", f"{f['dwa_step_us'] / f['shield_pass_us']:.1f}x"),
+        ("shield, command replaced [us]", f"{f['shield_replace_us']:.0f}", f"{f['dwa_step_us']:.0f} (DWA step)",
+         f"{f['dwa_step_us'] / f['shield_replace_us']:.1f}x"),
     ]
     return table(rows, "swervenav bench policy")

@@ -27,6 +27,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plots", metavar="DIR", default=None, help="trajectory and comparison plots")
     p.add_argument("--workers", type=int, default=2, help="parallel processes")
     p.add_argument("--lookahead", type=float, default=None, help="[m] local goal distance along the A* path")
+    p.add_argument("--shield", action="store_true",
+                   help="proposed: the safety shield between the policy and the fuzzy controller "
+                   "(services/planner/shield.yaml; not part of the method)")
     p.add_argument("--compare", action="store_true", help="all four methods on all scenarios, Markdown table")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -49,6 +52,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"error: --lookahead must be > 0, got {args.lookahead}", file=sys.stderr)
             return 2
         cfg.lookahead = args.lookahead
+    if args.shield and not (args.compare or args.method == "proposed"):
+        print(f"error: --shield applies to --method proposed, not {args.method}", file=sys.stderr)
+        return 2
+    cfg.shield = args.shield
     methods = list(METHODS) if args.compare else [args.method]
     t0 = time.perf_counter()
     all_results, all_trials = {}, []

@@ -5,11 +5,13 @@ One trial = one scenario task driven end to end:
 1. A* (:class:`services.planner.astar.GlobalPlanner`) plans the start-goal path on
    the inflated grid; its length L* is the reference of path efficiency.
 2. Long-route mode, always on: a :class:`WaypointFollower` hands the local layer a
-   goal ``lookahead`` (3 m) ahead along the path, waypoint after waypoint, since the
-   policy was trained on goals up to 5 m away and the tasks are 5-20 m long.
+   goal ``lookahead`` (2 m) ahead along the path, waypoint after waypoint, since the
+   shipped policy was trained on goals up to 2.5 m away and the tasks are 5-20 m long.
 3. The local layer (``proposed``: the shipped SAC policy; ``pure``: a pure-DRL policy;
    ``dwa``/``teb``) gives a body twist, the fuzzy controller (with its transition
    supervisor) the wheel commands - except ``pure``, whose actions are the wheels.
+   ``--shield`` puts :class:`services.planner.shield.SafetyShield` between ``proposed``
+   and the fuzzy controller (a safety layer the method does not have).
 4. The world (pybullet by default, or the fast backend) steps at 10 Hz.
 
 Metrics (the method's definitions):
@@ -67,6 +69,11 @@ class EvalConfig:
     goal_tol: float = 0.2  # [m]
     policy: str = str(DEFAULT_POLICY)  # proposed policy directory
     pure_policy: str = str(Path(__file__).parent / "policy" / "trained_pure")
+    shield: bool = False  # proposed: a SafetyShield between the policy and the fuzzy controller (not the method's)
+
+    def label(self, method: str) -> str:
+        """The method's name in tables and JSON (``proposed+shield`` with the shield)."""
+        return f"{method}+shield" if self.shield and method == "proposed" else method
 
 
 @dataclass
@@ -89,24 +96,40 @@ class Trial:
 
 
 class PolicyPlanner:
-    """The SAC policy behind the local planner interface (uses ``ctx.obs``)."""
+    """The SAC policy behind the local planner interface (uses ``ctx.obs``).
 
-    def __init__(self, directory: str | Path):
+    With a :class:`~services.planner.shield.SafetyShield` (``--shield``) a command that
+    would bring the footprint within its margin of a LiDAR point is replaced by the
+    nearest one that does not (the policy's actions are in [-1, 1] of the limits; the
+    shield works in m/s and rad/s).
+    """
+
+    def __init__(self, directory: str | Path, shield=None):
         from services.policy.networks import Policy
 
         self.policy = Policy.load(directory)
         self.state = policy_state(self.policy.meta)  # the state this policy was trained on
+        self.shield = shield
 
     def reset(self) -> None:
         pass
 
     def act(self, ctx: LocalContext) -> np.ndarray:
-        return self.policy.act(ctx.obs)
+        action = self.policy.act(ctx.obs)
+        if self.shield is None:
+            return action
+        limits = self.shield.robot.limits
+        return self.shield.filter(ctx, action * limits) / limits
 
 
 def make_method(method: str, robot: RobotConfig, cfg: EvalConfig):
     if method == "proposed":
-        return PolicyPlanner(cfg.policy), "hierarchical"
+        shield = None
+        if cfg.shield:
+            from services.planner.shield import SafetyShield
+
+            shield = SafetyShield(robot)
+        return PolicyPlanner(cfg.policy, shield), "hierarchical"
     if method == "pure":
         return PolicyPlanner(cfg.pure_policy), "pure"
     if method in ("dwa", "teb"):
@@ -253,7 +276,7 @@ def evaluate(method: str, scenarios: list[str], trials: int | None = None, seed:
     done: list[Trial] = []
     from tqdm import tqdm
 
-    bar = tqdm(total=len(jobs), desc=f"eval {method}", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=len(jobs), desc=f"eval {cfg.label(method)}", disable=not progress, dynamic_ncols=True)
     if workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(workers) as pool:
             for tr in pool.map(_trial_job, jobs):
@@ -269,7 +292,7 @@ def evaluate(method: str, scenarios: list[str], trials: int | None = None, seed:
     results = {}
     for name in scenarios:
         key = Path(name).stem if name not in SHIPPED else name
-        results[key] = aggregate([t for t in done if t.scenario == load_scenario(name).name], method)
+        results[key] = aggregate([t for t in done if t.scenario == load_scenario(name).name], cfg.label(method))
     return results, done
 
 

@@ -172,6 +172,9 @@ def test_rejects_out_of_range_and_wrong_lengths():
     obstacles = SAMPLES[16]
     assert reason(msgpack.packb(wire(obstacles, circles=[[0.0, 0.0, 0.0]])), msgs.Obstacles) == "range"
     assert reason(msgpack.packb(wire(obstacles, boxes=[[0.0, 0.0, 1.0]])), msgs.Obstacles) == "length"
+    # far-off coordinates overflow the planner's grid maths (found by the fuzzer: 1e308)
+    assert reason(msgpack.packb(wire(obstacles, circles=[[1e308, 0.0, 0.5]])), msgs.Obstacles) == "range"
+    assert reason(msgpack.packb(wire(obstacles, boxes=[[0.0, -2e4, 1.0, 1.0, 0.0]])), msgs.Obstacles) == "range"
 
 
 def test_robot_limits_apply_with_a_tolerance():

@@ -490,3 +490,20 @@ def test_policy_service_feeds_a_steer_variant_policy_the_wheel_angles(tmp_path):
                               "velocity_in_state": True}).save(tmp_path)  # 48 values but only the twist variant
     with pytest.raises(Exception, match="needs the hierarchical 44 -> 3"):
         load_policy(tmp_path)
+
+
+def test_policy_shield_replaces_an_unsafe_command_and_needs_fresh_points(random_policy):
+    node = PolicyNode(PolicyServiceConfig(method="proposed", policy=str(random_policy), shield=True), ROBOT)
+    wanted = []
+    node.policy.act = lambda obs: np.array([wanted[-1]] * len(obs))  # a fixed driver: the shield is under test
+    wanted.append([1.0, 0.0, 0.0])  # full speed at the points 1.2 m ahead of the bumper
+    policy_inputs(node, "0", 0.0)
+    (_, cmd), = node.tick(0.05, 1.0)
+    assert cmd.vx < ROBOT.vx_max and node.counters.get("shield.interventions") == 1
+    wanted.append([0.0, 1.0, 0.0])  # sideways, along the obstacle: safe, so unchanged
+    policy_inputs(node, "0", 1.0)
+    (_, cmd), = node.tick(1.05, 2.0)
+    assert (cmd.vx, cmd.vy, cmd.wz) == pytest.approx((0.0, ROBOT.vy_max, 0.0))
+    assert node.counters.get("shield.interventions") == 1
+    policy_inputs(node, "0", 2.0, skip=("points",))
+    assert node.tick(2.05, 3.0) == [] and node.counters.get("stale.points") == 1  # points from t = 1 s

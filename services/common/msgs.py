@@ -100,6 +100,7 @@ MAX_PAYLOAD = 1 << 20  # [bytes] larger payloads are rejected before unpacking
 MAX_PATH_POINTS = 20_000
 MAX_SCAN_POINTS = 4096
 MAX_OBSTACLES = 10_000
+MAX_EXTENT = 1e4  # [m] obstacle coordinates and sizes: larger ones overflow the planner's grid maths
 MAX_STR = 4096  # [chars]
 MAX_MAP = 256  # entries in a counters / params map
 DEFAULT_TOLERANCE = 1.5  # limits x this before a command counts as out of range
@@ -524,6 +525,10 @@ class Obstacles(Message):
     boxes: tuple[tuple[float, float, float, float, float], ...] = spec(max_len=MAX_OBSTACLES)  # [m, rad]
 
     def _validate(self) -> None:
+        for name, rows in (("circles", self.circles), ("boxes", self.boxes)):
+            for i, row in enumerate(rows):
+                if any(abs(v) > MAX_EXTENT for v in row):
+                    raise BadMessage("range", f"obstacles.{name}[{i}] = {row} beyond +-{MAX_EXTENT:g} m")
         for i, (_, _, r) in enumerate(self.circles):
             if r <= 0.0:
                 raise BadMessage("range", f"obstacles.circles[{i}] radius {r} <= 0")

@@ -32,7 +32,9 @@ waypoint gets:
 - ``proposed``: the 41-value state of :func:`services.sim.observation.make_obs` (the
   scan's sectors back in metres with :func:`services.sim.lidar.denormalise`, the goal
   polar of the waypoint from the odometry, the IMU), one batched ``Policy.act`` for all
-  robots, twist = action x (vx_max, vy_max, wz_max);
+  robots, twist = action x (vx_max, vy_max, wz_max); with ``--shield`` each twist then
+  passes :class:`services.planner.shield.SafetyShield` on the robot's hit points
+  (``points`` becomes a needed input; changed commands counted as ``shield.interventions``);
 - ``dwa`` / ``teb``: :func:`services.planner.local.make_local_planner` on the waypoint
   and the hit points in the body frame, one planner per robot.
 
@@ -112,6 +114,7 @@ class PolicyServiceConfig:
     robot: str | None = None  # robot config file; None: the shipped robot
     bus: BusConfig = field(default_factory=BusConfig)
     trigger: str = "scan"  # scan: answer every new scan at once | timer: every control tick
+    shield: bool = False  # proposed: SafetyShield on the policy's command (needs ``points``; not the method's)
 
 
 # ---- the core, no bus ------------------------------------------------------------------
@@ -122,6 +125,7 @@ class RobotInputs:
     id: str
     latest: dict[str, tuple[Message, float]] = field(default_factory=dict)
     planner: object | None = None  # DWA / TEB instance of this robot
+    shield: object | None = None  # SafetyShield of this robot (proposed --shield)
     driving: bool = False
     why: str = "no waypoint yet"
     answered: float = -1.0  # stamp of the last scan a tick looked at
@@ -166,6 +170,10 @@ class PolicyNode:
             self.task = policy_state(self.policy.meta, self.task)
             if self.task.steer_in_state:
                 self.needs = self.needs + ("wheel_state",)
+        if config.shield and config.method != "proposed":
+            raise ConfigError(f"--shield applies to --method proposed, not {config.method}")
+        if config.shield:
+            self.needs = self.needs + ("points",)
         self.reset_id = -1
         self.robots: dict[str, RobotInputs] = {}
         self._set_robots(config.robots)
@@ -179,6 +187,10 @@ class PolicyNode:
         if self.config.method in ("dwa", "teb"):
             r.planner = make_local_planner(self.config.method, self.robot)
             r.planner.reset()
+        if self.config.shield:
+            from services.planner.shield import SafetyShield
+
+            r.shield = SafetyShield(self.robot)
         return r
 
     def robot_ids(self) -> list[str]:
@@ -319,18 +331,23 @@ class PolicyNode:
     def _act(self, ready: list[tuple[RobotInputs, dict[str, Message]]]) -> np.ndarray:
         if self.config.method == "proposed":
             obs = np.concatenate([self.observation(inputs) for _, inputs in ready])
-            action = np.asarray(self.policy.act(obs), dtype=float).reshape(len(ready), -1)
-            return action * self.robot.limits
-        out = []
-        for r, inputs in ready:
-            odom: Odom = inputs["odom"]  # type: ignore[assignment]
-            wp: Waypoint = inputs["waypoint"]  # type: ignore[assignment]
-            pts: ScanPoints = inputs["points"]  # type: ignore[assignment]
-            pose = (odom.x, odom.y, odom.yaw)
-            ctx = LocalContext(to_body(pose, [(wp.x, wp.y)])[0], np.array([odom.vx, odom.vy, odom.wz]),
-                               np.asarray(pts.points, dtype=float).reshape(-1, 2), None, self.dt)
-            out.append(np.asarray(r.planner.act(ctx), dtype=float)[:3])
-        return np.asarray(out)
+            twists = np.asarray(self.policy.act(obs), dtype=float).reshape(len(ready), -1) * self.robot.limits
+            if self.config.shield:
+                for k, (r, inputs) in enumerate(ready):
+                    before = r.shield.interventions
+                    twists[k] = r.shield.filter(self.context(inputs), twists[k])
+                    self.counters.add("shield.interventions", r.shield.interventions - before)
+            return twists
+        return np.asarray([np.asarray(r.planner.act(self.context(inputs)), dtype=float)[:3] for r, inputs in ready])
+
+    def context(self, inputs: dict[str, Message]) -> LocalContext:
+        """What DWA, TEB and the shield see: waypoint and hit points in the body frame, the twist."""
+        odom: Odom = inputs["odom"]  # type: ignore[assignment]
+        wp: Waypoint = inputs["waypoint"]  # type: ignore[assignment]
+        pts: ScanPoints = inputs["points"]  # type: ignore[assignment]
+        pose = (odom.x, odom.y, odom.yaw)
+        return LocalContext(to_body(pose, [(wp.x, wp.y)])[0], np.array([odom.vx, odom.vy, odom.wz]),
+                            np.asarray(pts.points, dtype=float).reshape(-1, 2), None, self.dt)
 
     # ---- health ----------------------------------------------------------------------
     def status(self, robot_id: str, stamp: float, state: ServiceState,
@@ -393,6 +410,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"[ms] inputs older than this are stale: no command (default: {d.deadline_ms:g})")
     p.add_argument("--waypoint-timeout-ms", type=positive, default=d.waypoint_timeout_ms,
                    help=f"[ms] no waypoint for this long: idle (default: {d.waypoint_timeout_ms:g})")
+    p.add_argument("--shield", action="store_true",
+                   help="proposed: replace a command that would come within the margin of a LiDAR point by the "
+                   "nearest safe one (services/planner/shield.yaml; not part of the method)")
     p.add_argument("--robot", default=None, metavar="FILE", help="robot config file (default: the shipped robot)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_bus_args(p)
@@ -402,7 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(args: argparse.Namespace) -> PolicyServiceConfig:
     return PolicyServiceConfig(args.method, args.policy, args.robots, args.rate, args.control_hz,
                                args.deadline_ms, args.waypoint_timeout_ms, args.robot, bus_from_args(args),
-                               args.trigger)
+                               args.trigger, args.shield)
 
 
 class PolicyService:
@@ -423,6 +443,7 @@ class PolicyService:
         }
         if config.method == "proposed":
             self.params["policy"] = str(config.policy)[: msgs.MAX_STR]
+            self.params["shield"] = config.shield
         self._tokens: dict[str, object] = {}
 
     def on_sample(self, sample: zenoh.Sample) -> None:

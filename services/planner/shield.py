@@ -1,0 +1,100 @@
+"""Safety shield: the admissible command nearest to what a learned policy asks for.
+
+A learned local policy has no guarantee of clearance; the shield gives it one with the
+same footprint check DWA uses, and changes nothing while the policy's command is safe:
+
+1. the policy's command ``a`` and, as fall-backs, ``a`` scaled by 3/4, 1/2, 1/4 and a
+   dynamic window around the current twist (``dynamic_window``), all projected onto
+   what the fuzzy controller's motion mode will really drive (``target_wheels_batch``);
+2. each held for ``horizon`` seconds (``predict_trajectories``); admissible when the
+   footprint keeps ``safety_margin`` from every LiDAR point, or, already closer than
+   that, does not get closer than 90 % of the clearance it has now (so it can back out);
+3. the admissible command of least normalised distance to the request
+
+       u* = argmin_{u admissible} sum_k ((u_k - a_k) / u_max,k)^2
+
+   (``a`` itself when it is admissible); none admissible: the one with most clearance.
+
+``shield.yaml`` holds the parameters (:class:`ShieldParams`). The method's hierarchy
+(SAC -> fuzzy) has no such layer; ``swervenav eval --shield`` measures what it adds.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.common.robot import RobotConfig
+from services.fuzzy.controller import ModeSelector, target_wheels_batch
+from services.planner.dwa import dynamic_window, footprint_clearance, predict_trajectories, thin_points
+from services.planner.local import LocalContext, load_params
+
+DEFAULT_PARAMS = Path(__file__).with_name("shield.yaml")
+SCALES = (1.0, 0.75, 0.5, 0.25)  # the request itself first, then slower along the same direction
+
+
+@dataclass(frozen=True)
+class ShieldParams:
+    """Shield settings (units in the comments); defaults in ``shield.yaml``."""
+
+    horizon: float = 1.5  # [s] a command must stay clear if held this long
+    sim_dt: float = 0.1  # [s] forward simulation step
+    n_vx: int = 9  # fallback window samples of vx
+    n_vy: int = 7  # ... of vy
+    n_wz: int = 7  # ... of wz
+    vx_min: float = -0.2  # [m/s] slowest (reverse) fallback vx
+    safety_margin: float = 0.1  # [m] least footprint clearance of an admissible command
+    voxel: float = 0.05  # [m] LiDAR points thinned to one per voxel
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, **overrides: Any) -> "ShieldParams":
+        return load_params(cls, path or DEFAULT_PARAMS, overrides)
+
+
+class SafetyShield:
+    """``filter(ctx, a)``: ``a`` when it keeps clear, else the nearest command that does."""
+
+    def __init__(self, robot: RobotConfig, params: ShieldParams | None = None, **overrides: Any):
+        self.robot = robot
+        self.params = p = params or ShieldParams.load(**overrides)
+        self.times = np.arange(1, int(round(p.horizon / p.sim_dt)) + 1) * p.sim_dt  # (K,) [s]
+        self.half = (robot.footprint_length / 2, robot.footprint_width / 2)  # [m]
+        self.reach = max(robot.vx_max, robot.vy_max) * p.horizon + math.hypot(*self.half) + p.safety_margin
+        self.scale = np.array([robot.vx_max, robot.vy_max, robot.wz_max])
+        self.selector = ModeSelector(robot)
+        self.interventions = 0  # steps whose command the shield changed
+        self.steps = 0
+
+    def filter(self, ctx: LocalContext, action: np.ndarray) -> np.ndarray:
+        """The command to send instead of ``action`` (vx, vy, wz) at this step."""
+        p = self.params
+        a = np.asarray(action, dtype=float)[:3]
+        self.steps += 1
+        pts = thin_points(ctx.points, p.voxel, self.reach)
+        if len(pts) == 0:
+            return a.copy()
+        now = float(footprint_clearance(np.zeros(3), pts, *self.half))
+        floor = min(p.safety_margin, 0.9 * now)
+        if self._clearance(a[None], pts)[0] >= floor:  # the common case: one roll-out, unchanged
+            return a.copy()
+        self.interventions += 1
+        window = dynamic_window(self.robot, p, np.asarray(ctx.twist, dtype=float)[:3], ctx.dt)
+        requests = np.vstack([np.outer(SCALES[1:], a), window])
+        clear = self._clearance(requests, pts)
+        admissible = clear >= floor
+        if not admissible.any():
+            return requests[int(np.argmax(clear))].copy()
+        gap = (((requests - a) / self.scale) ** 2).sum(axis=1)
+        return requests[int(np.argmin(np.where(admissible, gap, np.inf)))].copy()
+
+    def _clearance(self, requests: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        """(S,) least footprint clearance [m] over the horizon of what each request really drives."""
+        driven = target_wheels_batch(self.selector, requests)[4]
+        return footprint_clearance(predict_trajectories(driven, self.times), pts, *self.half).min(axis=1)
+
+    def describe(self) -> dict[str, Any]:
+        return asdict(self.params)
