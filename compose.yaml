@@ -40,7 +40,7 @@ services:
     network_mode: host
     init: true
     working_dir: /app
-    command: [python, -m, services.policy, --method, proposed, --policy, services/policy/trained, --robots, '1', --rate, '1.0', --connect, 'tcp/127.0.0.1:7447']
+    command: [python, -m, services.policy, --method, proposed, --policy, services/policy/trained, --robots, '1', --rate, '1.0', --shield, 'off', --connect, 'tcp/127.0.0.1:7447']
     depends_on: [router]
     restart: on-failure
   dashboard:

@@ -27,6 +27,7 @@ defaults:
   rate: 1.0
   method: proposed
   policy: services/policy/trained
+  shield: "off"            # on: the policy service's safety shield (proposed only; not the method's)
   dashboard_port: 8080
   api_port: 8000
 
@@ -52,7 +53,7 @@ services:
 
   policy:
     module: services.policy
-    args: [--method, "{method}", --policy, "{policy}", --robots, "{robots}", --rate, "{rate}"]
+    args: [--method, "{method}", --policy, "{policy}", --robots, "{robots}", --rate, "{rate}", --shield, "{shield}"]
     publishes: [cmd_vel]
     subscribes: [scan, points, imu, odom, waypoint, wheel_state, cancel, reset]
 

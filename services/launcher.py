@@ -547,7 +547,10 @@ class Launcher:
             scenario = str(Path(scenario).resolve())
         self.values = stack.variables(port=args.port, scenario=scenario, robots=args.robots, task=args.task,
                                       rate=args.rate, method=args.method, policy=policy,
+                                      shield="on" if getattr(args, "shield", False) else None,
                                       dashboard_port=args.dashboard_port, api_port=args.api_port)
+        if self.values.get("shield", "off") == "on" and self.values.get("method") != "proposed":
+            raise ConfigError(f"--shield applies to --method proposed, not {self.values.get('method')}")
         self.robots = int(self.values["robots"])
         self.endpoint = stack.endpoint(self.values)
         self.children: list[Child] = []
@@ -882,6 +885,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--method", choices=("proposed", "dwa", "teb"), default=None,
                     help="local planner: the SAC policy (proposed), DWA or TEB (default: proposed)")
     up.add_argument("--policy", default=None, metavar="DIR", help="policy directory (default: services/policy/trained)")
+    up.add_argument("--shield", action="store_true",
+                    help="proposed: the policy service's safety shield on (services/planner/shield.yaml)")
     up.add_argument("--goal", type=_parse_goal, default=None, metavar="X,Y",
                     help="drive robot 0 to (X, Y) [m] and exit")
     up.add_argument("--task", type=integer(0), default=None, metavar="N",

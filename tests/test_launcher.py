@@ -43,6 +43,7 @@ def launcher(*argv: str) -> Launcher:
     (["--goal", "100,1", "--method", "dwa"], "outside"),
     (["--method", "proposed", "--policy", "/nonexistent/policy"], "no trained policy"),
     (["--scenario", "S9", "--method", "dwa"], "scenario not found"),
+    (["--method", "dwa", "--shield"], "--shield applies to --method proposed"),
 ])
 def test_bad_options_are_refused_before_anything_starts(argv, message):
     with pytest.raises(ConfigError, match=message):
@@ -56,6 +57,16 @@ def test_task_gives_the_start_and_the_goal_and_goal_overrides_it():
     one = launcher("--task", "3", "--method", "dwa", "--rate", "2", "--robots", "2")
     assert one.values["task"] == "3" and one.values["fuzzy_hz"] == "100" and one.robots == 2
     assert launcher("--method", "dwa").preflight() is None  # plain `up`: keeps running
+
+
+def test_shield_reaches_the_policy_service_command_line():
+    def policy_argv(*argv: str) -> tuple[str, ...]:
+        one = launcher(*argv)
+        (inst,) = [i for i in one.stack.instances(one.values, one.robots, optional=False) if i.name == "policy"]
+        return inst.argv
+
+    on, off = policy_argv("--shield"), policy_argv()
+    assert on[on.index("--shield") + 1] == "on" and off[off.index("--shield") + 1] == "off"
 
 
 def test_output_prefixes_every_line():

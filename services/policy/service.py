@@ -410,9 +410,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"[ms] inputs older than this are stale: no command (default: {d.deadline_ms:g})")
     p.add_argument("--waypoint-timeout-ms", type=positive, default=d.waypoint_timeout_ms,
                    help=f"[ms] no waypoint for this long: idle (default: {d.waypoint_timeout_ms:g})")
-    p.add_argument("--shield", action="store_true",
+    p.add_argument("--shield", nargs="?", const="on", default="off", choices=("on", "off"),
                    help="proposed: replace a command that would come within the margin of a LiDAR point by the "
-                   "nearest safe one (services/planner/shield.yaml; not part of the method)")
+                   "nearest safe one (services/planner/shield.yaml; not part of the method; default: off)")
     p.add_argument("--robot", default=None, metavar="FILE", help="robot config file (default: the shipped robot)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_bus_args(p)
@@ -422,7 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(args: argparse.Namespace) -> PolicyServiceConfig:
     return PolicyServiceConfig(args.method, args.policy, args.robots, args.rate, args.control_hz,
                                args.deadline_ms, args.waypoint_timeout_ms, args.robot, bus_from_args(args),
-                               args.trigger, args.shield)
+                               args.trigger, args.shield == "on")
 
 
 class PolicyService:
