@@ -30,6 +30,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--shield", action="store_true",
                    help="proposed: the safety shield between the policy and the fuzzy controller "
                    "(services/planner/shield.yaml; not part of the method)")
+    p.add_argument("--min-dwell", type=float, default=None, metavar="S",
+                   help="[s] the fuzzy controller's minimum time in a mode (default: ControllerSettings', 0.5)")
     p.add_argument("--compare", action="store_true", help="all four methods on all scenarios, Markdown table")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -56,6 +58,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: --shield applies to --method proposed, not {args.method}", file=sys.stderr)
         return 2
     cfg.shield = args.shield
+    if args.min_dwell is not None:
+        if not args.min_dwell >= 0:
+            print(f"error: --min-dwell must be >= 0, got {args.min_dwell}", file=sys.stderr)
+            return 2
+        cfg.min_dwell = args.min_dwell
     methods = list(METHODS) if args.compare else [args.method]
     t0 = time.perf_counter()
     all_results, all_trials = {}, []

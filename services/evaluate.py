@@ -42,6 +42,7 @@ import numpy as np
 
 from services.common.kinematics import MODE_NAMES
 from services.common.robot import RobotConfig, default_robot
+from services.fuzzy.controller import ControllerSettings
 from services.planner.follower import WaypointFollower
 from services.planner.local import LocalContext, make_local_planner, to_body
 from services.sim.env import WheelMapper
@@ -70,6 +71,7 @@ class EvalConfig:
     policy: str = str(DEFAULT_POLICY)  # proposed policy directory
     pure_policy: str = str(Path(__file__).parent / "policy" / "trained_pure")
     shield: bool = False  # proposed: a SafetyShield between the policy and the fuzzy controller (not the method's)
+    min_dwell: float | None = None  # [s] the fuzzy controller's minimum time in a mode (None: its default)
 
     def label(self, method: str) -> str:
         """The method's name in tables and JSON (``proposed+shield`` with the shield)."""
@@ -173,7 +175,8 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
     task_cfg = state or getattr(local, "state", TaskConfig())
     if label is not None:
         label.reset()
-    mapper = WheelMapper(robot, action_mode, 1)
+    settings = ControllerSettings() if cfg.min_dwell is None else ControllerSettings(min_dwell=cfg.min_dwell)
+    mapper = WheelMapper(robot, action_mode, 1, settings)
     mapper.reset(np.array([0]))
     origins, dirs = beams_body(robot, lidar)
     limit = cfg.base_time + cfg.time_per_m * path.length

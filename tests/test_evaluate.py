@@ -69,3 +69,21 @@ def test_eval_cli_rejects_bad_arguments(capsys):
     assert main(["eval", "--trials", "0"]) == 2
     assert main(["eval", "--scenario", "/no/such.yaml", "--method", "dwa"]) == 2
     assert "no/such.yaml" in capsys.readouterr().err
+
+
+def test_min_dwell_reaches_the_fuzzy_controller_of_a_trial(capsys):
+    from services.cli import main
+    from services.evaluate import EvalConfig, run_trial
+    from services.sim.scenario import load_scenario
+
+    scn = load_scenario("S2")
+
+    def switches(dwell: float) -> int:
+        t = run_trial(scn, 0, "dwa", EvalConfig(backend="fast", min_dwell=dwell))
+        modes = [m for _, _, m in t.trajectory[1:]]
+        return sum(a != b for a, b in zip(modes, modes[1:]))
+
+    free, held = switches(0.0), switches(5.0)
+    assert held < free, (held, free)
+    assert main(["eval", "--method", "dwa", "--min-dwell", "-1", "--trials", "1"]) == 2
+    assert "--min-dwell must be >= 0" in capsys.readouterr().err

@@ -531,13 +531,14 @@ def test_hysteresis_and_dwell_prevent_chatter(kind, amp):
 
 def test_dwell_delays_but_allows_a_real_switch():
     ctrl = FuzzyController(ROBOT)
+    dwell_steps = round(ControllerSettings().min_dwell / 0.1)
     assert ctrl.step(0.0, 0.0, 0.3).mode == Mode.RM  # from reset: switch at once
-    modes = [ctrl.step(0.5, 0.0, 0.0, dt=0.1).mode for _ in range(10)]
+    modes = [ctrl.step(0.5, 0.0, 0.0, dt=0.1).mode for _ in range(dwell_steps + 5)]
     assert modes[0] == Mode.RM  # dwell: still rotating
     assert modes[-1] == Mode.SM
     assert ctrl.switches == 2
     n_rm = modes.index(Mode.SM)
-    assert 3 <= n_rm <= 6  # about min_dwell / dt steps
+    assert dwell_steps - 2 <= n_rm <= dwell_steps + 1  # about min_dwell / dt steps
     ctrl.reset()
     assert ctrl.mode == Mode.SM and ctrl.switches == 0
 
