@@ -154,7 +154,7 @@ def test_deployed_numpy_forward_matches_torch():
     np.testing.assert_allclose(pol.act(obs[0]), ref[0], atol=1e-5)
 
 
-@pytest.mark.parametrize("flag", ["--time-penalty", "--yaw-weight", "--realise-weight"])
+@pytest.mark.parametrize("flag", ["--time-penalty", "--yaw-weight", "--realise-weight", "--min-dwell"])
 @pytest.mark.parametrize("value", ["-0.1", "nan", "inf"])
 def test_train_rejects_bad_shaping_weights(tmp_path, capsys, flag, value):
     from services.cli import main
@@ -211,6 +211,16 @@ def test_resume_upgrades_a_metrics_csv_from_before_the_route_column(tmp_path):
 def test_resume_refuses_to_change_the_state_or_the_reward(tmp_path, capsys):
     from services.cli import main
 
-    for flags in (["--steer-in-state"], ["--time-penalty", "0.02"], ["--yaw-weight", "0.1"], ["--realise-weight", "0.1"]):
+    for flags in (["--steer-in-state"], ["--time-penalty", "0.02"], ["--yaw-weight", "0.1"], ["--realise-weight", "0.1"],
+                  ["--min-dwell", "2"]):
         assert main(["train", "--resume", str(tmp_path), *flags, "--no-progress"]) == 2
         assert "cannot change on --resume" in capsys.readouterr().err
+
+
+def test_min_dwell_reaches_the_training_controller():
+    from services.fuzzy.controller import ControllerSettings
+    from services.policy.train import TrainConfig, controller_settings
+
+    assert controller_settings(TrainConfig()).min_dwell == ControllerSettings().min_dwell
+    assert controller_settings(TrainConfig(min_dwell=2.0)).min_dwell == 2.0
+    assert TrainConfig.from_dict(TrainConfig(min_dwell=2.0).to_dict()).min_dwell == 2.0

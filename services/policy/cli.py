@@ -35,6 +35,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="reward shaping: cost of the part of a command the chosen motion mode cannot drive (default 0)")
     p.add_argument("--yaw-weight", type=float, default=None, metavar="W",
                    help="reward shaping: weight of |wz| in R_stability (default: l_st = 0.5, the method's)")
+    p.add_argument("--min-dwell", type=float, default=None, metavar="S",
+                   help="[s] the fuzzy controller's minimum time in a mode (default 0.5; evaluate with eval --min-dwell)")
     p.set_defaults(func=run_train)
 
     a = sub.add_parser("ablation", help="hierarchical vs pure DRL, same settings and seeds",
@@ -62,7 +64,8 @@ def run_train(args: argparse.Namespace) -> int:
         return 2
     fixed = [f for f, v in (("--velocity-in-state", args.velocity_in_state), ("--steer-in-state", args.steer_in_state),
                             ("--time-penalty", args.time_penalty is not None), ("--yaw-weight", args.yaw_weight is not None),
-                            ("--realise-weight", args.realise_weight is not None))
+                            ("--realise-weight", args.realise_weight is not None),
+                            ("--min-dwell", args.min_dwell is not None))
              if v]
     if args.resume and fixed:  # the replay buffer holds states and rewards of the run's own definition
         print(f"error: {', '.join(fixed)} cannot change on --resume (the run's state and reward are fixed)",
@@ -76,7 +79,7 @@ def run_train(args: argparse.Namespace) -> int:
         cfg = TrainConfig.from_dict(json.loads(cfg_file.read_text()))
         out, resume = Path(args.resume), True
     else:
-        for name in ("time_penalty", "yaw_weight", "realise_weight"):
+        for name in ("time_penalty", "yaw_weight", "realise_weight", "min_dwell"):
             v = getattr(args, name)
             if v is not None and not (v >= 0 and v < float("inf")):
                 print(f"error: --{name.replace('_', '-')} must be a finite number >= 0, got {v}", file=sys.stderr)
@@ -84,7 +87,7 @@ def run_train(args: argparse.Namespace) -> int:
         cfg = TrainConfig(mode=args.mode, seed=args.seed, velocity_in_state=args.velocity_in_state,
                           steer_in_state=args.steer_in_state,
                           time_penalty=args.time_penalty or 0.0, yaw_weight=args.yaw_weight,
-                          realise_weight=args.realise_weight or 0.0)
+                          realise_weight=args.realise_weight or 0.0, min_dwell=args.min_dwell)
         out, resume = Path(args.out), False
     if args.episodes is not None:
         cfg.episodes = args.episodes

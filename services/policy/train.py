@@ -73,6 +73,7 @@ class TrainConfig:
     time_penalty: float = 0.0  # reward shaping: cost per step (0 = the method's reward)
     realise_weight: float = 0.0  # reward shaping: cost of the command's part the motion mode drops (0 = off)
     yaw_weight: float | None = None  # reward shaping: weight of |wz| (None = l_st = 0.5, the method's)
+    min_dwell: float | None = None  # [s] the fuzzy controller's minimum time in a mode (None: its default)
     bc_steps: int = 0  # behaviour-cloning steps of the actor on the warm-up demonstrations (0 = off)
     critic_warmup: int = 0  # updates of the critics alone right after warm-up (actor frozen)
     demo_envs: int = 2  # envs that keep running the demonstrator after warm-up (0 = none)
@@ -97,6 +98,12 @@ class TrainConfig:
         return cls(sac=sac, **{k: v for k, v in d.items() if k in known})
 
 
+def controller_settings(cfg: TrainConfig) -> ControllerSettings:
+    """The fuzzy controller a run trains through (its config's ``paper_exact_fuzzy``, ``min_dwell``)."""
+    extra = {} if cfg.min_dwell is None else {"min_dwell": cfg.min_dwell}
+    return ControllerSettings(paper_exact=cfg.paper_exact_fuzzy, **extra)
+
+
 class Trainer:
     def __init__(self, cfg: TrainConfig, out: str | Path, resume: bool = False, progress: bool = True):
         self.cfg, self.out, self.progress = cfg, Path(out), progress
@@ -113,7 +120,7 @@ class Trainer:
             routes = layout_pool(_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.route_min, cfg.route_max),
                                                       cfg.seed + 1, cfg.difficulty), progress=progress)
         self.env = FastVecNav(cfg.envs, cfg.mode, pool=pool, task_config=self.task_cfg, seed=cfg.seed,
-                              controller=ControllerSettings(paper_exact=cfg.paper_exact_fuzzy),
+                              controller=controller_settings(cfg),
                               route_pool=routes, route_frac=cfg.route_frac, route_steps=cfg.route_steps,
                               route_lookahead=cfg.route_lookahead)
         self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac)
