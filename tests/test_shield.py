@@ -92,6 +92,16 @@ def test_closed_loop_it_slides_along_a_wall_towards_a_goal_beyond_its_end():
     assert math.dist(poses[-1, :2], (8.0, 4.5)) < 0.5
 
 
+def test_a_non_finite_command_is_passed_on_for_the_caller_to_drop():
+    """A NaN from the policy must end in no command at all, not in a window command the
+    shield would pick for it."""
+    shield = SafetyShield(ROBOT)
+    points = wall_points([((HALF[0] + 1.0, -10.0), (HALF[0] + 1.0, 10.0))])
+    ctx = LocalContext(np.array([8.0, 0.0]), np.zeros(3), points, None, 0.1)
+    out = shield.filter(ctx, np.array([np.nan, 0.0, 0.0]))
+    assert np.isnan(out[0]) and shield.interventions == 0
+
+
 def test_parameters_load_and_reject_unknown_keys(tmp_path):
     assert ShieldParams.load().horizon == pytest.approx(1.5)
     bad = tmp_path / "shield.yaml"

@@ -74,6 +74,8 @@ class SafetyShield:
         p = self.params
         a = np.asarray(action, dtype=float)[:3]
         self.steps += 1
+        if not np.all(np.isfinite(a)):  # not the shield's to mend: the caller drops it (no command)
+            return a.copy()
         pts = thin_points(ctx.points, p.voxel, self.reach)
         if len(pts) == 0:
             return a.copy()
