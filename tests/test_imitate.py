@@ -36,3 +36,17 @@ def test_the_variant_states_are_recorded_for_a_variant_clone():
     obs, act, _ = collect(cfg, 1, np.random.default_rng(5))
     assert obs.shape[1] == OBS_DIM + 7 and len(act) == len(obs)
     assert np.abs(obs[:, 44:]).max() > 0.05  # DWA steered the wheels, and the state saw it
+
+
+def test_min_dwell_and_shield_options_reach_the_rollouts(capsys):
+    import pytest
+
+    from services.policy.imitate import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--out", "/nonexistent/never", "--min-dwell", "-1"])
+    assert exc.value.code == 2 and "--min-dwell must be >= 0" in capsys.readouterr().err
+    held = collect(ImitateConfig(min_dwell=5.0), 1, np.random.default_rng(3))
+    free = collect(ImitateConfig(min_dwell=0.0), 1, np.random.default_rng(3))
+    assert len(held[0]) > 0 and len(free[0]) > 0
+    assert not (len(held[0]) == len(free[0]) and np.array_equal(held[1], free[1]))  # another controller, other labels

@@ -47,6 +47,7 @@ class ImitateConfig:
     velocity_in_state: bool = False  # the variant states of `swervenav train` (44 / 45 / 48 values)
     steer_in_state: bool = False
     shield: bool = False  # DAgger rounds: the clone drives through the SafetyShield, as `eval --shield` runs it
+    min_dwell: float | None = None  # [s] the fuzzy controller's mode dwell in every rollout (None: its default)
 
     def state(self):
         from services.sim.observation import TaskConfig
@@ -62,7 +63,7 @@ def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=
     from services.sim.layouts import random_layout
 
     robot = default_robot()
-    ecfg = EvalConfig(backend="fast", lookahead=cfg.lookahead, shield=cfg.shield)
+    ecfg = EvalConfig(backend="fast", lookahead=cfg.lookahead, shield=cfg.shield, min_dwell=cfg.min_dwell)
     obs, act, ok = [], [], 0
     for _ in range(episodes):
         scn = random_layout(rng, robot, n_tasks=1, dist_range=(cfg.dist_min, cfg.dist_max))
@@ -124,7 +125,7 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True) -> dict:
     actor = Actor(n_obs, 3, cfg.hidden)
     meta = {"obs_dim": n_obs, "act_dim": 3, "hidden": cfg.hidden, "action_mode": "hierarchical",
             "velocity_in_state": cfg.velocity_in_state, "steer_in_state": cfg.steer_in_state,
-            "shield": cfg.shield,
+            "shield": cfg.shield, "min_dwell": cfg.min_dwell,
             "trained_by": "behaviour cloning of DWA + DAgger (services/policy/imitate.py)"}
     loss = fit(actor, obs, act, cfg, gen)
     _say(progress, f"fit 0: loss {loss:.4f}")
@@ -163,10 +164,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steer-in-state", action="store_true", help="variant state: + the measured wheel angles")
     p.add_argument("--shield", action="store_true",
                    help="DAgger rounds: the clone drives through the safety shield (as `eval --shield`)")
+    p.add_argument("--min-dwell", type=float, default=None, metavar="S",
+                   help="[s] the fuzzy controller's mode dwell in every rollout (as `eval --min-dwell`)")
     a = p.parse_args(argv)
+    if a.min_dwell is not None and not a.min_dwell >= 0:
+        p.error(f"--min-dwell must be >= 0, got {a.min_dwell}")
     cfg = ImitateConfig(episodes=a.episodes, dagger=a.dagger, dagger_episodes=a.dagger_episodes, steps=a.steps,
                         seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state,
-                        shield=a.shield)
+                        shield=a.shield, min_dwell=a.min_dwell)
     run(cfg, Path(a.out))
     return 0
 
