@@ -549,11 +549,19 @@ def _vectors(steer, speed) -> np.ndarray:
     return np.stack([speed * np.cos(steer), speed * np.sin(steer)], axis=-1)
 
 
+def _step_drag(before: np.ndarray, target: np.ndarray, speed: np.ndarray, dt: float, k: int = 20) -> float:
+    """Total drag averaged over one step while the wheels slew from ``before`` towards ``target``."""
+    ts = (np.arange(k) + 0.5) / k * dt
+    steer = before + np.clip(target - before, -ROBOT.steer_rate * ts[:, None], ROBOT.steer_rate * ts[:, None])
+    return float(np.mean(kin.total_drag(ROBOT, steer, speed)))
+
+
 def _drive(ctrl: FuzzyController, cmds, dt=0.05):
     """Run the controller; return per-step (drag, speeds, max misalignment, steer estimate).
 
     The wheels are modelled at the steering rate: with the supervisor, its own estimate;
-    in paper_exact mode (no supervisor) a wheel model moved the same way.
+    in paper_exact mode (no supervisor) a wheel model moved the same way. The drag is
+    averaged over the step while the wheels slew (as the physics sees it).
     """
     actual = np.zeros(4)
     rate = ROBOT.steer_rate * dt
@@ -567,8 +575,8 @@ def _drive(ctrl: FuzzyController, cmds, dt=0.05):
             after = actual.copy()
         else:
             after = ctrl.supervisor.steer.copy()
-        drag = max(kin.total_drag(ROBOT, before, speed), kin.total_drag(ROBOT, after, speed))
-        log.append((float(drag), speed, float(np.max(np.abs(steer - before))), after, w))
+        drag = _step_drag(before, steer, speed, dt)
+        log.append((drag, speed, float(np.max(np.abs(steer - before))), after, w))
     return log
 
 
@@ -633,11 +641,43 @@ def test_supervisor_scale_and_measurements():
         scale = min(1.0, 0.02 / slip) if slip > 0 else 1.0
         np.testing.assert_allclose(s, scale * speed, atol=1e-12)
         assert np.max(np.abs(s)) * math.sin(math.radians(err_deg)) <= 0.02 + 1e-12
-    # a measurement replaces the estimate; the worst wheel sets the scale of all four
+    # a measurement replaces the estimate; the worst wheel sets the scale of all four;
+    # the gap of 40 deg closes by r = steer_rate dt in the step, so its mean is 40 deg - r / 2
     sup.reset()
+    r = ROBOT.steer_rate * 0.01
     _, s = sup.step(target, speed, dt=0.01, measured_steer=np.array([0.0, 0.0, 0.0, math.radians(40)]))
-    np.testing.assert_allclose(s, speed * 0.02 / (0.5 * math.sin(math.radians(40))), atol=1e-12)
-    assert sup.steer[3] == pytest.approx(math.radians(40) - ROBOT.steer_rate * 0.01)
+    np.testing.assert_allclose(s, speed * 0.02 / (0.5 * math.sin(math.radians(40) - r / 2)), atol=1e-12)
+    assert sup.steer[3] == pytest.approx(math.radians(40) - r)
+
+
+@pytest.mark.parametrize("gap_deg", [2.0, 5.0, 10.0, 30.0])
+def test_supervisor_bounds_the_step_mean_scrub(gap_deg):
+    """A re-steer the wheels finish within the step is driven near full speed; a long one is held.
+
+    Both keep the scrub averaged over the step (the wheels slewing at the steering
+    rate) at or below slip_tol on every wheel; bounding it at the step's start instead
+    (``over_step=False``) slows even a 2 deg re-steer.
+    """
+    dt, tol, speed = 0.1, 0.02, np.full(4, 0.8)
+    gap = math.radians(gap_deg)
+    out = {}
+    for over in (True, False):
+        sup = TransitionSupervisor(ROBOT, SupervisorSettings(slip_tol=tol, over_step=over))
+        sup.reset(np.full(4, gap))
+        _, s = sup.step(np.zeros(4), speed, dt)
+        k = 200
+        ts = (np.arange(k) + 0.5) / k * dt
+        e = np.maximum(gap - ROBOT.steer_rate * ts, 0.0)  # each wheel's misalignment during the step
+        assert float(np.mean(np.abs(s[0]) * np.sin(e))) <= tol + 1e-6
+        out[over] = float(np.max(np.abs(s)))
+    assert out[True] >= out[False]
+    r = ROBOT.steer_rate * dt
+    if gap <= r / 2:  # aligned in the first half of the step: full speed
+        assert out[True] == pytest.approx(0.8)
+    if gap_deg >= 2.0:
+        assert out[False] < 0.8 * 0.75  # the start-of-step bound holds it back
+    if gap > 2 * r:  # a mode change: held either way
+        assert out[True] < 0.1
 
 
 def test_accel_limit_smooths_a_step_command():

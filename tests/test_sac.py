@@ -1,5 +1,6 @@
 """SAC: loss terms on hand-computable cases, target updates, scaling, checkpoints, learning."""
 
+import copy
 import math
 
 import numpy as np
@@ -224,3 +225,77 @@ def test_min_dwell_reaches_the_training_controller():
     assert controller_settings(TrainConfig()).min_dwell == ControllerSettings().min_dwell
     assert controller_settings(TrainConfig(min_dwell=2.0)).min_dwell == 2.0
     assert TrainConfig.from_dict(TrainConfig(min_dwell=2.0).to_dict()).min_dwell == 2.0
+
+
+def test_prior_loss_by_hand_and_its_pull():
+    """L_prior = mean_b sum_i (tanh m(s) - tanh m_prior(s))^2; SAC with a prior moves towards it."""
+    from services.policy.sac import prior_loss
+
+    actor, prior = Actor(2, 2, 8), Actor(2, 2, 8)
+    obs = torch.randn(5, 2)
+    with torch.no_grad():
+        want = ((torch.tanh(actor(obs)[0]) - torch.tanh(prior(obs)[0])) ** 2).sum(-1).mean()
+        assert float(prior_loss(actor, prior, obs)) == pytest.approx(float(want))
+        assert float(prior_loss(prior, prior, obs)) == 0.0
+
+    def gap_after(weight: float) -> float:
+        torch.manual_seed(0)
+        agent = SAC(2, 2, SACConfig(hidden=16, init_alpha=0.01))
+        agent.prior, agent.prior_weight = copy.deepcopy(agent.actor).requires_grad_(False), weight
+        with torch.no_grad():
+            agent.prior.mean.bias.fill_(1.0)  # the prior says: a = tanh(m + 1)
+        gen = torch.Generator().manual_seed(0)
+        buf = ReplayBuffer(2, 2, 512)
+        o = torch.randn(256, 2)
+        buf.add(o, torch.zeros(256, 2), -torch.ones(256), o, torch.zeros(256))  # Q -> about -100: |Q| scales w
+        for _ in range(150):
+            agent.update(buf.sample(64, gen))
+        with torch.no_grad():
+            return float(prior_loss(agent.actor, agent.prior, o))
+
+    assert gap_after(1.0) < 0.5 * gap_after(0.0)
+
+
+def test_init_actor_starts_sac_from_a_clone(tmp_path, capsys):
+    """--init-actor: the run's actor is the clone's (its mean), with the chosen sampling std."""
+    import json
+
+    from services.cli import main
+    from services.policy.train import Trainer, TrainConfig
+
+    clone = Policy(Actor(48, 3, 16), {"obs_dim": 48, "act_dim": 3, "hidden": 16, "action_mode": "hierarchical",
+                                      "velocity_in_state": True, "steer_in_state": True})
+    clone.save(tmp_path / "clone")
+    cfg = TrainConfig(episodes=1, envs=2, layouts=2, tasks_per_layout=2, velocity_in_state=True, steer_in_state=True,
+                      init_actor=str(tmp_path / "clone"), init_std=0.05, prior_weight=0.5, sac=SACConfig(hidden=16))
+    tr = Trainer(cfg, tmp_path / "run", progress=False)
+    obs = torch.rand(4, 48)
+    mu, std = tr.agent.actor(obs)
+    torch.testing.assert_close(mu, clone.actor(obs)[0])
+    torch.testing.assert_close(std, torch.full_like(std, 0.05))
+    assert tr.agent.prior is not None and tr.agent.prior_weight == 0.5
+    torch.testing.assert_close(tr.agent.prior(obs)[0], mu)
+    # a state that does not fit: a clear error before training
+    with pytest.raises(ValueError, match="obs, act, hidden"):
+        Trainer(TrainConfig(episodes=1, envs=2, layouts=2, tasks_per_layout=2, init_actor=str(tmp_path / "clone"),
+                            sac=SACConfig(hidden=16)), tmp_path / "run2", progress=False)
+    # the CLI refuses a clone of another width before writing anything
+    rc = main(["train", "--init-actor", str(tmp_path / "clone"), "--out", str(tmp_path / "cli"), "--no-progress"])
+    assert rc == 2 and not (tmp_path / "cli").exists()
+    assert "16 hidden units" in capsys.readouterr().err
+
+
+def test_train_cli_init_actor_errors(tmp_path, capsys):
+    from services.cli import main
+
+    assert main(["train", "--init-actor", str(tmp_path / "none"), "--out", str(tmp_path / "r"), "--no-progress"]) == 2
+    assert "--init-actor" in capsys.readouterr().err
+    assert main(["train", "--prior-weight", "1", "--out", str(tmp_path / "r"), "--no-progress"]) == 2
+    assert "need --init-actor" in capsys.readouterr().err
+    for flag, v in (("--init-alpha", "0"), ("--init-std", "nan"), ("--learning-starts", "0"),
+                    ("--critic-warmup", "-1")):
+        assert main(["train", flag, v, "--out", str(tmp_path / "r"), "--no-progress"]) == 2
+        assert flag in capsys.readouterr().err
+    assert main(["train", "--resume", str(tmp_path), "--init-actor", str(tmp_path), "--no-progress"]) == 2
+    assert "cannot change on --resume" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

@@ -229,6 +229,7 @@ class SupervisorSettings:
     """Transition supervisor: a misaligned wheel is only driven as fast as it may scrub."""
 
     slip_tol: float = 0.02  # [m/s] largest sideways scrub speed allowed on any wheel
+    over_step: bool = True  # bound the scrub averaged over the control step (False: at its start, stricter)
 
 
 class TransitionSupervisor:
@@ -238,13 +239,21 @@ class TransitionSupervisor:
     or replaced by measurements). A wheel rolling at s while pointing e_i off its
     target scrubs sideways at about |s_i| sin(e_i); for a target (d*, s*) it commands
 
-        e_i   = min(|d*_i - d_i|, pi/2)
         scale = min(1, slip_tol / max_i |s*_i| sin(e_i))
         s_cmd = scale * s*
 
-    so during a mode change the wheels are held (almost) still until they have steered
-    into place, the drag of every wheel stays below ``slip_tol``, and slow motion goes
-    on while the wheels re-steer by a few degrees.
+    with e_i the misalignment averaged over the control step: the wheel closes a gap
+    D_i = |d*_i - d_i| at the steering rate, r = steer_rate dt per step, so
+
+        e_i = D_i^2 / (2 r)   if D_i <= r   (aligned within the step)
+        e_i = D_i - r / 2     otherwise,        capped at pi/2.
+
+    (sin is concave, so the step-mean scrub |s| mean sin e(t) <= |s| sin(mean e).)
+    During a mode change the wheels are held (almost) still until they have steered
+    into place, the step-mean drag of every wheel stays below ``slip_tol``, and a
+    command that moves the steering by a few degrees is driven at full speed while the
+    wheels follow. ``over_step=False`` bounds the scrub at the step's start instead,
+    e_i = D_i: stricter, it slows every small re-steer (the behaviour before 2026-12).
     """
 
     def __init__(self, robot: RobotConfig, settings: SupervisorSettings = SupervisorSettings(), n: int | None = None):
@@ -265,12 +274,17 @@ class TransitionSupervisor:
         if measured_steer is not None:
             self.steer = np.array(measured_steer, dtype=float)
         d_t, s_t = kin.optimise_steering(target_steer, target_speed, self.steer, self.robot.steer_range)
-        err = np.minimum(np.abs(d_t - self.steer), np.pi / 2)
+        gap = np.abs(d_t - self.steer)
+        step = self.robot.steer_rate * dt
+        if self.settings.over_step and step > 0:
+            err = np.where(gap <= step, gap * gap / (2.0 * step), gap - 0.5 * step)
+        else:
+            err = gap
+        err = np.minimum(err, np.pi / 2)
         slip = np.max(np.abs(s_t) * np.sin(err), axis=-1, keepdims=True)
         scale = np.where(slip > self.settings.slip_tol, self.settings.slip_tol / np.maximum(slip, 1e-12), 1.0)
         speed = scale * s_t
         # The wheels move towards the target at the steering rate during this step.
-        step = self.robot.steer_rate * dt
         self.steer = self.steer + np.clip(d_t - self.steer, -step, step)
         return d_t, speed
 

@@ -8,6 +8,16 @@ import sys
 from pathlib import Path
 
 
+FINE_TUNE_OPTIONS = (  # flag, type, metavar, help: the knobs of starting SAC from a trained actor
+    ("--init-std", float, "S", "with --init-actor: the starting actor's sampling std before tanh (default 0.1)"),
+    ("--prior-weight", float, "W", "with --init-actor: keep the actor near the starting one, TD3+BC style "
+                                   "(default 0: off)"),
+    ("--critic-warmup", int, "N", "critic-only SAC updates before the actor learns (default 0)"),
+    ("--learning-starts", int, "N", "transitions collected before the first update (default 4000)"),
+    ("--init-alpha", float, "A", "initial entropy temperature (default 0.2, the method's)"),
+)
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the SAC policy on random layouts",
                        description="Train SAC (hierarchical: SAC -> fuzzy; pure: SAC -> 8 wheel commands) on the "
@@ -37,6 +47,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="reward shaping: weight of |wz| in R_stability (default: l_st = 0.5, the method's)")
     p.add_argument("--min-dwell", type=float, default=None, metavar="S",
                    help="[s] the fuzzy controller's minimum time in a mode (default 0.5; evaluate with eval --min-dwell)")
+    p.add_argument("--init-actor", metavar="DIR", default=None,
+                   help="start SAC from this policy's actor (e.g. `python -m services.policy.imitate`'s DWA clone); "
+                        "its state variant is used, warm-up and demonstrator envs come from the actor itself")
+    for flag, kind, meta, text in FINE_TUNE_OPTIONS:
+        p.add_argument(flag, type=kind, default=None, metavar=meta, help=text)
     p.set_defaults(func=run_train)
 
     a = sub.add_parser("ablation", help="hierarchical vs pure DRL, same settings and seeds",
@@ -67,6 +82,8 @@ def run_train(args: argparse.Namespace) -> int:
                             ("--realise-weight", args.realise_weight is not None),
                             ("--min-dwell", args.min_dwell is not None))
              if v]
+    fixed += [f for f in ("--init-actor", *(o[0] for o in FINE_TUNE_OPTIONS))
+              if getattr(args, f[2:].replace("-", "_")) is not None]
     if args.resume and fixed:  # the replay buffer holds states and rewards of the run's own definition
         print(f"error: {', '.join(fixed)} cannot change on --resume (the run's state and reward are fixed)",
               file=sys.stderr)
@@ -89,6 +106,10 @@ def run_train(args: argparse.Namespace) -> int:
                           time_penalty=args.time_penalty or 0.0, yaw_weight=args.yaw_weight,
                           realise_weight=args.realise_weight or 0.0, min_dwell=args.min_dwell)
         out, resume = Path(args.out), False
+        bad = _init_options(args, cfg)
+        if bad:
+            print(f"error: {bad}", file=sys.stderr)
+            return 2
     if args.episodes is not None:
         cfg.episodes = args.episodes
     if args.routes is not None:
@@ -104,6 +125,49 @@ def run_train(args: argparse.Namespace) -> int:
     print(json.dumps(summary))
     print(f"policy: {out / 'policy.pt'}  curves: {out / 'curves.png'}  metrics: {out / 'metrics.csv'}")
     return 130 if summary["interrupted"] else 0
+
+
+def _init_options(args: argparse.Namespace, cfg) -> str | None:
+    """Apply --init-actor and its companions to ``cfg``; an error message, or None."""
+    for name in ("init_std", "prior_weight", "init_alpha"):
+        v = getattr(args, name)
+        if v is not None and not (0 <= v < float("inf")):
+            return f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}"
+    if args.init_alpha is not None:
+        if args.init_alpha <= 0:
+            return f"--init-alpha must be > 0, got {args.init_alpha}"
+        cfg.sac.init_alpha = args.init_alpha
+    if args.learning_starts is not None:
+        if args.learning_starts < 1:
+            return f"--learning-starts must be >= 1, got {args.learning_starts}"
+        cfg.learning_starts = args.learning_starts
+    if args.critic_warmup is not None:
+        if args.critic_warmup < 0:
+            return f"--critic-warmup must be >= 0, got {args.critic_warmup}"
+        cfg.critic_warmup = args.critic_warmup
+    if args.init_actor is None:
+        if args.init_std is not None or args.prior_weight is not None:
+            return "--init-std and --prior-weight need --init-actor"
+        return None
+    from services.policy.networks import Policy, PolicyError
+
+    try:
+        meta = Policy.load(args.init_actor).meta
+    except PolicyError as exc:
+        return f"--init-actor: {exc}"
+    if int(meta.get("hidden", 512)) != cfg.sac.hidden:
+        return f"--init-actor: {args.init_actor} has {meta.get('hidden')} hidden units, SAC here {cfg.sac.hidden}"
+    if meta.get("action_mode", "hierarchical") != cfg.mode:
+        return f"--init-actor: {args.init_actor} is a {meta.get('action_mode')} policy, this run is {cfg.mode}"
+    cfg.init_actor = str(args.init_actor)
+    cfg.velocity_in_state = bool(meta.get("velocity_in_state", False))  # the actor's state variant
+    cfg.steer_in_state = bool(meta.get("steer_in_state", False))
+    cfg.warmup, cfg.demo_envs = "policy", 0  # the actor explores from the start, no demonstrator
+    if args.init_std is not None:
+        cfg.init_std = args.init_std
+    if args.prior_weight is not None:
+        cfg.prior_weight = args.prior_weight
+    return None
 
 
 def run_ablation(args: argparse.Namespace) -> int:

@@ -8,6 +8,12 @@ For a batch (s, a, r, s', done) and temperature alpha = exp(log_alpha):
     L_alpha = mean [ -log_alpha (log pi(a~|s) + H_target) ],  H_target = -dim(A)
     Q'_j  <- tau Q_j + (1 - tau) Q'_j
 
+Optionally (fine-tuning a cloned actor, ``SAC.prior``) the actor loss also keeps the
+deterministic action near a frozen prior actor's, scaled by the critic's magnitude as
+in TD3+BC (Fujimoto & Gu 2021) so the weight w means the same whatever the reward scale:
+
+    L_pi  += w |mean Q(s, a)| . mean |tanh m(s) - tanh m_prior(s)|^2   (Q of the batch, no gradient)
+
 Every hyperparameter lives in :class:`SACConfig` with the method's defaults.
 """
 
@@ -103,6 +109,13 @@ def actor_loss(q1: nn.Module, q2: nn.Module, actor: Actor, alpha: torch.Tensor, 
     return (alpha * logp - q).mean(), logp
 
 
+def prior_loss(actor: Actor, prior: Actor, obs) -> torch.Tensor:
+    """mean |tanh m(s) - tanh m_prior(s)|^2 (summed over action dims)."""
+    with torch.no_grad():
+        target = torch.tanh(prior(obs)[0])
+    return ((torch.tanh(actor(obs)[0]) - target) ** 2).sum(-1).mean()
+
+
 def alpha_loss(log_alpha: torch.Tensor, logp: torch.Tensor, target_entropy: float) -> torch.Tensor:
     return (-log_alpha * (logp.detach() + target_entropy)).mean()
 
@@ -130,6 +143,8 @@ class SAC:
         self.opt_critic = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=cfg.lr_critic)
         self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr_alpha)
         self.updates = 0
+        self.prior: Actor | None = None  # frozen actor the regulariser pulls towards (None: plain SAC)
+        self.prior_weight = 0.0
 
     @property
     def alpha(self) -> torch.Tensor:
@@ -143,6 +158,8 @@ class SAC:
         lq.backward()
         self.opt_critic.step()
         lpi, logp = actor_loss(self.q1, self.q2, self.actor, self.alpha, obs)
+        if self.prior is not None and self.prior_weight > 0:
+            lpi = lpi + self.prior_weight * q_mean.abs() * prior_loss(self.actor, self.prior, obs)
         self.opt_actor.zero_grad(set_to_none=True)
         lpi.backward()
         self.opt_actor.step()

@@ -60,7 +60,7 @@ class TrainConfig:
     max_dist: float = 5.0  # [m] longest start-goal distance
     difficulty: float = 1.0  # obstacle density of the random layouts in [0, 1]
     paper_exact_fuzzy: bool = False  # train through the paper-exact fuzzy controller (no supervisor)
-    warmup: str = "demo"  # warm-up actions: "demo" (goal-seeking heuristic + noise) or "random"
+    warmup: str = "demo"  # warm-up actions: "demo" (goal-seeking heuristic + noise), "random" or "policy" (the actor's)
     warmup_noise: float = 0.3  # std of the Gaussian noise on the demonstrator's actions
     warmup_hold: int = 10  # random warm-up actions are held this many steps (temporally correlated)
     velocity_in_state: bool = False  # variant: the state also holds the measured body twist (44 values)
@@ -74,6 +74,9 @@ class TrainConfig:
     realise_weight: float = 0.0  # reward shaping: cost of the command's part the motion mode drops (0 = off)
     yaw_weight: float | None = None  # reward shaping: weight of |wz| (None = l_st = 0.5, the method's)
     min_dwell: float | None = None  # [s] the fuzzy controller's minimum time in a mode (None: its default)
+    init_actor: str | None = None  # policy directory whose actor SAC starts from (fine-tuning a clone); None = fresh
+    init_std: float = 0.1  # with init_actor: the starting actor's sampling std (pre-tanh); a clone never fitted one
+    prior_weight: float = 0.0  # with init_actor: w of the TD3+BC-style pull towards the starting actor (0 = off)
     bc_steps: int = 0  # behaviour-cloning steps of the actor on the warm-up demonstrations (0 = off)
     critic_warmup: int = 0  # updates of the critics alone right after warm-up (actor frozen)
     demo_envs: int = 2  # envs that keep running the demonstrator after warm-up (0 = none)
@@ -124,6 +127,8 @@ class Trainer:
                               route_pool=routes, route_frac=cfg.route_frac, route_steps=cfg.route_steps,
                               route_lookahead=cfg.route_lookahead)
         self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac)
+        if cfg.init_actor and not resume:
+            self._init_actor(cfg.init_actor)
         self.buffer = ReplayBuffer(self.env.obs_dim, self.env.act_dim, cfg.sac.buffer_size)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
@@ -143,13 +148,43 @@ class Trainer:
         meta = {"obs_dim": self.env.obs_dim, "act_dim": self.env.act_dim, "hidden": self.cfg.sac.hidden,
                 "action_mode": self.cfg.mode, "episodes": self.episode, "env_steps": self.env_steps,
                 "updates": self.agent.updates, "seed": self.cfg.seed,
-                "velocity_in_state": self.cfg.velocity_in_state, "steer_in_state": self.cfg.steer_in_state}
+                "velocity_in_state": self.cfg.velocity_in_state, "steer_in_state": self.cfg.steer_in_state,
+                "min_dwell": self.cfg.min_dwell, "init_actor": self.cfg.init_actor}
         return Policy(self.agent.actor, meta)
+
+    def _init_actor(self, directory: str) -> None:
+        """Start from a trained actor (e.g. the DWA clone of ``imitate``); its sampling std set to ``init_std``.
+
+        The std head gets zero weights and the bias softplus^-1(init_std), so exploration
+        starts as a small, state-independent noise around the actor's deterministic action
+        (a clone's std head was never fitted). With ``prior_weight`` a frozen copy of the
+        starting actor becomes the regulariser's prior (:mod:`services.policy.sac`).
+        """
+        import copy
+
+        from services.policy.networks import SIGMA_MIN, Policy
+
+        pol = Policy.load(directory)  # PolicyError on a missing or corrupt file
+        shape = (int(pol.meta.get("obs_dim", -1)), int(pol.meta.get("act_dim", -1)), int(pol.meta.get("hidden", -1)))
+        want = (self.env.obs_dim, self.env.act_dim, self.cfg.sac.hidden)
+        if shape != want:
+            raise ValueError(f"{directory}: actor has (obs, act, hidden) = {shape}, this run needs {want} "
+                             f"(state variant and action mode must match)")
+        actor = self.agent.actor
+        actor.load_state_dict(pol.actor.state_dict())
+        std = max(float(self.cfg.init_std), 2 * SIGMA_MIN)
+        with torch.no_grad():
+            actor.std.weight.zero_()
+            actor.std.bias.fill_(math.log(math.expm1(std - SIGMA_MIN)))
+        if self.cfg.prior_weight > 0:
+            self.agent.prior = copy.deepcopy(actor).requires_grad_(False)
+            self.agent.prior_weight = float(self.cfg.prior_weight)
 
     def save(self) -> None:
         tmp = self.out / "checkpoint.pt.tmp"
+        prior = self.agent.prior.state_dict() if self.agent.prior is not None else None
         torch.save({"agent": self.agent.state_dict(), "buffer": self.buffer.state_dict(), "episode": self.episode,
-                    "env_steps": self.env_steps, "wall": self._wall(), "level": self.level}, tmp)
+                    "env_steps": self.env_steps, "wall": self._wall(), "level": self.level, "prior": prior}, tmp)
         tmp.replace(self.out / "checkpoint.pt")  # atomic: a Ctrl-C never leaves half a file
         self.policy().save(self.out)
 
@@ -162,6 +197,12 @@ class Trainer:
         self.buffer.load_state_dict(d["buffer"])
         self.episode, self.env_steps, self.wall0 = int(d["episode"]), int(d["env_steps"]), float(d["wall"])
         self.level = float(d.get("level", 1.0))
+        if d.get("prior") is not None:
+            import copy
+
+            self.agent.prior = copy.deepcopy(self.agent.actor).requires_grad_(False)
+            self.agent.prior.load_state_dict(d["prior"])
+            self.agent.prior_weight = float(self.cfg.prior_weight)
 
     def _wall(self) -> float:
         return self.wall0 + time.perf_counter() - self._t0
@@ -206,7 +247,7 @@ class Trainer:
                     break
                 if len(self.buffer) < cfg.learning_starts and cfg.warmup == "demo":
                     act = demo_action(self.env, obs, self.rng, cfg.warmup_noise)
-                elif len(self.buffer) < cfg.learning_starts:
+                elif len(self.buffer) < cfg.learning_starts and cfg.warmup == "random":
                     # Warm-up: uniform actions held for a few steps, so the robot really moves.
                     if self.env_steps // n % max(cfg.warmup_hold, 1) == 0:
                         warm = self.rng.uniform(-1, 1, (n, self.env.act_dim)).astype(np.float32)

@@ -7,7 +7,7 @@ The same world as :mod:`services.sim.world` (pybullet) without rigid-body dynami
   default the robot's ax_max).
 - **Body**: the least-squares rigid twist of the actual wheel state,
   t = J(d) s (:func:`services.common.kinematics.forward`); any part no rigid twist
-  explains is drag (wheels scrubbing), reported per wheel.
+  explains is drag (wheels scrubbing), reported per wheel, averaged over the substeps.
 - **Pose**: xdot = vx cos th - vy sin th, ydot = vx sin th + vy cos th, thdot = wz,
   integrated with ``substeps`` midpoint steps per control step.
 - **IMU**: body-frame acceleration a = dv/dt + w x v, i.e.
@@ -168,6 +168,7 @@ class FastWorld:
         speed_cmd = np.clip(speed_cmd, -self.robot.wheel_speed_max, self.robot.wheel_speed_max)
         h = dt / self.substeps
         v0 = self.twist.copy()
+        drag = np.zeros_like(self.drag)
         for _ in range(self.substeps):
             ds = self.robot.steer_rate * h
             self.steer += np.clip(steer_cmd - self.steer, -ds, ds)
@@ -181,10 +182,11 @@ class FastWorld:
             self.pose[:, 1] += h * (mid[:, 0] * s + mid[:, 1] * c)
             self.pose[:, 2] = kin.wrap_angle(self.pose[:, 2] + h * mid[:, 2])
             self.twist = new
+            drag += kin.drag(self.robot, self.steer, self.speed) / self.substeps
         dvx, dvy = (self.twist[:, 0] - v0[:, 0]) / dt, (self.twist[:, 1] - v0[:, 1]) / dt
         w = self.twist[:, 2]
         self.accel = np.stack([dvx - w * self.twist[:, 1], dvy + w * self.twist[:, 0]], axis=1)
-        self.drag = kin.drag(self.robot, self.steer, self.speed)
+        self.drag = drag  # averaged over the substeps: a wheel re-steering while it rolls scrubs mid-step
         self.time += dt
         if self._has_dynamic:
             self._update_dynamic()
