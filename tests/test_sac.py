@@ -283,6 +283,11 @@ def test_init_actor_starts_sac_from_a_clone(tmp_path, capsys):
     rc = main(["train", "--init-actor", str(tmp_path / "clone"), "--out", str(tmp_path / "cli"), "--no-progress"])
     assert rc == 2 and not (tmp_path / "cli").exists()
     assert "16 hidden units" in capsys.readouterr().err
+    tr.save()  # --resume brings the prior back from the checkpoint, not from the clone's directory
+    (tmp_path / "clone" / "policy.pt").unlink()
+    again = Trainer(cfg, tmp_path / "run", resume=True, progress=False)
+    torch.testing.assert_close(again.agent.prior(obs)[0], mu)
+    assert again.agent.prior_weight == 0.5
 
 
 def test_train_cli_init_actor_errors(tmp_path, capsys):

@@ -21,6 +21,7 @@ Artefacts in ``--out``: ``config.json``, ``metrics.csv`` (one row per episode),
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import math
@@ -135,6 +136,7 @@ class Trainer:
         self.episode = 0
         self.env_steps = 0
         self.wall0 = 0.0
+        self._t0 = time.perf_counter()  # run() restarts it; set here so save() works before run()
         self.last_stats: dict[str, float] = {"q": math.nan, "alpha": cfg.sac.init_alpha, "entropy": math.nan}
         self.level = 0.0 if cfg.curriculum else 1.0
         self._pretrained = resume
@@ -160,8 +162,6 @@ class Trainer:
         (a clone's std head was never fitted). With ``prior_weight`` a frozen copy of the
         starting actor becomes the regulariser's prior (:mod:`services.policy.sac`).
         """
-        import copy
-
         from services.policy.networks import SIGMA_MIN, Policy
 
         pol = Policy.load(directory)  # PolicyError on a missing or corrupt file
@@ -198,8 +198,6 @@ class Trainer:
         self.episode, self.env_steps, self.wall0 = int(d["episode"]), int(d["env_steps"]), float(d["wall"])
         self.level = float(d.get("level", 1.0))
         if d.get("prior") is not None:
-            import copy
-
             self.agent.prior = copy.deepcopy(self.agent.actor).requires_grad_(False)
             self.agent.prior.load_state_dict(d["prior"])
             self.agent.prior_weight = float(self.cfg.prior_weight)
