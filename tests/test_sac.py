@@ -304,3 +304,18 @@ def test_train_cli_init_actor_errors(tmp_path, capsys):
     assert main(["train", "--resume", str(tmp_path), "--init-actor", str(tmp_path), "--no-progress"]) == 2
     assert "cannot change on --resume" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+def test_structure_reaches_the_pools_and_is_checked(tmp_path, capsys):
+    from services.cli import main
+    from services.policy.train import Trainer, TrainConfig
+
+    for v in ("1.5", "-0.1", "nan"):
+        assert main(["train", "--structure", v, "--out", str(tmp_path / "run"), "--no-progress"]) == 2
+        assert "--structure" in capsys.readouterr().err
+    assert main(["train", "--resume", str(tmp_path), "--structure", "0.5", "--no-progress"]) == 2
+    assert "cannot change on --resume" in capsys.readouterr().err
+    cfg = TrainConfig(episodes=1, envs=2, layouts=6, tasks_per_layout=2, structure=1.0, sac=SACConfig(hidden=16))
+    tr = Trainer(cfg, tmp_path / "ok", progress=False)
+    names = [{o.name.split("_")[0] for o in scn.static} for scn in tr.env.pool]
+    assert all(n & {"row", "door", "grid"} for n in names)

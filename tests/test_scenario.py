@@ -164,3 +164,44 @@ def test_random_layout_has_a_reachable_task(robot, seed):
     scn = random_layout(np.random.default_rng(seed), robot, n_tasks=2)
     assert len(scn.tasks) == 2
     assert_solvable(scn, robot)
+
+
+def test_structure_zero_draws_the_floors_of_before(robot):
+    """structure = 0 consumes no extra random numbers: the same pool as without the option."""
+    a = [random_layout(np.random.default_rng(s), robot, n_tasks=2).to_dict() for s in range(4)]
+    b = [random_layout(np.random.default_rng(s), robot, n_tasks=2, structure=0.0).to_dict() for s in range(4)]
+    assert a == b
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_industrial_features_have_their_aisles_and_doors(robot, seed):
+    from services.sim.layouts import industrial_feature
+
+    rng = np.random.default_rng(seed)
+    bounds = (0.0, 0.0, float(rng.uniform(10, 16)), float(rng.uniform(10, 16)))
+    parts = industrial_feature(rng, bounds)
+    assert parts
+    kinds = {p.name.split("_")[0] for p in parts}
+    assert len(kinds) == 1 and kinds <= {"row", "door", "grid"}
+    for p in parts:  # inside the floor
+        pts = p.corners() if hasattr(p, "corners") else np.array([getattr(p, "center", None) or p.start,
+                                                                    getattr(p, "end", None) or p.center])
+        assert np.all(pts >= -1e-9) and np.all(pts[:, 0] <= bounds[2] + 1e-9) and np.all(pts[:, 1] <= bounds[3] + 1e-9)
+    if kinds == {"row"} and len(parts) > 1:  # aisles 2.2-3.4 m between neighbouring rows
+        axis = 1 if parts[0].size[0] > parts[0].size[1] else 0
+        c = sorted(p.center[axis] for p in parts)
+        depth = min(parts[0].size)
+        assert all(2.2 - 1e-9 <= b - a - depth <= 3.4 + 1e-9 for a, b in zip(c, c[1:]))
+    if kinds == {"door"}:  # the wall leaves at least one door of 2-3 m
+        axis = 1 if abs(parts[0].end[1] - parts[0].start[1]) > 1e-9 else 0
+        spans = sorted((min(w.start[axis], w.end[axis]), max(w.start[axis], w.end[axis])) for w in parts)
+        gaps = [b[0] - a[1] for a, b in zip(spans, spans[1:])]
+        ends = [spans[0][0], bounds[2 + axis] - spans[-1][1]]
+        assert max(gaps + ends) >= 2.0 - 1e-9
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_structured_layouts_stay_solvable(robot, seed):
+    scn = random_layout(np.random.default_rng(seed), robot, n_tasks=2, dist_range=(3.0, 12.0), structure=1.0)
+    assert len(scn.tasks) == 2
+    assert_solvable(scn, robot)

@@ -47,6 +47,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="reward shaping: weight of |wz| in R_stability (default: l_st = 0.5, the method's)")
     p.add_argument("--min-dwell", type=float, default=None, metavar="S",
                    help="[s] the fuzzy controller's minimum time in a mode (default 0.5; evaluate with eval --min-dwell)")
+    p.add_argument("--structure", type=float, default=None, metavar="P",
+                   help="share of training floors with an industrial structure (shelf rows with 2.2-3.4 m aisles, "
+                        "a wall with doors, a pillar grid; default 0: scattered obstacles only)")
     p.add_argument("--init-actor", metavar="DIR", default=None,
                    help="start SAC from this policy's actor (e.g. `python -m services.policy.imitate`'s DWA clone); "
                         "its state variant is used, warm-up and demonstrator envs come from the actor itself")
@@ -74,13 +77,16 @@ def run_train(args: argparse.Namespace) -> int:
 
     for name in ("episodes", "envs", "updates_per_step", "time_limit"):
         _positive(name.replace("_", "-"), getattr(args, name))
-    if args.routes is not None and not 0.0 <= args.routes <= 1.0:  # (NaN fails too)
-        print(f"error: --routes must be a share in [0, 1], got {args.routes}", file=sys.stderr)
-        return 2
+    for name in ("routes", "structure"):
+        v = getattr(args, name)
+        if v is not None and not 0.0 <= v <= 1.0:  # (NaN fails too)
+            print(f"error: --{name} must be a share in [0, 1], got {v}", file=sys.stderr)
+            return 2
     fixed = [f for f, v in (("--velocity-in-state", args.velocity_in_state), ("--steer-in-state", args.steer_in_state),
                             ("--time-penalty", args.time_penalty is not None), ("--yaw-weight", args.yaw_weight is not None),
                             ("--realise-weight", args.realise_weight is not None),
-                            ("--min-dwell", args.min_dwell is not None))
+                            ("--min-dwell", args.min_dwell is not None),
+                            ("--structure", args.structure is not None))
              if v]
     fixed += [f for f in ("--init-actor", *(o[0] for o in FINE_TUNE_OPTIONS))
               if getattr(args, f[2:].replace("-", "_")) is not None]
@@ -104,7 +110,8 @@ def run_train(args: argparse.Namespace) -> int:
         cfg = TrainConfig(mode=args.mode, seed=args.seed, velocity_in_state=args.velocity_in_state,
                           steer_in_state=args.steer_in_state,
                           time_penalty=args.time_penalty or 0.0, yaw_weight=args.yaw_weight,
-                          realise_weight=args.realise_weight or 0.0, min_dwell=args.min_dwell)
+                          realise_weight=args.realise_weight or 0.0, min_dwell=args.min_dwell,
+                          structure=args.structure or 0.0)
         out, resume = Path(args.out), False
         bad = _init_options(args, cfg)
         if bad:

@@ -48,6 +48,7 @@ class ImitateConfig:
     steer_in_state: bool = False
     shield: bool = False  # DAgger rounds: the clone drives through the SafetyShield, as `eval --shield` runs it
     min_dwell: float | None = None  # [s] the fuzzy controller's mode dwell in every rollout (None: its default)
+    structure: float = 0.0  # share of route floors with an industrial structure (`swervenav train --structure`)
 
     def state(self):
         from services.sim.observation import TaskConfig
@@ -66,7 +67,7 @@ def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=
     ecfg = EvalConfig(backend="fast", lookahead=cfg.lookahead, shield=cfg.shield, min_dwell=cfg.min_dwell)
     obs, act, ok = [], [], 0
     for _ in range(episodes):
-        scn = random_layout(rng, robot, n_tasks=1, dist_range=(cfg.dist_min, cfg.dist_max))
+        scn = random_layout(rng, robot, n_tasks=1, dist_range=(cfg.dist_min, cfg.dist_max), structure=cfg.structure)
         record: list = []
         if policy is None:
             trial = run_trial(scn, 0, "dwa", ecfg, seed=int(rng.integers(2**31)), robot=robot, record=record,
@@ -166,12 +167,16 @@ def main(argv: list[str] | None = None) -> int:
                    help="DAgger rounds: the clone drives through the safety shield (as `eval --shield`)")
     p.add_argument("--min-dwell", type=float, default=None, metavar="S",
                    help="[s] the fuzzy controller's mode dwell in every rollout (as `eval --min-dwell`)")
+    p.add_argument("--structure", type=float, default=0.0, metavar="P",
+                   help="share of floors with an industrial structure (as `swervenav train --structure`)")
     a = p.parse_args(argv)
     if a.min_dwell is not None and not a.min_dwell >= 0:
         p.error(f"--min-dwell must be >= 0, got {a.min_dwell}")
+    if not 0.0 <= a.structure <= 1.0:
+        p.error(f"--structure must be a share in [0, 1], got {a.structure}")
     cfg = ImitateConfig(episodes=a.episodes, dagger=a.dagger, dagger_episodes=a.dagger_episodes, steps=a.steps,
                         seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state,
-                        shield=a.shield, min_dwell=a.min_dwell)
+                        shield=a.shield, min_dwell=a.min_dwell, structure=a.structure)
     run(cfg, Path(a.out))
     return 0
 

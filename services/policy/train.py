@@ -60,6 +60,7 @@ class TrainConfig:
     min_dist: float = 1.5  # [m] shortest start-goal distance
     max_dist: float = 5.0  # [m] longest start-goal distance
     difficulty: float = 1.0  # obstacle density of the random layouts in [0, 1]
+    structure: float = 0.0  # share of layouts with an industrial structure: shelf rows, doors, a pillar grid
     paper_exact_fuzzy: bool = False  # train through the paper-exact fuzzy controller (no supervisor)
     warmup: str = "demo"  # warm-up actions: "demo" (goal-seeking heuristic + noise), "random" or "policy" (the actor's)
     warmup_noise: float = 0.3  # std of the Gaussian noise on the demonstrator's actions
@@ -118,11 +119,13 @@ class Trainer:
                                    steer_in_state=cfg.steer_in_state,
                                    w_time=cfg.time_penalty, w_yaw=cfg.yaw_weight, w_realise=cfg.realise_weight)
         pool = layout_pool(_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
-                                                         cfg.seed, cfg.difficulty), progress=progress)
+                                                         cfg.seed, cfg.difficulty, structure=cfg.structure),
+                           progress=progress)
         routes = None
         if cfg.route_frac > 0:  # other layouts than the point-goal pool, with longer tasks
             routes = layout_pool(_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.route_min, cfg.route_max),
-                                                      cfg.seed + 1, cfg.difficulty), progress=progress)
+                                                      cfg.seed + 1, cfg.difficulty, structure=cfg.structure),
+                                  progress=progress)
         self.env = FastVecNav(cfg.envs, cfg.mode, pool=pool, task_config=self.task_cfg, seed=cfg.seed,
                               controller=controller_settings(cfg),
                               route_pool=routes, route_frac=cfg.route_frac, route_steps=cfg.route_steps,

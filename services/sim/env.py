@@ -206,6 +206,7 @@ class PoolConfig:
     dist_range: tuple[float, float] = (1.5, 6.0)  # [m] start-goal distance
     seed: int = 0
     difficulty: float = 1.0
+    structure: float = 0.0  # share of floors with an industrial structure (rows, doors, pillar grid)
     extra: dict = field(default_factory=dict)
 
 
@@ -217,7 +218,7 @@ def layout_pool(robot: RobotConfig, cfg: PoolConfig, progress: bool = False) -> 
 
         it = tqdm(it, desc="random layouts", leave=False)
     return [random_layout(rng, robot, n_tasks=cfg.tasks_per_layout, dist_range=cfg.dist_range,
-                          difficulty=cfg.difficulty) for _ in it]
+                          difficulty=cfg.difficulty, structure=cfg.structure) for _ in it]
 
 
 class FastVecNav:

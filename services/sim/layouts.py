@@ -141,18 +141,77 @@ def build_shipped(name: str, robot: RobotConfig | None = None, seed: int = 7) ->
     return scn
 
 
+def industrial_feature(rng: np.random.Generator, bounds: tuple[float, float, float, float]) -> list:
+    """One randomised industrial structure spanning the floor (domain randomisation).
+
+    - rows: 2-4 parallel shelving rows (depth 0.6-1.2 m, 4 m up to the floor) with
+      aisles of 2.2-3.4 m between them;
+    - doors: a wall across the floor with 1-2 doors of 2.0-3.0 m;
+    - grid: pillars (radius 0.2-0.4 m) on a 3-5 m grid, each left out with p = 0.2.
+
+    Drawn from ranges, never from S1-S3's own geometry; rows and walls run along x or y.
+    """
+    _, _, w, h = bounds
+    along_y = bool(rng.random() < 0.5)  # build in a frame where the structure runs along x, then swap
+
+    def xy(a: float, b: float) -> tuple[float, float]:
+        return (b, a) if along_y else (a, b)
+
+    lx, ly = (h, w) if along_y else (w, h)
+    kind = str(rng.choice(["rows", "doors", "grid"]))
+    out: list = []
+    if kind == "rows":
+        aisle, depth = float(rng.uniform(2.2, 3.4)), float(rng.uniform(0.6, 1.2))
+        n = int(rng.integers(2, 5))
+        length = float(rng.uniform(4.0, max(lx - 3.0, 4.0)))
+        span = n * depth + (n - 1) * aisle
+        cx = float(rng.uniform(1.5 + length / 2, max(lx - 1.5 - length / 2, 1.5 + length / 2)))
+        y0 = float(rng.uniform(1.0, max(ly - 1.0 - span, 1.0)))
+        for k in range(n):
+            cy = y0 + depth / 2 + k * (depth + aisle)
+            size = (length, depth) if not along_y else (depth, length)
+            out.append(Box(xy(cx, cy), size, 0.0, 2.0, f"row_{k}"))
+    elif kind == "doors":
+        x = float(rng.uniform(0.35 * lx, 0.65 * lx))
+        doors = sorted(float(v) for v in rng.uniform(2.0, ly - 2.0, int(rng.integers(1, 3))))
+        edges, y = [], 0.0
+        for c in doors:
+            half = float(rng.uniform(1.0, 1.5))
+            if c - half > y + 0.3:
+                edges.append((y, c - half))
+            y = max(y, c + half)
+        if ly - y > 0.3:
+            edges.append((y, ly))
+        for k, (a, b) in enumerate(edges):
+            out.append(Wall(xy(x, a), xy(x, b), 0.2, 2.0, f"door_wall_{k}"))
+    else:
+        pitch, r = float(rng.uniform(3.0, 5.0)), float(rng.uniform(0.2, 0.4))
+        ox, oy = rng.uniform(1.0, 1.0 + pitch, 2)
+        for i, px in enumerate(np.arange(ox, lx - 0.5, pitch)):
+            for j, py in enumerate(np.arange(oy, ly - 0.5, pitch)):
+                if rng.random() >= 0.2:
+                    out.append(Cylinder(xy(float(px), float(py)), r, 2.0, f"grid_{i}_{j}"))
+    return out
+
+
 def random_layout(rng: np.random.Generator, robot: RobotConfig | None = None, size: float | None = None,
                   n_tasks: int = 1, dist_range: tuple[float, float] = (1.5, 6.0),
-                  difficulty: float = 1.0) -> Scenario:
+                  difficulty: float = 1.0, structure: float = 0.0) -> Scenario:
     """A domain-randomised floor: boxes (shelves, machines), pillars, wall stubs, movers.
 
-    ``difficulty`` in [0, 1] scales the obstacle count (a curriculum knob).
+    ``difficulty`` in [0, 1] scales the obstacle count (a curriculum knob). With
+    probability ``structure`` the floor also gets one :func:`industrial_feature` (shelf
+    rows with aisles, a wall with doors, a pillar grid) and half the scattered obstacles;
+    ``structure = 0`` draws exactly the floors of before (no extra random numbers).
     """
     robot = robot or default_robot()
     size = size or float(rng.uniform(10.0, 16.0))
     bounds = (0.0, 0.0, size, float(rng.uniform(10.0, 16.0)))
     static: list = []
-    n_obs = int(round(difficulty * rng.integers(3, 11)))
+    structured = structure > 0 and rng.random() < structure
+    if structured:
+        static += industrial_feature(rng, bounds)
+    n_obs = int(round(difficulty * rng.integers(3, 11) * (0.5 if structured else 1.0)))
     for i in range(n_obs):
         kind = rng.choice(["box", "cylinder", "wall"], p=[0.5, 0.3, 0.2])
         c = (float(rng.uniform(1, bounds[2] - 1)), float(rng.uniform(1, bounds[3] - 1)))
