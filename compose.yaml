@@ -24,7 +24,7 @@ services:
     network_mode: host
     init: true
     working_dir: /app
-    command: [python, -m, services.fuzzy, --robot-id, '0', --rate-hz, '50', --time-scale, '1.0', --connect, 'tcp/127.0.0.1:7447']
+    command: [python, -m, services.fuzzy, --robot-id, '0', --rate-hz, '50', --time-scale, '1.0', --min-dwell, '0.5', --connect, 'tcp/127.0.0.1:7447']
     depends_on: [router]
     restart: on-failure
   planner:

@@ -7,8 +7,10 @@
 #
 # Every service is started as `python -m <module> <args> --connect <router endpoint>`;
 # `{name}` in args is a value of `defaults`, overridden by `swervenav up` options, or a
-# derived one: `robot` (the robot id of a per_robot instance) and `fuzzy_hz`
-# (= 50 x rate: the fuzzy controller's 50 Hz held in sim time).
+# derived one: `robot` (the robot id of a per_robot instance), `fuzzy_hz`
+# (= 50 x rate: the fuzzy controller's 50 Hz held in sim time) and `min_dwell` (the
+# fuzzy controller's default, or for the proposed method the dwell the policy's
+# policy.json says it was trained with; `swervenav up --min-dwell S` overrides it).
 #
 #   goal -> planner -> waypoint -> policy -> cmd_vel -> fuzzy -> wheel_cmd -> sim
 #              ^                     ^                   ^                     |
@@ -41,7 +43,7 @@ services:
   fuzzy:
     module: services.fuzzy
     per_robot: true
-    args: [--robot-id, "{robot}", --rate-hz, "{fuzzy_hz}", --time-scale, "{rate}"]
+    args: [--robot-id, "{robot}", --rate-hz, "{fuzzy_hz}", --time-scale, "{rate}", --min-dwell, "{min_dwell}"]
     publishes: [wheel_cmd, mode]
     subscribes: [cmd_vel, teleop, control, wheel_state, estop]
 

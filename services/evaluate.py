@@ -71,7 +71,7 @@ class EvalConfig:
     policy: str = str(DEFAULT_POLICY)  # proposed policy directory
     pure_policy: str = str(Path(__file__).parent / "policy" / "trained_pure")
     shield: bool = False  # proposed: a SafetyShield between the policy and the fuzzy controller (not the method's)
-    min_dwell: float | None = None  # [s] the fuzzy controller's minimum time in a mode (None: its default)
+    min_dwell: float | None = None  # [s] minimum time in a mode (None: the policy's own, else the default)
 
     def label(self, method: str) -> str:
         """The method's name in tables and JSON (``proposed+shield`` with the shield)."""
@@ -139,6 +139,15 @@ def make_method(method: str, robot: RobotConfig, cfg: EvalConfig):
     raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
 
 
+def controller_for(local, cfg: EvalConfig) -> ControllerSettings:
+    """The fuzzy controller a trial drives through: ``cfg.min_dwell`` if set, else the
+    dwell a policy's policy.json says it was trained with, else the default."""
+    dwell = cfg.min_dwell
+    if dwell is None and isinstance(local, PolicyPlanner):
+        dwell = local.policy.meta.get("min_dwell")
+    return ControllerSettings() if dwell is None else ControllerSettings(min_dwell=float(dwell))
+
+
 def _make_world(backend: str, robot: RobotConfig, scn: Scenario, lidar: LidarConfig, seed: int):
     if backend == "fast":
         from services.sim.fast import FastSingle
@@ -175,7 +184,7 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
     task_cfg = state or getattr(local, "state", TaskConfig())
     if label is not None:
         label.reset()
-    settings = ControllerSettings() if cfg.min_dwell is None else ControllerSettings(min_dwell=cfg.min_dwell)
+    settings = controller_for(local, cfg)
     mapper = WheelMapper(robot, action_mode, 1, settings)
     mapper.reset(np.array([0]))
     origins, dirs = beams_body(robot, lidar)

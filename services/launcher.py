@@ -53,7 +53,7 @@ import yaml
 import zenoh
 
 from services.common import msgs
-from services.common.args import integer, positive, robots
+from services.common.args import integer, non_negative, positive, robots
 from services.common.robot import ConfigError
 
 log = logging.getLogger(__name__)
@@ -182,6 +182,10 @@ class Stack:
         values.update({k: str(v) for k, v in overrides.items() if v is not None})
         rate = float(values.get("rate", "1"))
         values["fuzzy_hz"] = f"{FUZZY_HZ * rate:g}"
+        if "min_dwell" not in values:  # the fuzzy controller's own default (its one home)
+            from services.fuzzy.controller import ControllerSettings
+
+            values["min_dwell"] = f"{ControllerSettings().min_dwell:g}"
         return values
 
     @staticmethod
@@ -509,6 +513,16 @@ class GoalRun:
 
 
 # ---- up --------------------------------------------------------------------------------
+def _trained_dwell(policy: str) -> float | None:
+    """``min_dwell`` of a policy's policy.json (``swervenav train --min-dwell``), None if unsaid or unreadable."""
+    try:
+        meta = json.loads((Path(policy) / "policy.json").read_text())
+        v = meta.get("min_dwell")
+        return float(v) if v is not None and math.isfinite(float(v)) and float(v) >= 0 else None
+    except (OSError, ValueError, TypeError, AttributeError):
+        return None  # preflight reports a missing policy; a bad file fails in the policy service
+
+
 def _parse_goal(text: str) -> tuple[float, float]:
     try:
         x, y = (float(v) for v in text.split(","))
@@ -545,9 +559,13 @@ class Launcher:
         scenario = args.scenario
         if scenario is not None and Path(scenario).is_file():  # the services run from the repository root
             scenario = str(Path(scenario).resolve())
+        min_dwell = getattr(args, "min_dwell", None)
+        if min_dwell is None and (args.method or stack.defaults.get("method")) == "proposed":
+            min_dwell = _trained_dwell(policy)  # the dwell the policy was trained through, if it says
         self.values = stack.variables(port=args.port, scenario=scenario, robots=args.robots, task=args.task,
                                       rate=args.rate, method=args.method, policy=policy,
                                       shield="on" if getattr(args, "shield", False) else None,
+                                      min_dwell=None if min_dwell is None else f"{min_dwell:g}",
                                       dashboard_port=args.dashboard_port, api_port=args.api_port)
         if self.values.get("shield", "off") == "on" and self.values.get("method") != "proposed":
             raise ConfigError(f"--shield applies to --method proposed, not {self.values.get('method')}")
@@ -887,6 +905,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--policy", default=None, metavar="DIR", help="policy directory (default: services/policy/trained)")
     up.add_argument("--shield", action="store_true",
                     help="proposed: the policy service's safety shield on (services/planner/shield.yaml)")
+    up.add_argument("--min-dwell", type=non_negative, default=None, metavar="S",
+                    help="[s] the fuzzy controller's minimum time in a mode (default: the one the policy was "
+                         "trained with if its policy.json says, else 0.5)")
     up.add_argument("--goal", type=_parse_goal, default=None, metavar="X,Y",
                     help="drive robot 0 to (X, Y) [m] and exit")
     up.add_argument("--task", type=integer(0), default=None, metavar="N",

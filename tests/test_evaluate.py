@@ -87,3 +87,17 @@ def test_min_dwell_reaches_the_fuzzy_controller_of_a_trial(capsys):
     assert held < free, (held, free)
     assert main(["eval", "--method", "dwa", "--min-dwell", "-1", "--trials", "1"]) == 2
     assert "--min-dwell must be >= 0" in capsys.readouterr().err
+
+
+def test_a_policy_is_evaluated_through_the_dwell_it_was_trained_with(tmp_path):
+    from services.evaluate import EvalConfig, PolicyPlanner, controller_for
+    from services.fuzzy.controller import ControllerSettings
+    from services.policy.networks import Actor, Policy
+
+    meta = {"obs_dim": 41, "act_dim": 3, "hidden": 8, "action_mode": "hierarchical"}
+    Policy(Actor(41, 3, 8), {**meta, "min_dwell": 2.0}).save(tmp_path / "d2")
+    Policy(Actor(41, 3, 8), meta).save(tmp_path / "plain")
+    assert controller_for(PolicyPlanner(tmp_path / "d2"), EvalConfig()).min_dwell == 2.0
+    assert controller_for(PolicyPlanner(tmp_path / "d2"), EvalConfig(min_dwell=1.0)).min_dwell == 1.0  # --min-dwell wins
+    assert controller_for(PolicyPlanner(tmp_path / "plain"), EvalConfig()).min_dwell == ControllerSettings().min_dwell
+    assert controller_for(object(), EvalConfig()).min_dwell == ControllerSettings().min_dwell  # DWA / TEB

@@ -329,7 +329,7 @@ def test_teleop_override(fuzzy):
 
 
 def test_liveliness_status_parameters_and_shutdown(fuzzy, zenoh_client):
-    f = fuzzy("--deadline-ms", "250", "--rate-hz", "40")
+    f = fuzzy("--deadline-ms", "250", "--rate-hz", "40", "--min-dwell", "2")
     tokens = [str(r.ok.key_expr) for r in zenoh_client.liveliness().get(msgs.alive_key("fuzzy"), timeout=1.0)
               if r.ok is not None]
     assert msgs.alive_key("fuzzy", f.robot) in tokens
@@ -338,6 +338,7 @@ def test_liveliness_status_parameters_and_shutdown(fuzzy, zenoh_client):
     wildcard = [r.ok for r in zenoh_client.get(f"swervenav/{f.robot}/status/*", timeout=2.0) if r.ok]
     assert [str(s.key_expr) for s in wildcard] == [msgs.status_key(f.robot, "fuzzy")]
     assert status.params["deadline_ms"] == 250.0 and status.params["rate_hz"] == 40.0
+    assert status.params["min_dwell"] == 2.0  # reaches the controller the node drives
     assert status.params["robot_id"] == f.robot and status.counters["published.wheel_cmd"] > 0
     f.stream("cmd_vel", CmdVel(time.time(), 0.5, 0.0, 0.0))
     f.wait_wheel(moving)
@@ -359,7 +360,7 @@ def test_cli_help_and_bad_options(capsys):
     assert info.value.code == 0 and "--deadline-ms" in capsys.readouterr().out
     for bad in (["--deadline-ms", "-1"], ["--rate-hz", "nan"], ["--robot-id", "a/b"],
                 ["--connect", "tcp/10.0.0.1:7447"], ["--deadline-ms", "10", "--rate-hz", "50"],
-                ["--mode", "client", "--listen", "tcp/127.0.0.1:0"]):
+                ["--mode", "client", "--listen", "tcp/127.0.0.1:0"], ["--min-dwell", "-0.5"], ["--min-dwell", "inf"]):
         with pytest.raises(SystemExit) as info:
             service.main(bad)
         assert info.value.code == 2, bad

@@ -69,6 +69,25 @@ def test_shield_reaches_the_policy_service_command_line():
     assert on[on.index("--shield") + 1] == "on" and off[off.index("--shield") + 1] == "off"
 
 
+def test_the_fuzzy_service_gets_the_dwell_the_policy_was_trained_with(tmp_path):
+    from services.fuzzy.controller import ControllerSettings
+    from services.policy.networks import Actor, Policy
+
+    Policy(Actor(41, 3, 8), {"obs_dim": 41, "act_dim": 3, "hidden": 8, "min_dwell": 2.0}).save(tmp_path / "d2")
+
+    def dwell(*argv: str) -> str:
+        one = launcher(*argv)
+        (inst,) = [i for i in one.stack.instances(one.values, one.robots, optional=False) if i.name.startswith("fuzzy")]
+        return inst.argv[inst.argv.index("--min-dwell") + 1]
+
+    assert dwell() == f"{ControllerSettings().min_dwell:g}"  # the shipped policy says nothing: the default
+    assert dwell("--policy", str(tmp_path / "d2")) == "2"
+    assert dwell("--policy", str(tmp_path / "d2"), "--min-dwell", "1") == "1"  # the option wins
+    assert dwell("--policy", str(tmp_path / "d2"), "--method", "dwa") == f"{ControllerSettings().min_dwell:g}"
+    with pytest.raises(SystemExit):
+        launcher("--min-dwell", "-1")
+
+
 def test_output_prefixes_every_line():
     out = io.StringIO()
     o = Output(out, colour=False)

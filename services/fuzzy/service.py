@@ -37,12 +37,13 @@ from functools import partial
 import zenoh
 
 from services.common import msgs
-from services.common.args import positive
+from services.common.args import non_negative, positive
 from services.common.inbox import Inbox
 from services.common.bus import BusConfig, add_bus_args, bus_from_args, open_session
 from services.common.msgs import ServiceState, alive_key, encode, key, status_key
 from services.common.process import FixedRate, service_main
 from services.common.robot import RobotConfig
+from services.fuzzy.controller import ControllerSettings
 from services.fuzzy.node import INPUTS, FuzzyNode, TickOutput
 
 log = logging.getLogger(__name__)
@@ -63,6 +64,7 @@ class FuzzyServiceConfig:
     robot: str | None = None  # robot config file (YAML/TOML); None: the shipped robot
     bus: BusConfig = field(default_factory=BusConfig)
     time_scale: float = 1.0  # sim seconds per wall second (the sim's --rate), for the ramps
+    min_dwell: float | None = None  # [s] minimum time in a mode (None: ControllerSettings' default)
 
 
 
@@ -89,6 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sim seconds per wall second, i.e. the sim's --rate (default: 1)")
     p.add_argument("--rate-hz", type=positive, default=d.rate_hz,
                    help=f"[Hz] control loop rate (default: {d.rate_hz:g})")
+    p.add_argument("--min-dwell", type=non_negative, default=None, metavar="S",
+                   help=f"[s] minimum time in a motion mode (default: {ControllerSettings().min_dwell:g}; "
+                        "`swervenav up` passes the one the policy was trained with)")
     p.add_argument("--robot", default=None, metavar="FILE",
                    help="robot config file, YAML or TOML (default: the shipped robot)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
@@ -98,7 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> FuzzyServiceConfig:
     return FuzzyServiceConfig(args.robot_id, args.deadline_ms, args.rate_hz, args.robot, bus_from_args(args),
-                              args.time_scale)
+                              args.time_scale, args.min_dwell)
 
 
 class FuzzyService:
@@ -107,7 +112,8 @@ class FuzzyService:
     def __init__(self, config: FuzzyServiceConfig, robot: RobotConfig):
         self.config = config
         self.robot = robot
-        self.node = FuzzyNode(robot, config.deadline_ms / 1e3, config.rate_hz, time_scale=config.time_scale)
+        settings = ControllerSettings() if config.min_dwell is None else ControllerSettings(min_dwell=config.min_dwell)
+        self.node = FuzzyNode(robot, config.deadline_ms / 1e3, config.rate_hz, settings, time_scale=config.time_scale)
         self.inbox: Inbox[tuple[str, bytes, float]] = Inbox(INBOX_SIZE)
         self.wake = threading.Event()  # a command arrived: tick now
         self.state: ServiceState = "starting"
@@ -117,6 +123,7 @@ class FuzzyService:
             "rate_hz": float(config.rate_hz),
             "robot": robot.name,
             "inbox_size": INBOX_SIZE,
+            "min_dwell": float(self.node.controller.settings.min_dwell),
         }
 
     # ---- Zenoh callbacks (Zenoh's threads: copy and return) -----------------------
