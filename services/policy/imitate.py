@@ -63,20 +63,27 @@ def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=
     from services.evaluate import EvalConfig, make_method, run_trial
     from services.sim.layouts import random_layout
 
+    from services.planner.astar import PlanningError
+
     robot = default_robot()
     ecfg = EvalConfig(backend="fast", lookahead=cfg.lookahead, shield=cfg.shield, min_dwell=cfg.min_dwell)
-    obs, act, ok = [], [], 0
-    for _ in range(episodes):
+    obs, act, ok, done = [], [], 0, 0
+    while done < episodes:
         scn = random_layout(rng, robot, n_tasks=1, dist_range=(cfg.dist_min, cfg.dist_max), structure=cfg.structure)
         record: list = []
-        if policy is None:
-            trial = run_trial(scn, 0, "dwa", ecfg, seed=int(rng.integers(2**31)), robot=robot, record=record,
-                              state=cfg.state())
-            pairs = record
-        else:  # the clone drives; DWA says what it would have done in each visited state
-            trial = run_trial(scn, 0, "proposed", _with_policy(ecfg, policy), seed=int(rng.integers(2**31)),
-                              robot=robot, record=record, label=make_method("dwa", robot, ecfg)[0], state=cfg.state())
-            pairs = [(o, lab) for o, _, lab in record]
+        try:
+            if policy is None:
+                trial = run_trial(scn, 0, "dwa", ecfg, seed=int(rng.integers(2**31)), robot=robot, record=record,
+                                  state=cfg.state())
+                pairs = record
+            else:  # the clone drives; DWA says what it would have done in each visited state
+                trial = run_trial(scn, 0, "proposed", _with_policy(ecfg, policy), seed=int(rng.integers(2**31)),
+                                  robot=robot, record=record, label=make_method("dwa", robot, ecfg)[0],
+                                  state=cfg.state())
+                pairs = [(o, lab) for o, _, lab in record]
+        except PlanningError:  # the flood fill let a door pass that A*'s inflated grid does not: another floor
+            continue
+        done += 1
         ok += trial.success
         for o, a in pairs:
             obs.append(o)
