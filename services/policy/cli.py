@@ -59,7 +59,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
     a = sub.add_parser("ablation", help="hierarchical vs pure DRL, same settings and seeds",
                        description="Train both variants for every seed and write one figure and a table.")
-    a.add_argument("--episodes", type=int, default=600)
+    a.add_argument("--episodes", type=int, default=1000, help="episodes per run (default 1000, the README's)")
     a.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
     a.add_argument("--out", default="runs/ablation")
     a.add_argument("--time-limit", type=float, default=0.0, help="minutes per run (0 = no limit)")
