@@ -144,6 +144,27 @@ def close_notifications(page) -> None:
             pass
 
 
+def press_until(page, rec, key: str, presses: tuple[str, ...], ok, attempts: int = 3):
+    """Press the hotkeys until a teleop command that satisfies ``ok`` is recorded; that command.
+
+    viser's hotkeys act when no input element has the focus, so the focus is released
+    first; under CI load chromium has been seen to lose a key press, so a try that
+    produced nothing is zeroed ("k") and repeated, each try from zero.
+    """
+    for attempt in range(attempts):
+        page.evaluate("document.activeElement && document.activeElement.blur()")
+        rec.clear()
+        for k in presses:
+            page.keyboard.press(k)
+        try:
+            return wait_for(lambda: [m for m in rec.of(key, CmdVel) if ok(m)], timeout=5.0)[-1]
+        except AssertionError:
+            if attempt == attempts - 1:
+                raise
+            page.keyboard.press("k")
+            time.sleep(0.5)
+
+
 def mark(name: str, t0: float) -> None:
     TIMES.append((name, round(time.monotonic() - t0, 1)))
 
@@ -179,10 +200,7 @@ def test_dashboard_in_chromium(world):
 
             # Teleop with the keyboard: J J (vy +0.14 m/s) through the fuzzy: lateral mode, the robot moves.
             pose0 = robot(api)["pose"]
-            rec.clear()
-            page.keyboard.press("j")
-            page.keyboard.press("j")
-            cmd = wait_for(lambda: [m for m in rec.of(teleop, CmdVel) if m.vy > 0.1], timeout=5.0)[-1]
+            cmd = press_until(page, rec, teleop, ("j", "j"), lambda m: m.vy > 0.1)
             assert cmd.source == "teleop" and cmd.vx == 0.0 and cmd.vy == pytest.approx(0.14, abs=0.01)
             wait_for(lambda: mode_of(page) == "LM", timeout=10.0)
             wait_for(lambda: math.dist((pose0["x"], pose0["y"]), (robot(api)["pose"]["x"], robot(api)["pose"]["y"]))
