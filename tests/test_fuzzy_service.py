@@ -245,7 +245,8 @@ def test_vx_only_drives_in_sm(fuzzy):
     assert w.mode == "SM" and w.source == "policy"
     assert max(map(abs, w.speed)) < 0.5  # the acceleration ramp starts it gently ...
     _, w = f.wait_wheel(lambda w: min(map(abs, w.speed)) > 0.5 - 1e-6, timeout=3.0)  # ... to full speed
-    assert w.speed == pytest.approx((0.5,) * 4) and w.steer == pytest.approx((0.0,) * 4)
+    # (the same 1e-6 as the wait: the wall-clock ramp may end a hair below 0.5 on its last tick)
+    assert w.speed == pytest.approx((0.5,) * 4, abs=1e-6) and w.steer == pytest.approx((0.0,) * 4)
     with f._lock:
         modes = [m for _, m in f.mode]
     assert modes[-1].mode == "SM" and max(modes[-1].memberships, key=modes[-1].memberships.get) == "SM"
