@@ -145,7 +145,7 @@ def controller_for(local, cfg: EvalConfig) -> ControllerSettings:
     dwell = cfg.min_dwell
     if dwell is None and isinstance(local, PolicyPlanner):
         dwell = local.policy.meta.get("min_dwell")
-    return ControllerSettings() if dwell is None else ControllerSettings(min_dwell=float(dwell))
+    return ControllerSettings.with_dwell(dwell)
 
 
 def _make_world(backend: str, robot: RobotConfig, scn: Scenario, lidar: LidarConfig, seed: int):

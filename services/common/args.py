@@ -9,26 +9,24 @@ from collections.abc import Callable
 from services.common.msgs import MAX_ROBOTS
 
 
-def positive(text: str) -> float:
-    """A finite number > 0."""
+def _finite(text: str, ok: Callable[[float], bool], bound: str) -> float:
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0 or not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    if not ok(value) or not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number {bound}, got {text!r}")
     return value
+
+
+def positive(text: str) -> float:
+    """A finite number > 0."""
+    return _finite(text, lambda v: v > 0, "> 0")
 
 
 def non_negative(text: str) -> float:
     """A finite number >= 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value >= 0 or not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
-    return value
+    return _finite(text, lambda v: v >= 0, ">= 0")
 
 
 def integer(lo: int, hi: int | None = None) -> Callable[[str], int]:

@@ -300,6 +300,12 @@ class ControllerSettings:
     paper_exact: bool = False  # no accel limit, no hysteresis, no dwell, no supervisor
 
 
+    @classmethod
+    def with_dwell(cls, min_dwell: float | None, **kw) -> "ControllerSettings":
+        """Settings with ``min_dwell`` [s] if given (a policy's, a command line's), else the default."""
+        return cls(**kw) if min_dwell is None else cls(min_dwell=float(min_dwell), **kw)
+
+
 class FuzzyController:
     """Mode selection + hysteresis/dwell + transition supervisor, one command per step."""
 

@@ -112,8 +112,8 @@ class FuzzyService:
     def __init__(self, config: FuzzyServiceConfig, robot: RobotConfig):
         self.config = config
         self.robot = robot
-        settings = ControllerSettings() if config.min_dwell is None else ControllerSettings(min_dwell=config.min_dwell)
-        self.node = FuzzyNode(robot, config.deadline_ms / 1e3, config.rate_hz, settings, time_scale=config.time_scale)
+        self.node = FuzzyNode(robot, config.deadline_ms / 1e3, config.rate_hz,
+                              ControllerSettings.with_dwell(config.min_dwell), time_scale=config.time_scale)
         self.inbox: Inbox[tuple[str, bytes, float]] = Inbox(INBOX_SIZE)
         self.wake = threading.Event()  # a command arrived: tick now
         self.state: ServiceState = "starting"

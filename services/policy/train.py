@@ -105,8 +105,7 @@ class TrainConfig:
 
 def controller_settings(cfg: TrainConfig) -> ControllerSettings:
     """The fuzzy controller a run trains through (its config's ``paper_exact_fuzzy``, ``min_dwell``)."""
-    extra = {} if cfg.min_dwell is None else {"min_dwell": cfg.min_dwell}
-    return ControllerSettings(paper_exact=cfg.paper_exact_fuzzy, **extra)
+    return ControllerSettings.with_dwell(cfg.min_dwell, paper_exact=cfg.paper_exact_fuzzy)
 
 
 class Trainer:
