@@ -27,6 +27,10 @@ Metrics (the method's definitions):
   sum_t |v_measured(t)|_1 / sum_t |v_commanded(t)|_1 over a trial (the fuzzy layer
   projects a command onto one mode and holds the wheels while they re-steer; NaN for
   ``pure``, whose commands are wheel commands).
+- struck: collisions with a moving obstacle that closed on the robot faster than the
+  robot closed on it (S3's workers and carts follow their loops blind and run into a
+  robot standing in their way): along n = (p_robot - p_mover) / |p_robot - p_mover|,
+  struck when v_mover . n > -v_robot . n (both velocities over the last control step).
 """
 
 from __future__ import annotations
@@ -95,6 +99,26 @@ class Trial:
     modes: dict[str, float] = field(default_factory=dict)
     trajectory: list[list[float]] = field(default_factory=list)  # [x, y, mode index]
     realised: float = float("nan")  # share of the commanded |twist| the robot executed
+    struck: bool = False  # the collision was a moving obstacle running into the robot (see struck_by_mover)
+
+
+def struck_by_mover(robot_xy, robot_vel, mover_xy, mover_vel) -> bool:
+    """True when the mover closed the gap faster than the robot did (world frame, m and m/s).
+
+    n = (p_r - p_m) / |p_r - p_m|;  struck  <=>  v_m . n  >  -v_r . n
+    """
+    d = np.asarray(robot_xy, dtype=float) - np.asarray(mover_xy, dtype=float)
+    n = d / max(float(np.hypot(*d)), 1e-9)
+    return bool(np.dot(mover_vel, n) > -np.dot(robot_vel, n))
+
+
+def _struck(scn: Scenario, name: str, t: float, dt: float, robot_xy, prev_xy) -> bool:
+    """Whether a collision with ``name`` at time t [s] was a mover running into the robot."""
+    mover = next((d for d in scn.dynamic if d.name == name), None)
+    if mover is None:  # a static obstacle (or another robot): the robot did it
+        return False
+    now, before = np.array(mover.pose_at(t)[:2]), np.array(mover.pose_at(t - dt)[:2])
+    return struck_by_mover(robot_xy, (np.asarray(robot_xy) - prev_xy) / dt, now, (now - before) / dt)
 
 
 class PolicyPlanner:
@@ -197,7 +221,7 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
         prev_acc = np.zeros(2)
         mode_counts = np.zeros(len(MODE_NAMES))
         traj = [[state.x, state.y, 0]]
-        collision = None
+        collision, struck = None, False
         while steps * task_cfg.dt < limit:
             ranges = world.scan_ranges()
             sectors, _ = reduce_scan(robot, lidar, ranges)
@@ -234,6 +258,7 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
             traj.append([round(state.x, 3), round(state.y, 3), m])
             if state.collision is not None:
                 collision = state.collision
+                struck = _struck(scn, collision, steps * task_cfg.dt, task_cfg.dt, (state.x, state.y), prev_xy)
                 break
             if math.hypot(state.x - goal[0], state.y - goal[1]) <= cfg.goal_tol:
                 break
@@ -244,7 +269,7 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
     return Trial(scn.name, task_index, method, bool(success), collision, bool(not success and collision is None),
                  float(err), float(t), float(travelled), float(path.length), drag_sum / max(steps, 1),
                  jerk_sum / max(steps, 1), shares, traj,
-                 realised=executed / commanded if commanded > 0 else float("nan"))
+                 realised=executed / commanded if commanded > 0 else float("nan"), struck=struck)
 
 
 def aggregate(trials: list[Trial], method: str) -> dict:
@@ -266,6 +291,7 @@ def aggregate(trials: list[Trial], method: str) -> dict:
         "modes": modes,
         "collisions": sum(t.collision is not None for t in trials),
         "timeouts": sum(t.timeout for t in trials),
+        "struck": sum(t.struck for t in trials),
     }
 
 
@@ -309,13 +335,13 @@ def evaluate(method: str, scenarios: list[str], trials: int | None = None, seed:
 
 
 def format_table(results: dict[str, dict]) -> str:
-    rows = ["| Env | Method | PP (m) | AS (m/s) | PE (%) | SR (%) | failures: collision / timeout | drag (m/s) | "
+    rows = ["| Env | Method | PP (m) | AS (m/s) | PE (%) | SR (%) | failures: collision (struck) / timeout | drag (m/s) | "
             "jerk (m/s^3) | realised (%) | SM/OM/LM/RM (%) |",
             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for env, r in results.items():
         modes = "/".join(f"{100 * r['modes'][m]:.0f}" for m in MODE_NAMES)
         rows.append(f"| {env} | {r['method']} | {r['PP']:.3f} | {r['AS']:.3f} | {r['PE']:.1f} | "
-                    f"{r['SR']:.1f} ({r['successes']}/{r['trials']}) | {r['collisions']} / {r['timeouts']} | "
+                    f"{r['SR']:.1f} ({r['successes']}/{r['trials']}) | {r['collisions']} ({r.get('struck', 0)}) / {r['timeouts']} | "
                     f"{r['drag']:.4f} | {r['jerk']:.2f} | {100 * r['realised']:.0f} | {modes} |")
     return "\n".join(rows)
 

@@ -23,8 +23,34 @@ def test_metrics_by_hand():
     assert r["SR"] == pytest.approx(50.0) and (r["successes"], r["trials"]) == (2, 4)
     assert r["collisions"] == 1 and r["timeouts"] == 1
     assert set(r["modes"]) == {"SM", "OM", "LM", "RM"}
-    assert "| 50.0 (2/4) | 1 / 1 |" in format_table({"S1": r})  # the failures, by kind
+    assert r["struck"] == 0
+    assert "| 50.0 (2/4) | 1 (0) / 1 |" in format_table({"S1": r})  # the failures, by kind
     assert math.isnan(r["realised"])  # hand-made trials carry no commands
+
+
+def test_struck_by_mover_by_hand():
+    from services.evaluate import struck_by_mover
+
+    # robot at rest at the origin, a worker 0.5 m to its left walking at it at 0.6 m/s
+    assert struck_by_mover((0, 0), (0, 0), (0, 0.5), (0, -0.6))
+    # the robot drives into a worker standing still: the robot did it
+    assert not struck_by_mover((0, 0), (0, 0.5), (0, 0.5), (0, 0))
+    # both close in, the robot faster
+    assert not struck_by_mover((0, 0), (0.7, 0), (1, 0), (-0.3, 0))
+    # a cart passing sideways while the robot backs away: the cart closed, the robot did not
+    assert struck_by_mover((0, 0), (-0.2, 0), (1, 0), (-0.3, 0.5))
+
+
+def test_a_cart_running_into_the_robot_counts_as_struck():
+    """A cart at 3 m/s drives down a corridor at a robot that is asked to go sideways."""
+    from services.evaluate import EvalConfig, run_trial
+    from services.sim.scenario import Dynamic, Scenario, Task
+
+    cart = Dynamic("cart", ((1.0, 3.0), (19.0, 3.0)), speed=3.0, size=(1.0, 0.7), name="cart_x")
+    scn = Scenario("corridor", (0.0, 0.0, 20.0, 8.0), [], [cart], [Task((10.0, 3.0, 0.0), (10.0, 6.5))], "test")
+    t = run_trial(scn, 0, "dwa", EvalConfig(backend="fast"), seed=0)
+    assert t.collision == "cart_x" and t.struck
+    assert aggregate([t], "dwa")["struck"] == 1
 
 
 def test_realised_share_of_the_command_from_a_real_trial():
