@@ -32,6 +32,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "(services/planner/shield.yaml; not part of the method)")
     p.add_argument("--min-dwell", type=float, default=None, metavar="S",
                    help="[s] the fuzzy controller's minimum time in a mode (default: ControllerSettings', 0.5)")
+    p.add_argument("--clearance-weight", type=float, default=None, metavar="W",
+                   help="A*'s extra cost near obstacles (default: GlobalPlanner's, 4; 0: the shortest path)")
     p.add_argument("--compare", action="store_true", help="all four methods on all scenarios, Markdown table")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -63,6 +65,11 @@ def run(args: argparse.Namespace) -> int:
             print(f"error: --min-dwell must be >= 0, got {args.min_dwell}", file=sys.stderr)
             return 2
         cfg.min_dwell = args.min_dwell
+    if args.clearance_weight is not None:
+        if not args.clearance_weight >= 0:
+            print(f"error: --clearance-weight must be >= 0, got {args.clearance_weight}", file=sys.stderr)
+            return 2
+        cfg.clearance_weight = args.clearance_weight
     methods = list(METHODS) if args.compare else [args.method]
     t0 = time.perf_counter()
     all_results, all_trials = {}, []

@@ -76,6 +76,7 @@ class EvalConfig:
     pure_policy: str = str(Path(__file__).parent / "policy" / "trained_pure")
     shield: bool = False  # proposed: a SafetyShield between the policy and the fuzzy controller (not the method's)
     min_dwell: float | None = None  # [s] minimum time in a mode (None: the policy's own, else the default)
+    clearance_weight: float | None = None  # A*'s cost near obstacles (None: GlobalPlanner's default; 0: shortest)
 
     def label(self, method: str) -> str:
         """The method's name in tables and JSON (``proposed+shield`` with the shield)."""
@@ -200,7 +201,10 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
     lidar = LidarConfig()
     task = scn.tasks[task_index]
     cache = planner_cache if planner_cache is not None else {}
-    gp = cache.get(scn.name) or cache.setdefault(scn.name, GlobalPlanner(scn, robot))
+    gp = cache.get((scn.name, cfg.clearance_weight))
+    if gp is None:
+        kw = {} if cfg.clearance_weight is None else {"clearance_weight": cfg.clearance_weight}
+        gp = cache[(scn.name, cfg.clearance_weight)] = GlobalPlanner(scn, robot, **kw)
     path = gp.plan(task.start[:2], task.goal)
     follower = WaypointFollower(path, lookahead=cfg.lookahead)
     local, action_mode = make_method(method, robot, cfg)
@@ -212,7 +216,7 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
     mapper = WheelMapper(robot, action_mode, 1, settings)
     mapper.reset(np.array([0]))
     origins, dirs = beams_body(robot, lidar)
-    limit = cfg.base_time + cfg.time_per_m * path.length
+    limit = cfg.base_time + cfg.time_per_m * path.reference_length
     goal = np.asarray(task.goal, dtype=float)
     with _make_world(cfg.backend, robot, scn, lidar, seed) as world:
         state = world.reset(task.start)
@@ -267,7 +271,7 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
     t = steps * task_cfg.dt
     shares = {n: float(c / max(steps, 1)) for n, c in zip(MODE_NAMES, mode_counts)}
     return Trial(scn.name, task_index, method, bool(success), collision, bool(not success and collision is None),
-                 float(err), float(t), float(travelled), float(path.length), drag_sum / max(steps, 1),
+                 float(err), float(t), float(travelled), float(path.reference_length), drag_sum / max(steps, 1),
                  jerk_sum / max(steps, 1), shares, traj,
                  realised=executed / commanded if commanded > 0 else float("nan"), struck=struck)
 

@@ -369,7 +369,10 @@ def test_openapi_fuzz_without_the_token_changes_nothing(client, stack):
             return out
 
     def state() -> tuple:
-        return ([client.get(f"/robots/{r}").json()["operator"] for r in ("0", "1")],
+        # (status, operator) per robot: the fuzz run with the token may have reset the world to
+        # one robot, so robot 1 can be a 404 - before and after alike
+        robots = [client.get(f"/robots/{r}") for r in ("0", "1")]
+        return ([(r.status_code, r.json().get("operator")) for r in robots],
                 client.get("/health").json()["scenario"])
 
     before = state()

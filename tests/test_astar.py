@@ -16,6 +16,7 @@ from services.planner.astar import (
     Path,
     PlanningError,
     astar_cells,
+    clearance_penalty,
     line_free,
     plan,
     polyline_length,
@@ -25,15 +26,16 @@ from services.planner.astar import (
 from services.planner.follower import WaypointFollower
 from services.sim.layouts import plan_inflation
 from services.sim.occupancy import Grid, distance_field
-from services.sim.scenario import Box, Scenario, Wall, load_scenario
+from services.sim.scenario import Box, Cylinder, Scenario, Wall, load_scenario
 
 ROBOT = default_robot()
 
 
 # ---- helpers ---------------------------------------------------------------------------
-def dijkstra_length(occ: np.ndarray, start, goal) -> float | None:
-    """Shortest 8-connected path [cells] over free cells (no corner cutting), brute force."""
-    g = nx.Graph()
+def dijkstra_length(occ: np.ndarray, start, goal, penalty: np.ndarray | None = None) -> float | None:
+    """Shortest 8-connected path [cells] over free cells (no corner cutting), brute force;
+    entering cell c costs (1 + penalty[c]) times the move with a ``penalty``."""
+    g = nx.DiGraph()  # a penalty makes A -> B and B -> A cost differently
     h, w = occ.shape
     for r in range(h):
         for c in range(w):
@@ -45,7 +47,8 @@ def dijkstra_length(occ: np.ndarray, start, goal) -> float | None:
                     continue
                 if dr and dc and (occ[r + dr, c] or occ[r, c + dc]):
                     continue
-                g.add_edge((r, c), (rr, cc), weight=cost)
+                w_in = cost * (1.0 + (penalty[rr, cc] if penalty is not None else 0.0))
+                g.add_edge((r, c), (rr, cc), weight=w_in)
     g.add_node(tuple(start))
     g.add_node(tuple(goal))
     try:
@@ -92,6 +95,63 @@ def test_astar_is_optimal_against_dijkstra(seed):
         if dr and dc:
             assert not occ[r + dr, c] and not occ[r, c + dc]
     assert np.sum(np.hypot(steps[:, 0], steps[:, 1])) == pytest.approx(cost)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_astar_with_a_cell_penalty_is_optimal_against_dijkstra(seed):
+    rng = np.random.default_rng(100 + seed)
+    h, w = rng.integers(8, 20, size=2)
+    occ = rng.random((h, w)) < 0.2
+    pen = rng.uniform(0.0, 3.0, (h, w))
+    free = np.argwhere(~occ)
+    start, goal = free[rng.choice(len(free), 2, replace=False)]
+    ref = dijkstra_length(occ, start, goal, pen)
+    if ref is None:
+        return
+    cells, cost, _ = astar_cells(occ, tuple(start), tuple(goal), penalty=pen)
+    assert cost == pytest.approx(ref, abs=1e-9)
+    assert cost >= dijkstra_length(occ, start, goal) - 1e-9  # a penalty never makes a path cheaper
+
+
+def test_clearance_penalty_by_hand():
+    occ = np.zeros((1, 12), dtype=bool)
+    occ[0, 0] = True  # one occupied cell; cell k is k cells = 0.1 k m from it
+    p = clearance_penalty(occ, 0.1, band=0.5, weight=4.0)
+    assert p[0, 0] == pytest.approx(4.0)  # occupied cells: distance 0 (never entered anyway)
+    assert p[0, 1] == pytest.approx(4.0 * (0.5 - 0.1) / 0.5)
+    assert p[0, 3] == pytest.approx(4.0 * (0.5 - 0.3) / 0.5)
+    assert np.all(p[0, 5:] == 0.0)  # beyond the band: the plain length
+    assert not clearance_penalty(occ, 0.1, band=0.5, weight=0.0).any()
+
+
+def test_the_planner_keeps_clear_of_a_pillar_when_it_can():
+    """A pillar 1.8 m above a shelf, 2.7 m below the wall: the shortest path squeezes through
+    the 1.8 m gap (0.25 m to spare each side for the 1.3 m wide robot), the clearance-aware
+    one takes the wide gap; the shortest length stays the efficiency reference."""
+    shelf = Box((6.0, 1.5), (12.0, 1.0), name="shelf")
+    pillar = Cylinder((6.0, 4.1), 0.3, name="pillar")
+    scn = open_scenario([shelf, pillar], (12.0, 7.1))
+    start, goal = (1.0, 3.0), (11.0, 3.0)
+    short = GlobalPlanner(scn, ROBOT, clearance_weight=0.0).plan(start, goal)
+    clear = GlobalPlanner(scn, ROBOT).plan(start, goal)
+    def min_clearance(path):  # [m] from the pillar
+        return (np.linalg.norm(resample(path.points, 0.05) - pillar.center, axis=1) - pillar.radius).min()
+    assert short.points[:, 1].max() < 3.8  # under the pillar
+    assert clear.points[:, 1].max() > 4.4  # over it
+    assert min_clearance(clear) > min_clearance(short) + 0.3
+    assert short.shortest is None and short.reference_length == pytest.approx(short.length)
+    assert clear.length > short.length
+    assert clear.reference_length == pytest.approx(short.length, abs=1e-9)
+    gp = GlobalPlanner(scn, ROBOT)
+    assert_collision_free(gp.grid, gp.occupied, clear)  # the clearance-aware smoothing stays on free cells
+
+
+def test_a_narrow_passage_is_still_planned_when_it_is_the_only_way():
+    """The penalty is finite: a corridor 1.7 m wide (0.2 m to spare each side) still plans."""
+    walls = [Box((6.0, 0.5), (12.0, 1.0), name="low"), Box((6.0, 3.2), (12.0, 1.0), name="high")]
+    scn = open_scenario(walls, (12.0, 3.7))
+    path = GlobalPlanner(scn, ROBOT).plan((1.0, 1.85), (11.0, 1.85))
+    assert path.length == pytest.approx(10.0, abs=0.2)
 
 
 def test_plan_on_grid_reports_the_graph_length_and_smooths():

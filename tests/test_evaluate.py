@@ -93,6 +93,7 @@ def test_eval_cli_rejects_bad_arguments(capsys):
     from services.cli import main
 
     assert main(["eval", "--trials", "0"]) == 2
+    assert main(["eval", "--clearance-weight", "-1", "--method", "dwa"]) == 2
     assert main(["eval", "--scenario", "/no/such.yaml", "--method", "dwa"]) == 2
     assert "no/such.yaml" in capsys.readouterr().err
 

@@ -46,7 +46,8 @@ def test_min_dwell_and_shield_options_reach_the_rollouts(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--out", "/nonexistent/never", "--min-dwell", "-1"])
     assert exc.value.code == 2 and "--min-dwell must be >= 0" in capsys.readouterr().err
-    held = collect(ImitateConfig(min_dwell=5.0), 1, np.random.default_rng(3))
-    free = collect(ImitateConfig(min_dwell=0.0), 1, np.random.default_rng(3))
+    # seed 5: a route on which DWA switches modes (on seed 3's it now drives one mode throughout)
+    held = collect(ImitateConfig(min_dwell=5.0), 1, np.random.default_rng(5))
+    free = collect(ImitateConfig(min_dwell=0.0), 1, np.random.default_rng(5))
     assert len(held[0]) > 0 and len(free[0]) > 0
     assert not (len(held[0]) == len(free[0]) and np.array_equal(held[1], free[1]))  # another controller, other labels

@@ -55,6 +55,14 @@ def test_s3_has_movers_and_walls(shipped):
 
 
 @pytest.mark.parametrize("name", SHIPPED)
+def test_every_obstacle_has_a_name(shipped, name):
+    """A collision reports what it hit: an obstacle saved with an empty name gets one."""
+    scn = shipped[name]
+    names = [o.name for o in scn.static] + [d.name for d in scn.dynamic]
+    assert all(names) and len(set(names)) == len(names)
+
+
+@pytest.mark.parametrize("name", SHIPPED)
 def test_ros_maps_match_and_round_trip(shipped, tmp_path, name):
     scn = shipped[name]
     grid = Grid.load_ros(SCENARIO_DIR / scn.map)

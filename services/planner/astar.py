@@ -88,11 +88,17 @@ class Path:
     cell_length: float  # [m] optimal 8-connected graph cost between the start and goal cells
     expansions: int = 0  # cells A* closed
     snapped_start: np.ndarray | None = None  # world centre of the free start cell, if snapped
+    shortest: float | None = None  # [m] the shortest path's smoothed length, when this one keeps clear
 
     @property
     def length(self) -> float:
-        """Smoothed path length [m] (the reference for path efficiency)."""
+        """Smoothed length [m] of this path (the one the robot follows)."""
         return polyline_length(self.points)
+
+    @property
+    def reference_length(self) -> float:
+        """The planned optimal (shortest) path length [m]: path efficiency's reference."""
+        return self.length if self.shortest is None else min(self.shortest, self.length)
 
     @property
     def raw_length(self) -> float:
@@ -112,8 +118,12 @@ def octile(dr: int, dc: int) -> float:
 
 
 def astar_cells(occupied: np.ndarray, start: tuple[int, int], goal: tuple[int, int],
-                max_expansions: int | None = None) -> tuple[list[tuple[int, int]], float, int]:
+                max_expansions: int | None = None,
+                penalty: np.ndarray | None = None) -> tuple[list[tuple[int, int]], float, int]:
     """A* over free cells of ``occupied`` (H, W) from ``start`` to ``goal`` (row, col).
+
+    ``penalty`` (H, W) >= 0 makes entering a cell cost (1 + penalty) times the move's
+    length; the octile heuristic stays admissible, so the result is still optimal.
 
     Returns (cells, cost [cells], expansions); raises :class:`PlanningError` when the goal
     is unreachable or ``max_expansions`` closed cells did not reach it.
@@ -123,6 +133,10 @@ def astar_cells(occupied: np.ndarray, start: tuple[int, int], goal: tuple[int, i
     pad = np.ones((h + 2, wp), dtype=bool)
     pad[1:-1, 1:-1] = occupied
     occ = pad.ravel().tolist()
+    pen_pad = np.zeros((h + 2, wp))
+    if penalty is not None:
+        pen_pad[1:-1, 1:-1] = penalty
+    factor = (1.0 + pen_pad.ravel()).tolist()
     s_idx = (start[0] + 1) * wp + start[1] + 1
     g_idx = (goal[0] + 1) * wp + goal[1] + 1
     if occ[s_idx] or occ[g_idx]:
@@ -153,7 +167,7 @@ def astar_cells(occupied: np.ndarray, start: tuple[int, int], goal: tuple[int, i
                 continue
             if diagonal and (occ[idx + off_r] or occ[idx + off_c]):
                 continue  # no cutting an occupied corner
-            ng = g + cost
+            ng = g + cost * factor[nb]
             if ng < g_cost.get(nb, math.inf):
                 g_cost[nb] = ng
                 parent[nb] = idx
@@ -208,21 +222,43 @@ def line_free(grid: Grid, occupied: np.ndarray, p0: np.ndarray, p1: np.ndarray) 
     return not bool(occupied[cells[:, 0], cells[:, 1]].any())
 
 
-def turning_points(points: np.ndarray) -> np.ndarray:
-    """Drop the points where a polyline goes straight on (the polyline is unchanged)."""
+def turning_mask(points: np.ndarray) -> np.ndarray:
+    """(N,) True at the points where a polyline turns (and at both ends)."""
     pts = np.asarray(points, dtype=float)
     if len(pts) <= 2:
-        return pts.copy()
+        return np.ones(len(pts), dtype=bool)
     d = np.diff(pts, axis=0)
     cross = d[:-1, 0] * d[1:, 1] - d[:-1, 1] * d[1:, 0]
     dot = np.sum(d[:-1] * d[1:], axis=1)
-    keep = np.concatenate([[True], (np.abs(cross) > 1e-9) | (dot <= 0), [True]])
-    return pts[keep]
+    return np.concatenate([[True], (np.abs(cross) > 1e-9) | (dot <= 0), [True]])
 
 
-def shortcut(grid: Grid, occupied: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Greedy line-of-sight smoothing: keep a point only where the view is blocked."""
-    pts = turning_points(points)
+def turning_points(points: np.ndarray) -> np.ndarray:
+    """Drop the points where a polyline goes straight on (the polyline is unchanged)."""
+    pts = np.asarray(points, dtype=float)
+    return pts[turning_mask(pts)].copy()
+
+
+def cell_values(grid: Grid, values: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``values`` (H, W) at the cells of world points (N, 2), clamped to the grid."""
+    cells = grid.to_cell(np.asarray(points, dtype=float).reshape(-1, 2)).reshape(-1, 2)
+    r = np.clip(cells[:, 0], 0, values.shape[0] - 1)
+    c = np.clip(cells[:, 1], 0, values.shape[1] - 1)
+    return values[r, c]
+
+
+def shortcut(grid: Grid, occupied: np.ndarray, points: np.ndarray, penalty: np.ndarray | None = None) -> np.ndarray:
+    """Greedy line-of-sight smoothing: keep a point only where the view is blocked.
+
+    With a clearance ``penalty`` (H, W) a chord must also stay as clear as the stretch it
+    replaces: max penalty on the chord's cells <= max penalty of that stretch's cells,
+    so smoothing does not pull a path that kept off the obstacles back onto them.
+    """
+    pts = np.asarray(points, dtype=float)
+    keep = turning_mask(pts)
+    idx = np.flatnonzero(keep)
+    raw_pen = cell_values(grid, penalty, pts) if penalty is not None else None
+    pts = pts[keep]
     if len(pts) <= 2:
         return pts
     out = [pts[0]]
@@ -230,17 +266,38 @@ def shortcut(grid: Grid, occupied: np.ndarray, points: np.ndarray) -> np.ndarray
     while anchor < len(pts) - 1:
         nxt = anchor + 1
         for j in range(len(pts) - 1, anchor + 1, -1):  # farthest visible point first
-            if line_free(grid, occupied, pts[anchor], pts[j]):
-                nxt = j
-                break
+            if not line_free(grid, occupied, pts[anchor], pts[j]):
+                continue
+            if raw_pen is not None:
+                cells = supercover(grid, pts[anchor], pts[j])
+                if penalty[cells[:, 0], cells[:, 1]].max() > raw_pen[idx[anchor]:idx[j] + 1].max() + 1e-9:
+                    continue
+            nxt = j
+            break
         out.append(pts[nxt])
         anchor = nxt
     return np.asarray(out)
 
 
+def clearance_penalty(occupied: np.ndarray, resolution: float, band: float, weight: float) -> np.ndarray:
+    """(H, W) cost factor of cells within ``band`` [m] of the inflated obstacles.
+
+        p(c) = weight * max(0, band - d(c)) / band
+
+    with d(c) the distance [m] from free cell c to the nearest occupied (inflated) cell,
+    so a path keeps to the middle of a passage when it can, and still goes through a
+    narrow one when that is the only way (p is finite).
+    """
+    if weight <= 0 or band <= 0:
+        return np.zeros(occupied.shape)
+    d = ndimage.distance_transform_edt(~occupied) * resolution
+    return weight * np.clip(band - d, 0.0, None) / band
+
+
 # ---- planning on a grid ----------------------------------------------------------------
 def plan(grid: Grid, start_xy, goal_xy, occupied: np.ndarray | None = None,
-         max_expansions: int | None = None, max_snap: float = math.inf) -> Path:
+         max_expansions: int | None = None, max_snap: float = math.inf,
+         penalty: np.ndarray | None = None) -> Path:
     """A* from ``start_xy`` to ``goal_xy`` [m] on ``grid`` (already inflated), smoothed.
 
     A start on an occupied cell is snapped to the nearest free cell
@@ -272,16 +329,16 @@ def plan(grid: Grid, start_xy, goal_xy, occupied: np.ndarray | None = None,
                             f"({start[0]:.2f}, {start[1]:.2f}): no free path in the inflated grid")
 
     cells, cost, expansions = astar_cells(occ, (int(s_cell[0]), int(s_cell[1])),
-                                          (int(g_cell[0]), int(g_cell[1])), max_expansions)
+                                          (int(g_cell[0]), int(g_cell[1])), max_expansions, penalty)
     cells = np.asarray(cells, dtype=int)
     centres = grid.to_world(cells)
     raw = centres.copy()
     raw[-1] = goal
     if snapped is None:
         raw[0] = start
-        smooth = shortcut(grid, occ, raw)
+        smooth = shortcut(grid, occ, raw, penalty)
     else:  # the robot's own point is in the inflated zone: drive to the snapped cell first
-        smooth = np.vstack([start, shortcut(grid, occ, raw)])
+        smooth = np.vstack([start, shortcut(grid, occ, raw, penalty)])
         raw = np.vstack([start, raw])
     if len(smooth) == 1:  # start and goal in one cell
         smooth = np.vstack([smooth, goal])
@@ -310,6 +367,8 @@ class GlobalPlanner:
     margin: float = 0.1  # [m] added to half the footprint width
     max_expansions: int | None = None  # default: every cell once
     max_snap: float | None = None  # [m] deepest start snap (default: inflation + 0.5 m)
+    clearance_band: float = 1.0  # [m] beyond the inflation, cells this close cost more to cross
+    clearance_weight: float = 4.0  # [-] extra cost factor at the inflation edge (0: the shortest path)
     inflation: float = field(init=False)  # [m]
     grid: Grid = field(init=False)
     blocked_mask: np.ndarray = field(init=False)  # (H, W) cells closed by temporary blockers
@@ -362,8 +421,14 @@ class GlobalPlanner:
         if self.grid.inside(g_cell) and self.occupied[g_cell[0], g_cell[1]]:
             raise PlanningError(f"{self.scenario.name}: goal ({goal[0]:.2f}, {goal[1]:.2f}) "
                                 f"{self._why_occupied(goal, g_cell)}")
+        occ = self.occupied
         try:
-            return plan(self.grid, start, goal, self.occupied, self.max_expansions, self.max_snap)
+            if self.clearance_weight <= 0:
+                return plan(self.grid, start, goal, occ, self.max_expansions, self.max_snap)
+            penalty = clearance_penalty(occ, self.grid.resolution, self.clearance_band, self.clearance_weight)
+            path = plan(self.grid, start, goal, occ, self.max_expansions, self.max_snap, penalty)
+            path.shortest = plan(self.grid, start, goal, occ, self.max_expansions, self.max_snap).length
+            return path
         except PlanningError as exc:
             raise PlanningError(f"{self.scenario.name}: {exc}") from exc
 

@@ -234,7 +234,7 @@ def parse_scenario(raw: Any, source: str = "<dict>") -> Scenario:
         w = f"static[{i}]"
         o = r.mapping(o, w)
         kind = o.get("type")
-        name = str(o.get("name", f"{kind}_{i}"))
+        name = str(o.get("name") or f"{kind}_{i}")  # an empty name too: a collision must say what it hit
         if kind == "box":
             static.append(Box(r.vec(o, "center", w, 2), tuple(max(x, 0) for x in r.vec(o, "size", w, 2)),
                               r.num(o, "yaw", w, 0.0), r.num(o, "height", w, 2.0, True), name))
@@ -262,7 +262,7 @@ def parse_scenario(raw: Any, source: str = "<dict>") -> Scenario:
         dynamic.append(Dynamic(kind, pts, r.num(o, "speed", w, positive=True),
                                r.num(o, "radius", w, 0.3, True),
                                r.vec(o, "size", w, 2) if "size" in o else (1.2, 0.8),
-                               str(o.get("name", f"{kind}_{i}"))))
+                               str(o.get("name") or f"{kind}_{i}")))
     tasks = []
     for i, t in enumerate(raw.get("tasks") or []):
         w = f"tasks[{i}]"
