@@ -20,7 +20,14 @@ shortcut replaces a sub-polyline by its chord, so smoothing never lengthens the 
 a margin (``services.sim.layouts.plan_inflation``), checks start and goal, snaps a start
 that lies in the inflated zone (robot close to a wall) to the nearest reachable free
 cell, and can add temporary blockers (LiDAR hits, a worker, a cart) to replan around.
-The path length [m] is the reference "planned optimal path length" of path efficiency.
+
+A taut shortest path grazes every corner at exactly the inflation distance, which suits
+a disc but not a 2.4 m long chassis that must turn. So the planner also prices
+clearance: entering a free cell within ``clearance_band`` b of the inflated obstacles
+costs (1 + w (b - d) / b) times the move (:func:`clearance_penalty`, w =
+``clearance_weight``), and smoothing keeps a chord only if it is as clear as the stretch
+it replaces. The *shortest* path's length (w = 0) stays the reference "planned optimal
+path length" of path efficiency (:attr:`Path.reference_length`).
 """
 
 from __future__ import annotations
