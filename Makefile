@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test setup browser clean
+.PHONY: demo test setup browser clean policy
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -21,9 +21,17 @@ browser:
 	bash scripts/setup-browser.sh
 
 # The main job: the whole stack (router, sim, planner, shipped SAC policy, fuzzy, dashboard, API)
-# on the S2 factory floor, driving robot 0 to task 29; exits 0 on arrival.
+# on the S2 factory floor, driving robot 0 to task 5; exits 0 on arrival.
 demo: $(STAMP)
-	$(BIN)/swervenav up --scenario S2 --task 29
+	$(BIN)/swervenav up --scenario S2 --task 5
+
+# How services/policy/trained was produced (about 20 + 55 min on 2 cores): a DWA clone with
+# DAgger through the safety shield, then SAC fine-tuned from it. Copy runs/policy's
+# policy.pt, policy.json, config.json, metrics.csv and curves.png into services/policy/trained.
+policy: $(STAMP)
+	$(BIN)/python -m services.policy.imitate --out runs/clone --velocity-in-state --steer-in-state --shield --dagger 6 --steps 8000 --seed 0
+	$(BIN)/swervenav train --init-actor runs/clone --routes 1 --min-dwell 2 --learning-starts 16000 --critic-warmup 5000 \
+		--init-alpha 0.01 --prior-weight 5 --episodes 2459 --seed 0 --time-limit 60 --out runs/policy
 
 test: $(STAMP) browser
 	$(BIN)/python -m pytest -q

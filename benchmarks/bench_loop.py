@@ -3,7 +3,7 @@
 Topology (all on loopback, scouting off, a free port): a Zenoh router process, the
 policy service (the shipped SAC policy, ``--trigger scan``) and the fuzzy service as
 their own processes, and this process in the sim's place (a probe). Every period the
-probe publishes robot 0's odom, imu and waypoint, then a scan stamped t_s; the policy
+probe publishes robot 0's odom, imu, wheel_state and waypoint, then a scan stamped t_s; the policy
 answers the scan with a cmd_vel whose ``origin`` is t_s, the fuzzy service executes it
 at once and its wheel_cmd carries the same origin. The probe records
 
@@ -115,7 +115,7 @@ def _sweep(send, answers: dict[float, float], rates: tuple[int, ...], seconds: f
 
 def _loop_rows(rates: tuple[int, ...], seconds: float) -> list[dict[str, float]]:
     from services.common import msgs
-    from services.common.msgs import Imu, Odom, Scan, Waypoint, WheelCmd, decode, encode, key
+    from services.common.msgs import Imu, Odom, Scan, Waypoint, WheelCmd, WheelState, decode, encode, key
 
     with _Stack() as stack:
         bus = ("--connect", stack.endpoint, "--log-level", "WARNING")
@@ -130,13 +130,16 @@ def _loop_rows(rates: tuple[int, ...], seconds: float) -> list[dict[str, float]]
                     answers[cmd.origin] = t
 
             sub = session.declare_subscriber(key(ROBOT, "wheel_cmd"), on_wheel)  # noqa: F841 (kept alive)
-            pubs = {t: session.declare_publisher(key(ROBOT, t)) for t in ("odom", "imu", "waypoint", "scan")}
+            pubs = {t: session.declare_publisher(key(ROBOT, t))
+                    for t in ("odom", "imu", "wheel_state", "waypoint", "scan")}
             ranges = [1.0] * msgs.SCAN_BEAMS
 
             def send() -> float:
                 now = time.time()
                 pubs["odom"].put(encode(Odom(now, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)))
                 pubs["imu"].put(encode(Imu(now, 0.0, 0.0, 0.0)))
+                # the shipped policy's state holds the wheel angles: it answers only with them fresh
+                pubs["wheel_state"].put(encode(WheelState(now, (0.0,) * 4, (0.0,) * 4)))
                 pubs["waypoint"].put(encode(Waypoint(now, 1.5, 0.5, 0)))
                 stamp = time.time()
                 pubs["scan"].put(encode(Scan(stamp, ranges, 10.0, 5.0)))

@@ -74,13 +74,18 @@ def test_the_fuzzy_service_gets_the_dwell_the_policy_was_trained_with(tmp_path):
     from services.policy.networks import Actor, Policy
 
     Policy(Actor(41, 3, 8), {"obs_dim": 41, "act_dim": 3, "hidden": 8, "min_dwell": 2.0}).save(tmp_path / "d2")
+    Policy(Actor(41, 3, 8), {"obs_dim": 41, "act_dim": 3, "hidden": 8}).save(tmp_path / "silent")
 
     def dwell(*argv: str) -> str:
         one = launcher(*argv)
         (inst,) = [i for i in one.stack.instances(one.values, one.robots, optional=False) if i.name.startswith("fuzzy")]
         return inst.argv[inst.argv.index("--min-dwell") + 1]
 
-    assert dwell() == f"{ControllerSettings().min_dwell:g}"  # the shipped policy says nothing: the default
+    from services.evaluate import DEFAULT_POLICY
+
+    shipped = Policy.load(DEFAULT_POLICY).meta.get("min_dwell", ControllerSettings().min_dwell)
+    assert dwell() == f"{shipped:g}"  # the shipped policy's own
+    assert dwell("--policy", str(tmp_path / "silent")) == f"{ControllerSettings().min_dwell:g}"  # says nothing: the default
     assert dwell("--policy", str(tmp_path / "d2")) == "2"
     assert dwell("--policy", str(tmp_path / "d2"), "--min-dwell", "1") == "1"  # the option wins
     assert dwell("--policy", str(tmp_path / "d2"), "--method", "dwa") == f"{ControllerSettings().min_dwell:g}"

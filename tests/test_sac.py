@@ -109,7 +109,7 @@ def test_shipped_policy_loads_and_is_small():
         pytest.skip("no shipped policy yet")
     pol = Policy.load(DEFAULT_POLICY)
     assert (DEFAULT_POLICY / "policy.pt").stat().st_size < 5 * 2**20
-    assert pol.act(np.zeros(41, dtype=np.float32)).shape == (3,)
+    assert pol.act(np.zeros(pol.meta["obs_dim"], dtype=np.float32)).shape == (3,)
 
 
 def test_sac_learns_a_one_step_bandit():
