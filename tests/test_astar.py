@@ -146,6 +146,24 @@ def test_the_planner_keeps_clear_of_a_pillar_when_it_can():
     assert_collision_free(gp.grid, gp.occupied, clear)  # the clearance-aware smoothing stays on free cells
 
 
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])
+def test_a_bad_clearance_setting_is_refused(bad):
+    with pytest.raises(ValueError, match="clearance_weight"):
+        GlobalPlanner(open_scenario(), ROBOT, clearance_weight=bad)
+
+
+def test_a_blocker_moves_the_clearance_aware_path_and_clearing_it_restores_it():
+    """The static map's penalty is reused; a blocker gets its own, and clear_blocked brings the first back."""
+    scn = open_scenario([Box((6.0, 1.0), (1.0, 2.0), name="stub")], (12.0, 8.0))
+    gp = GlobalPlanner(scn, ROBOT)
+    first = gp.plan((1.0, 4.0), (11.0, 4.0))
+    blocked = gp.replan((1.0, 4.0), (11.0, 4.0), [(6.0, 4.0)], radius=0.5)
+    assert not np.allclose(np.interp(6.0, blocked.points[:, 0], blocked.points[:, 1]), 4.0, atol=0.5)
+    gp.clear_blocked()
+    again = gp.plan((1.0, 4.0), (11.0, 4.0))
+    assert np.allclose(again.points, first.points)
+
+
 def test_a_narrow_passage_is_still_planned_when_it_is_the_only_way():
     """The penalty is finite: a corridor 1.7 m wide (0.2 m to spare each side) still plans."""
     walls = [Box((6.0, 0.5), (12.0, 1.0), name="low"), Box((6.0, 3.2), (12.0, 1.0), name="high")]

@@ -384,6 +384,11 @@ class GlobalPlanner:
         self.inflation = plan_inflation(self.robot, self.margin)
         self.grid = rasterise(self.scenario, self.resolution, self.inflation)
         self.blocked_mask = np.zeros_like(self.grid.occupied)
+        self._static_penalty: np.ndarray | None = None
+        for name in ("clearance_band", "clearance_weight"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"GlobalPlanner.{name} must be a finite number >= 0, got {v}")
         if self.max_snap is None:
             self.max_snap = self.inflation + 0.5
 
@@ -411,6 +416,15 @@ class GlobalPlanner:
             self.blocked_mask[rs[0]:rs[-1] + 1, cs[0]:cs[-1] + 1] |= disk
         return self
 
+    def _penalty(self, occ: np.ndarray) -> np.ndarray:
+        """The clearance penalty of ``occ``; the static map's is computed once."""
+        if self.blocked_mask.any():  # temporary blockers: this grid only
+            return clearance_penalty(occ, self.grid.resolution, self.clearance_band, self.clearance_weight)
+        if self._static_penalty is None:
+            self._static_penalty = clearance_penalty(occ, self.grid.resolution, self.clearance_band,
+                                                     self.clearance_weight)
+        return self._static_penalty
+
     def clear_blocked(self) -> None:
         """Forget every temporary blocker."""
         self.blocked_mask[:] = False
@@ -432,8 +446,7 @@ class GlobalPlanner:
         try:
             if self.clearance_weight <= 0:
                 return plan(self.grid, start, goal, occ, self.max_expansions, self.max_snap)
-            penalty = clearance_penalty(occ, self.grid.resolution, self.clearance_band, self.clearance_weight)
-            path = plan(self.grid, start, goal, occ, self.max_expansions, self.max_snap, penalty)
+            path = plan(self.grid, start, goal, occ, self.max_expansions, self.max_snap, self._penalty(occ))
             path.shortest = plan(self.grid, start, goal, occ, self.max_expansions, self.max_snap).length
             return path
         except PlanningError as exc:
