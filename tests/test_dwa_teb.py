@@ -242,9 +242,12 @@ def test_teb_jacobian_matches_finite_differences():
 
 
 def test_teb_band_respects_limits_after_optimisation():
+    """TEB is an anytime optimiser: after three warm-started control steps (24 LM steps)
+    the band keeps the limits within the hinges' slack."""
     planner = teb.TEBPlanner(ROBOT)
-    planner.act(LocalContext(goal=np.array([3.0, 1.0]), twist=np.zeros(3), points=np.zeros((0, 2))))
+    poses, _ = closed_loop(planner, (3.0, 1.0), t_max=3 * DT)
     band = planner.last["band"]
+    goal = to_body(poses[-2], [(3.0, 1.0)])[0]  # the frame of the last act()
     d = np.diff(band.poses, axis=0)
     c, s = np.cos(band.poses[:-1, 2]), np.sin(band.poses[:-1, 2])
     vx = (c * d[:, 0] + s * d[:, 1]) / band.dts
@@ -253,8 +256,8 @@ def test_teb_band_respects_limits_after_optimisation():
     assert np.abs(vx).max() <= ROBOT.vx_max * 1.05  # soft (hinge) constraints
     assert np.abs(vy).max() <= ROBOT.vy_max * 1.05
     assert np.abs(wz).max() <= ROBOT.wz_max * 1.05
-    assert np.allclose(band.poses[0], 0.0) and np.allclose(band.poses[-1, :2], [3.0, 1.0])
-    assert band.dts.sum() < 3.2 / ROBOT.vx_max * 1.6  # near time-optimal
+    assert np.allclose(band.poses[0], 0.0) and np.allclose(band.poses[-1, :2], goal)
+    assert band.dts.sum() < math.hypot(*goal) / ROBOT.vx_max * 1.6  # near time-optimal
 
 
 def test_teb_warm_start_keeps_the_band_in_the_world():
@@ -280,3 +283,37 @@ def test_dwa_realisable_samples_survive_the_fuzzy_projection():
     samples = planner.last["samples"]
     realised = target_wheels_batch(planner.selector, samples)[4]
     np.testing.assert_allclose(realised, samples, atol=1e-5)
+
+
+def test_teb_sends_a_twist_the_low_level_drives_as_scored():
+    """A band that turns on the spot is sent as a rotation (RM), and whatever is sent
+    is driven by the fuzzy projection as a twist whose rollout keeps clear."""
+    from services.fuzzy.controller import Mode, target_wheels_batch
+
+    planner = teb.TEBPlanner(ROBOT)
+    th = np.linspace(0.0, 1.2, 6)
+    spin = teb.Band(np.column_stack([np.zeros(6), np.zeros(6), th]), np.full(5, 0.3))
+    for twist in (np.zeros(3), np.array([0.0, 0.0, 0.2]), np.array([0.1, 0.05, 0.1])):
+        cmd = planner._track(spin, np.zeros((0, 2)), twist, DT)
+        mode, _, _, _, driven = (a[0] for a in target_wheels_batch(planner.selector, cmd[None]))
+        assert mode == Mode.RM and driven[2] > 0.0
+        assert np.all(np.abs(cmd - twist) <= ACC * DT + 1e-9)  # inside the dynamic window
+    # a wall 0.3 m ahead of the front bumper: no sent twist drives into it
+    wall = wall_points([((ROBOT.footprint_length / 2 + 0.3, -3.0), (ROBOT.footprint_length / 2 + 0.3, 3.0))])
+    ahead = teb.init_band(ROBOT, planner.params, np.array([4.0, 0.0]))
+    cmd = planner._track(ahead, wall, np.array([0.3, 0.0, 0.0]), DT)
+    driven = target_wheels_batch(planner.selector, cmd[None])[4][0]
+    assert driven[0] * 1.0 < 0.3  # one second of it stays short of the wall
+
+
+@pytest.mark.parametrize("task", [1, 3])
+def test_teb_reaches_factory_tasks_it_used_to_time_out_on(task):
+    """S2 tasks 1 and 3 on the fast backend (wheels steer at their rate, modes switch):
+    TEB sending the band's raw first twist timed out on both, re-steering its wheels
+    between lateral and oblique every step."""
+    from services.evaluate import EvalConfig, run_trial
+    from services.sim.scenario import load_scenario
+
+    t = run_trial(load_scenario("S2"), task, "teb", EvalConfig(backend="fast"), seed=task)
+    assert t.success, (t.collision, t.timeout, t.final_error)
+    assert t.time < 45.0

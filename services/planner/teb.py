@@ -20,7 +20,9 @@ Jacobians, the squared residuals
 - velocity:     w_velocity max(0, |v| - v_max) per component (vx, vy, wz);
 - acceleration: w_accel max(0, |a| - a_max), a_i = (v_i+1 - v_i) / ((dt_i + dt_i+1) / 2),
   plus the start (from the measured twist) and the goal (to rest);
-- smoothness:   w_smooth (s_i+1 - 2 s_i + s_i-1), and w_backward max(0, -vx).
+- smoothness:   w_smooth (s_i+1 - 2 s_i + s_i-1), and w_backward max(0, -vx);
+- facing:       w_lateral vy_i (TEB's soft non-holonomic term, weight_kinematics_nh):
+  a long chassis drives best facing its way, so sideways motion costs a little.
 
 Between optimisation rounds the band is resized so that dt_i stays near ``dt_ref``
 (insert a pose where dt_i is too long, merge where it is too short). Each control step
@@ -30,7 +32,11 @@ goal jumps. Like TEB's homotopy-class planning (in a light form) a blocked band 
 re-planned from several initial bands - straight, and along an A* route around the
 LiDAR points on a small local grid - and the collision-free one of least cost wins
 (when none is, the re-plan waits ``explore_cooldown`` steps). The command is the
-twist from s_0 to s_1 clipped to the velocity limits and the dynamic window.
+twist from s_0 to s_1 clipped to the velocity limits and the dynamic window - or, with
+``realisable`` (default), the command the fuzzy low level executes closest to the band:
+the low level drives one motion mode at a time, so a mixed twist such as (0, 0.1, 0.1)
+is driven as something else, and a robot sent such twists re-steers instead of moving
+(see :meth:`TEBPlanner._track`).
 
 Parameters: ``teb.yaml`` beside this file, loaded into :class:`TEBParams`.
 """
@@ -48,7 +54,8 @@ from scipy import linalg, ndimage
 
 from services.common.robot import RobotConfig
 from services.planner.astar import PlanningError, plan
-from services.planner.dwa import footprint_clearance, thin_points
+from services.fuzzy.controller import ModeSelector, target_wheels_batch
+from services.planner.dwa import footprint_clearance, predict_trajectories, thin_points
 from services.planner.local import LocalContext, body_displacement, clip_twist, load_params
 from services.sim.occupancy import Grid
 
@@ -78,6 +85,7 @@ class TEBParams:
     w_smooth: float = 1.0  # [1/m] position second difference
     w_smooth_theta: float = 0.5  # [1/rad] heading second difference
     w_backward: float = 2.0  # [s/m] reverse vx
+    w_lateral: float = 1.0  # [s/m] sideways vy (TEB's weight_kinematics_nh)
     outer_iterations: int = 2  # resize + optimise rounds per control step
     inner_iterations: int = 4  # Levenberg-Marquardt steps per round
     explore_outer_iterations: int = 3  # rounds for each candidate band when re-planning
@@ -90,6 +98,10 @@ class TEBParams:
     grid_margin: float = 4.5  # [m] the local grid spans the robot and the goal plus this
     voxel: float = 0.05  # [m] LiDAR points thinned to one per voxel
     point_range: float = 6.0  # [m] points farther from the robot are ignored
+    realisable: bool = True  # send the executable twist that best tracks the band (else its first twist)
+    track_time: float = 1.0  # [s] band time whose pose the sent twist is scored against
+    track_heading: float = 1.4  # [m/rad] heading error against position error in that score
+    n_track: int = 5  # twist samples per axis of the dynamic window that may be sent
 
     @classmethod
     def load(cls, path: str | Path | None = None, **overrides: Any) -> "TEBParams":
@@ -291,6 +303,8 @@ class _Problem:
             Vv[:, 6] = -V * np.tile(inv, 3)
         b.hinge(V, self.v_lim, p.w_velocity, self.v_cols, Vv)
         b.hinge(np.minimum(V[:L], 0.0), 0.0, p.w_backward, self.v_cols[:L], None if Vv is None else Vv[:L])
+        if p.w_lateral > 0:  # TEB's soft non-holonomic term: face the way the band goes
+            b.add(p.w_lateral * V[L : 2 * L], self.v_cols[L : 2 * L], None if Vv is None else p.w_lateral * Vv[L : 2 * L])
 
         # accelerations: start (from the measured twist), between twists, goal (to rest)
         V3 = V.reshape(3, L)
@@ -452,6 +466,7 @@ class TEBPlanner:
         self.band: Band | None = None
         self.lam = self.params.lm_lambda  # Levenberg-Marquardt damping, kept between steps
         self.cooldown = 0  # control steps before a blocked band may be re-planned again
+        self.selector = ModeSelector(robot)  # what the low level executes of a twist
         self.last: dict[str, Any] = {}
 
     def reset(self) -> None:
@@ -489,6 +504,8 @@ class TEBPlanner:
             log.debug("TEB: band collides within %.1f s, braking", p.check_horizon)
             self.band = None
             cmd = np.zeros(3)
+        elif p.realisable:
+            cmd = self._track(best_band, points, twist, ctx.dt)
         else:
             cmd = self._first_twist(best_band)
         self.last = {"band": best_band, "cost": best_cost, "free": free, "safe": safe,
@@ -503,6 +520,46 @@ class TEBPlanner:
     def _first_twist(band: Band) -> np.ndarray:
         x, y, th = band.poses[1]
         return np.array([x, y, th]) / band.dts[0]  # pose 0 is the origin of the body frame
+
+    def _track(self, band: Band, points: np.ndarray, twist: np.ndarray, dt: float) -> np.ndarray:
+        """The executable twist whose constant-twist rollout ends nearest the band's pose at ``track_time``.
+
+        The fuzzy low level drives one motion mode at a time (SM drops vy, OM drops wz, LM
+        keeps only vy, RM only wz), and a band's first twist often mixes them: (0, 0.1,
+        0.1) is driven as pure vy, (-0.01, 0.1, 0.11) as a 45 degree oblique, and a robot
+        fed such twists re-steers its wheels every step instead of moving. So the
+        candidates are the band's first twist and a grid over the dynamic window, each
+        replaced by what the low level executes; a candidate's rollout over T = track_time
+        must keep the footprint off the points, and the score is
+
+            |p(T) - p_band(T)| + track_heading |th(T) - th_band(T)|.
+
+        With no collision-free candidate the robot brakes as hard as it may.
+        """
+        p, robot = self.params, self.robot
+        first = clip_twist(robot, self._first_twist(band), twist, dt)
+        acc = np.array([robot.ax_max, robot.ay_max, robot.awz_max]) * dt
+        lo, hi = np.maximum(twist - acc, -robot.limits), np.minimum(twist + acc, robot.limits)
+        hi = np.maximum(hi, lo)
+        axes = [np.linspace(lo[k], hi[k], p.n_track) for k in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        cmds = np.vstack([first, grid, np.clip(np.zeros(3), lo, hi)])
+        # score what the low level drives, send the command that makes it drive that: the
+        # projection is not idempotent ((0.1, 0, -0.17) is driven as pure rotation)
+        samples = target_wheels_batch(self.selector, cmds)[4]
+        t_band = np.concatenate([[0.0], np.cumsum(band.dts)])
+        T = min(p.track_time, float(t_band[-1]))
+        ref = np.array([np.interp(T, t_band, band.poses[:, k]) for k in range(3)])
+        times = np.linspace(T / 5, T, 5) if T > 0 else np.array([dt])
+        poses = predict_trajectories(samples, times)  # (S, 5, 3)
+        clear = footprint_clearance(poses, points, *self.half).min(axis=1) if len(points) else np.full(len(samples), np.inf)
+        end = poses[:, -1]
+        dth = (end[:, 2] - ref[2] + np.pi) % (2 * np.pi) - np.pi
+        score = np.hypot(*(end[:, :2] - ref[:2]).T) + p.track_heading * np.abs(dth)
+        ok = clear > 0.0
+        if not ok.any():
+            return np.clip(np.zeros(3), lo, hi)
+        return cmds[int(np.argmin(np.where(ok, score, np.inf)))].copy()
 
     # ---- band management -------------------------------------------------------------
     def _warm_start(self, goal: np.ndarray, twist: np.ndarray, dt: float) -> Band | None:

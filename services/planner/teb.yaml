@@ -17,6 +17,7 @@ w_accel: 5.0                 # [s^2/m] acceleration limits
 w_smooth: 1.0                # [1/m] position second difference
 w_smooth_theta: 0.5          # [1/rad] heading second difference
 w_backward: 2.0              # [s/m] reverse vx
+w_lateral: 1.0               # [s/m] sideways vy: the band faces the way it goes (TEB's weight_kinematics_nh)
 outer_iterations: 2          # resize + optimise rounds per control step
 inner_iterations: 4          # Levenberg-Marquardt steps per round
 explore_outer_iterations: 3  # rounds per candidate band when re-planning
@@ -29,3 +30,7 @@ grid_resolution: 0.15         # [m] cell of the local grid that routes a blocked
 grid_margin: 4.5             # [m] the local grid spans the robot and the goal plus this
 voxel: 0.05                  # [m] LiDAR points thinned to one per voxel
 point_range: 6.0             # [m] points farther from the robot are ignored
+realisable: true             # send the executable twist that best tracks the band (false: its first twist)
+track_time: 1.0              # [s] band time whose pose the sent twist is scored against
+track_heading: 1.4           # [m/rad] heading error against position error: a corner's travel per rad (half-diagonal 1.37 m)
+n_track: 5                   # twist samples per axis of the dynamic window that may be sent
