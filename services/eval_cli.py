@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -34,6 +35,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="[s] the fuzzy controller's minimum time in a mode (default: ControllerSettings', 0.5)")
     p.add_argument("--clearance-weight", type=float, default=None, metavar="W",
                    help="A*'s extra cost near obstacles (default: GlobalPlanner's, 4; 0: the shortest path)")
+    p.add_argument("--dwa-margin", type=float, default=None, metavar="M",
+                   help="[m] dwa: least footprint clearance of an admissible trajectory (default: dwa.yaml's, 0.1)")
     p.add_argument("--compare", action="store_true", help="all four methods on all scenarios, Markdown table")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -70,6 +73,11 @@ def run(args: argparse.Namespace) -> int:
             print(f"error: --clearance-weight must be >= 0, got {args.clearance_weight}", file=sys.stderr)
             return 2
         cfg.clearance_weight = args.clearance_weight
+    if args.dwa_margin is not None:
+        if not (args.dwa_margin >= 0 and math.isfinite(args.dwa_margin)):
+            print(f"error: --dwa-margin must be a finite value >= 0, got {args.dwa_margin}", file=sys.stderr)
+            return 2
+        cfg.dwa_margin = args.dwa_margin
     methods = list(METHODS) if args.compare else [args.method]
     t0 = time.perf_counter()
     all_results, all_trials = {}, []

@@ -77,6 +77,7 @@ class EvalConfig:
     shield: bool = False  # proposed: a SafetyShield between the policy and the fuzzy controller (not the method's)
     min_dwell: float | None = None  # [s] minimum time in a mode (None: the policy's own, else the default)
     clearance_weight: float | None = None  # A*'s cost near obstacles (None: GlobalPlanner's default; 0: shortest)
+    dwa_margin: float | None = None  # [m] DWA's safety margin (None: dwa.yaml's); also DAgger's DWA expert
 
     def label(self, method: str) -> str:
         """The method's name in tables and JSON (``proposed+shield`` with the shield)."""
@@ -159,6 +160,8 @@ def make_method(method: str, robot: RobotConfig, cfg: EvalConfig):
         return PolicyPlanner(cfg.policy, shield), "hierarchical"
     if method == "pure":
         return PolicyPlanner(cfg.pure_policy), "pure"
+    if method == "dwa" and cfg.dwa_margin is not None:
+        return make_local_planner("dwa", robot, safety_margin=cfg.dwa_margin), "hierarchical"
     if method in ("dwa", "teb"):
         return make_local_planner(method, robot), "hierarchical"
     raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})")

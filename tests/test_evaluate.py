@@ -128,3 +128,17 @@ def test_a_policy_is_evaluated_through_the_dwell_it_was_trained_with(tmp_path):
     assert controller_for(PolicyPlanner(tmp_path / "d2"), EvalConfig(min_dwell=1.0)).min_dwell == 1.0  # --min-dwell wins
     assert controller_for(PolicyPlanner(tmp_path / "plain"), EvalConfig()).min_dwell == ControllerSettings().min_dwell
     assert controller_for(object(), EvalConfig()).min_dwell == ControllerSettings().min_dwell  # DWA / TEB
+
+
+def test_dwa_margin_reaches_the_dwa_of_a_trial(capsys):
+    from services.cli import main
+    from services.common.robot import default_robot
+    from services.evaluate import EvalConfig, make_method
+
+    robot = default_robot()
+    assert make_method("dwa", robot, EvalConfig())[0].params.safety_margin == pytest.approx(0.1)  # dwa.yaml
+    assert make_method("dwa", robot, EvalConfig(dwa_margin=0.25))[0].params.safety_margin == pytest.approx(0.25)
+    assert not hasattr(make_method("teb", robot, EvalConfig(dwa_margin=0.25))[0].params, "safety_margin")
+    for bad in ("-0.1", "nan", "inf"):
+        assert main(["eval", "--method", "dwa", "--dwa-margin", bad, "--trials", "1"]) == 2
+        assert "--dwa-margin must be a finite value >= 0" in capsys.readouterr().err

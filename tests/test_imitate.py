@@ -51,3 +51,18 @@ def test_min_dwell_and_shield_options_reach_the_rollouts(capsys):
     free = collect(ImitateConfig(min_dwell=0.0), 1, np.random.default_rng(5))
     assert len(held[0]) > 0 and len(free[0]) > 0
     assert not (len(held[0]) == len(free[0]) and np.array_equal(held[1], free[1]))  # another controller, other labels
+
+
+def test_expert_margin_changes_the_dwa_labels(capsys):
+    import pytest
+
+    from services.policy.imitate import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--out", "/nonexistent/never", "--expert-margin", "-0.5"])
+    assert exc.value.code == 2 and "--expert-margin must be a finite value >= 0" in capsys.readouterr().err
+    # seed 4: a route that passes obstacles closer than 0.6 m (on seed 5's it never does)
+    wide = collect(ImitateConfig(expert_margin=0.6), 1, np.random.default_rng(4))
+    tight = collect(ImitateConfig(), 1, np.random.default_rng(4))
+    assert len(wide[0]) > 0 and len(tight[0]) > 0
+    assert not (len(wide[0]) == len(tight[0]) and np.array_equal(wide[1], tight[1]))  # another expert, other labels

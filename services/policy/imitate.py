@@ -49,6 +49,7 @@ class ImitateConfig:
     shield: bool = False  # DAgger rounds: the clone drives through the SafetyShield, as `eval --shield` runs it
     min_dwell: float | None = None  # [s] the fuzzy controller's mode dwell in every rollout (None: its default)
     structure: float = 0.0  # share of route floors with an industrial structure (`swervenav train --structure`)
+    expert_margin: float | None = None  # [m] the DWA expert's safety margin (None: dwa.yaml's 0.1)
 
     def state(self):
         from services.sim.observation import TaskConfig
@@ -66,7 +67,8 @@ def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=
     from services.planner.astar import PlanningError
 
     robot = default_robot()
-    ecfg = EvalConfig(backend="fast", lookahead=cfg.lookahead, shield=cfg.shield, min_dwell=cfg.min_dwell)
+    ecfg = EvalConfig(backend="fast", lookahead=cfg.lookahead, shield=cfg.shield, min_dwell=cfg.min_dwell,
+                      dwa_margin=cfg.expert_margin)
     obs, act, ok, done = [], [], 0, 0
     while done < episodes:
         scn = random_layout(rng, robot, n_tasks=1, dist_range=(cfg.dist_min, cfg.dist_max), structure=cfg.structure)
@@ -133,7 +135,7 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True) -> dict:
     actor = Actor(n_obs, 3, cfg.hidden)
     meta = {"obs_dim": n_obs, "act_dim": 3, "hidden": cfg.hidden, "action_mode": "hierarchical",
             "velocity_in_state": cfg.velocity_in_state, "steer_in_state": cfg.steer_in_state,
-            "shield": cfg.shield, "min_dwell": cfg.min_dwell,
+            "shield": cfg.shield, "min_dwell": cfg.min_dwell, "expert_margin": cfg.expert_margin,
             "trained_by": "behaviour cloning of DWA + DAgger (services/policy/imitate.py)"}
     loss = fit(actor, obs, act, cfg, gen)
     _say(progress, f"fit 0: loss {loss:.4f}")
@@ -176,14 +178,19 @@ def main(argv: list[str] | None = None) -> int:
                    help="[s] the fuzzy controller's mode dwell in every rollout (as `eval --min-dwell`)")
     p.add_argument("--structure", type=float, default=0.0, metavar="P",
                    help="share of floors with an industrial structure (as `swervenav train --structure`)")
+    p.add_argument("--expert-margin", type=float, default=None, metavar="M",
+                   help="[m] the DWA expert's least footprint clearance (default: dwa.yaml's, 0.1)")
     a = p.parse_args(argv)
+    if a.expert_margin is not None and not (a.expert_margin >= 0 and np.isfinite(a.expert_margin)):
+        p.error(f"--expert-margin must be a finite value >= 0, got {a.expert_margin}")
     if a.min_dwell is not None and not a.min_dwell >= 0:
         p.error(f"--min-dwell must be >= 0, got {a.min_dwell}")
     if not 0.0 <= a.structure <= 1.0:
         p.error(f"--structure must be a share in [0, 1], got {a.structure}")
     cfg = ImitateConfig(episodes=a.episodes, dagger=a.dagger, dagger_episodes=a.dagger_episodes, steps=a.steps,
                         seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state,
-                        shield=a.shield, min_dwell=a.min_dwell, structure=a.structure)
+                        shield=a.shield, min_dwell=a.min_dwell, structure=a.structure,
+                        expert_margin=a.expert_margin)
     run(cfg, Path(a.out))
     return 0
 
