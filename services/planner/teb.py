@@ -529,8 +529,9 @@ class TEBPlanner:
         0.1) is driven as pure vy, (-0.01, 0.1, 0.11) as a 45 degree oblique, and a robot
         fed such twists re-steers its wheels every step instead of moving. So the
         candidates are the band's first twist and a grid over the dynamic window, each
-        replaced by what the low level executes; a candidate's rollout over T = track_time
-        must keep the footprint off the points, and the score is
+        replaced by the twist the low level drives for it (which is then sent); a
+        candidate's rollout over T = track_time must keep the footprint off the points,
+        and the score is
 
             |p(T) - p_band(T)| + track_heading |th(T) - th_band(T)|.
 
@@ -544,8 +545,11 @@ class TEBPlanner:
         axes = [np.linspace(lo[k], hi[k], p.n_track) for k in range(3)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         cmds = np.vstack([first, grid, np.clip(np.zeros(3), lo, hi)])
-        # score what the low level drives, send the command that makes it drive that: the
-        # projection is not idempotent ((0.1, 0, -0.17) is driven as pure rotation)
+        # Score and send what the low level drives: a clean mode twist. Sending the mixed
+        # command instead reached as many tasks (72 of 90) with twice the wheel drag and
+        # 10 points less of the command executed; sending the driven twist only where the
+        # projection keeps it (it is not idempotent for about 1 % of twists: (0.1, 0,
+        # -0.17), an SM twist, is driven as a pure rotation), else the command, reached 67.
         samples = target_wheels_batch(self.selector, cmds)[4]
         t_band = np.concatenate([[0.0], np.cumsum(band.dts)])
         T = min(p.track_time, float(t_band[-1]))
@@ -559,7 +563,7 @@ class TEBPlanner:
         ok = clear > 0.0
         if not ok.any():
             return np.clip(np.zeros(3), lo, hi)
-        return cmds[int(np.argmin(np.where(ok, score, np.inf)))].copy()
+        return samples[int(np.argmin(np.where(ok, score, np.inf)))].copy()
 
     # ---- band management -------------------------------------------------------------
     def _warm_start(self, goal: np.ndarray, twist: np.ndarray, dt: float) -> Band | None:
