@@ -66,3 +66,12 @@ def test_expert_margin_changes_the_dwa_labels(capsys):
     tight = collect(ImitateConfig(), 1, np.random.default_rng(4))
     assert len(wide[0]) > 0 and len(tight[0]) > 0
     assert not (len(wide[0]) == len(tight[0]) and np.array_equal(wide[1], tight[1]))  # another expert, other labels
+
+
+def test_routes_in_two_processes_give_the_same_data():
+    from dataclasses import replace
+
+    one = collect(ImitateConfig(), 2, np.random.default_rng(7))
+    two = collect(replace(ImitateConfig(), workers=2), 2, np.random.default_rng(7))
+    assert len(one[0]) > 50 and np.array_equal(one[0], two[0]) and np.array_equal(one[1], two[1])
+    assert one[2] == two[2]

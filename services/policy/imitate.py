@@ -44,6 +44,7 @@ class ImitateConfig:
     hidden: int = 512
     seed: int = 0
     threads: int = 1
+    workers: int = 1  # processes that drive routes (the data do not depend on it)
     velocity_in_state: bool = False  # the variant states of `swervenav train` (44 / 45 / 48 values)
     steer_in_state: bool = False
     shield: bool = False  # DAgger rounds: the clone drives through the SafetyShield, as `eval --shield` runs it
@@ -57,40 +58,97 @@ class ImitateConfig:
         return TaskConfig(velocity_in_state=self.velocity_in_state, steer_in_state=self.steer_in_state)
 
 
-def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=None) -> tuple[np.ndarray, np.ndarray,
-                                                                                             float]:
-    """States and DWA actions of ``episodes`` routes; ``policy`` drives if given (DAgger), DWA labels."""
+def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=None,
+            progress: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+    """States and DWA actions of ``episodes`` routes; ``policy`` drives if given (DAgger), DWA labels.
+
+    Each route is drawn from its own seed (taken from ``rng`` in order), so the data do
+    not depend on ``cfg.workers``: routes run in that many processes and come back in
+    order. A floor whose start and goal A* cannot join is skipped for the next seed.
+    """
+    from tqdm import tqdm
+
+    obs, act, ok, done = [], [], 0, 0
+    policy = None if policy is None else str(policy)
+    bar = tqdm(total=episodes, desc="clone drives" if policy else "DWA drives", unit="route", disable=not progress,
+               dynamic_ncols=True, leave=False)
+    with _pool(cfg.workers) as run_map:
+        while done < episodes:
+            seeds = [int(rng.integers(2**62)) for _ in range(episodes - done)]
+            for route in run_map(_route, [(cfg, seed, policy) for seed in seeds]):
+                if route is None:  # the flood fill let a door pass that A*'s inflated grid does not
+                    continue
+                o, a, success = route
+                done += 1
+                ok += success
+                obs += o
+                act += a
+                bar.update(1)
+                bar.set_postfix(success=f"{ok / done:.2f}")
+    bar.close()
+    return np.asarray(obs, np.float32).reshape(-1, _state_len(cfg)), np.asarray(act, np.float32).reshape(-1, 3), \
+        ok / max(episodes, 1)
+
+
+def _route(job: tuple) -> tuple[list, list, bool] | None:
+    """One route: (states, DWA actions, reached), or None when A* cannot plan it."""
     from services.common.robot import default_robot
     from services.evaluate import EvalConfig, make_method, run_trial
+    from services.planner.astar import PlanningError
     from services.sim.layouts import random_layout
 
-    from services.planner.astar import PlanningError
-
+    cfg, seed, policy = job
+    rng = np.random.default_rng(seed)
     robot = default_robot()
     ecfg = EvalConfig(backend="fast", lookahead=cfg.lookahead, shield=cfg.shield, min_dwell=cfg.min_dwell,
                       dwa_margin=cfg.expert_margin)
-    obs, act, ok, done = [], [], 0, 0
-    while done < episodes:
-        scn = random_layout(rng, robot, n_tasks=1, dist_range=(cfg.dist_min, cfg.dist_max), structure=cfg.structure)
-        record: list = []
-        try:
-            if policy is None:
-                trial = run_trial(scn, 0, "dwa", ecfg, seed=int(rng.integers(2**31)), robot=robot, record=record,
-                                  state=cfg.state())
-                pairs = record
-            else:  # the clone drives; DWA says what it would have done in each visited state
-                trial = run_trial(scn, 0, "proposed", _with_policy(ecfg, policy), seed=int(rng.integers(2**31)),
-                                  robot=robot, record=record, label=make_method("dwa", robot, ecfg)[0],
-                                  state=cfg.state())
-                pairs = [(o, lab) for o, _, lab in record]
-        except PlanningError:  # the flood fill let a door pass that A*'s inflated grid does not: another floor
-            continue
-        done += 1
-        ok += trial.success
-        for o, a in pairs:
-            obs.append(o)
-            act.append(np.clip(a, -1.0, 1.0))
-    return np.asarray(obs, np.float32), np.asarray(act, np.float32), ok / max(episodes, 1)
+    scn = random_layout(rng, robot, n_tasks=1, dist_range=(cfg.dist_min, cfg.dist_max), structure=cfg.structure)
+    record: list = []
+    try:
+        if policy is None:
+            trial = run_trial(scn, 0, "dwa", ecfg, seed=int(rng.integers(2**31)), robot=robot, record=record,
+                              state=cfg.state())
+            pairs = record
+        else:  # the clone drives; DWA says what it would have done in each visited state
+            trial = run_trial(scn, 0, "proposed", _with_policy(ecfg, policy), seed=int(rng.integers(2**31)),
+                              robot=robot, record=record, label=make_method("dwa", robot, ecfg)[0],
+                              state=cfg.state())
+            pairs = [(o, lab) for o, _, lab in record]
+    except PlanningError:
+        return None
+    return [np.asarray(o, np.float32) for o, _ in pairs], [np.clip(a, -1.0, 1.0) for _, a in pairs], bool(trial.success)
+
+
+def _state_len(cfg: ImitateConfig) -> int:
+    from services.sim.observation import obs_dim
+
+    return obs_dim(cfg.state())
+
+
+class _pool:
+    """``with _pool(n) as run_map``: map in ``n`` processes (in order), or in this one for n = 1."""
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        self.ex = None
+
+    def __enter__(self):
+        if self.workers <= 1:
+            return lambda f, jobs: map(f, jobs)
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.ex = ProcessPoolExecutor(self.workers, initializer=_one_thread)
+        return lambda f, jobs: self.ex.map(f, jobs)
+
+    def __exit__(self, *exc) -> None:
+        if self.ex is not None:
+            self.ex.shutdown()
+
+
+def _one_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
 
 
 def _with_policy(ecfg, policy):
@@ -128,7 +186,7 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     log = []
-    obs, act, sr = collect(cfg, cfg.episodes, rng)
+    obs, act, sr = collect(cfg, cfg.episodes, rng, progress=progress)
     log.append({"round": 0, "driver": "dwa", "episodes": cfg.episodes, "samples": len(obs), "success": sr})
     _say(progress, f"DWA: {cfg.episodes} routes, {len(obs)} samples, success {100 * sr:.0f} %")
     n_obs = obs_dim(cfg.state())
@@ -141,7 +199,7 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True) -> dict:
     _say(progress, f"fit 0: loss {loss:.4f}")
     for k in range(1, cfg.dagger + 1):
         Policy(actor, meta).save(out)
-        o2, a2, sr = collect(cfg, cfg.dagger_episodes, rng, policy=out)
+        o2, a2, sr = collect(cfg, cfg.dagger_episodes, rng, policy=out, progress=progress)
         obs, act = np.concatenate([obs, o2]), np.concatenate([act, a2])
         log.append({"round": k, "driver": "clone", "episodes": cfg.dagger_episodes, "samples": len(o2),
                     "success": sr})
@@ -178,11 +236,14 @@ def main(argv: list[str] | None = None) -> int:
                    help="[s] the fuzzy controller's mode dwell in every rollout (as `eval --min-dwell`)")
     p.add_argument("--structure", type=float, default=0.0, metavar="P",
                    help="share of floors with an industrial structure (as `swervenav train --structure`)")
+    p.add_argument("--workers", type=int, default=d.workers, help="processes that drive routes (same data for any)")
     p.add_argument("--expert-margin", type=float, default=None, metavar="M",
                    help="[m] the DWA expert's least footprint clearance (default: dwa.yaml's, 0.1)")
     a = p.parse_args(argv)
     if a.expert_margin is not None and not (a.expert_margin >= 0 and np.isfinite(a.expert_margin)):
         p.error(f"--expert-margin must be a finite value >= 0, got {a.expert_margin}")
+    if a.workers < 1:
+        p.error(f"--workers must be >= 1, got {a.workers}")
     if a.min_dwell is not None and not a.min_dwell >= 0:
         p.error(f"--min-dwell must be >= 0, got {a.min_dwell}")
     if not 0.0 <= a.structure <= 1.0:
@@ -190,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = ImitateConfig(episodes=a.episodes, dagger=a.dagger, dagger_episodes=a.dagger_episodes, steps=a.steps,
                         seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state,
                         shield=a.shield, min_dwell=a.min_dwell, structure=a.structure,
-                        expert_margin=a.expert_margin)
+                        expert_margin=a.expert_margin, workers=a.workers)
     run(cfg, Path(a.out))
     return 0
 
