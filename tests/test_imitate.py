@@ -68,10 +68,12 @@ def test_expert_margin_changes_the_dwa_labels(capsys):
     assert not (len(wide[0]) == len(tight[0]) and np.array_equal(wide[1], tight[1]))  # another expert, other labels
 
 
-def test_routes_in_two_processes_give_the_same_data():
+def test_routes_in_two_or_three_processes_give_the_same_data():
     from dataclasses import replace
 
-    one = collect(ImitateConfig(), 2, np.random.default_rng(7))
-    two = collect(replace(ImitateConfig(), workers=2), 2, np.random.default_rng(7))
-    assert len(one[0]) > 50 and np.array_equal(one[0], two[0]) and np.array_equal(one[1], two[1])
-    assert one[2] == two[2]
+    two = collect(replace(ImitateConfig(), workers=2), 3, np.random.default_rng(7))
+    three = collect(replace(ImitateConfig(), workers=3), 3, np.random.default_rng(7))
+    assert len(two[0]) > 50 and np.array_equal(two[0], three[0]) and np.array_equal(two[1], three[1])
+    assert two[2] == three[2]
+    one = collect(ImitateConfig(), 3, np.random.default_rng(7))  # one process: one stream, other routes
+    assert len(one[0]) > 50 and not np.array_equal(one[1][:50], two[1][:50])

@@ -44,7 +44,7 @@ class ImitateConfig:
     hidden: int = 512
     seed: int = 0
     threads: int = 1
-    workers: int = 1  # processes that drive routes (the data do not depend on it)
+    workers: int = 1  # processes that drive routes (1: one random stream; any N > 1 gives the same data)
     velocity_in_state: bool = False  # the variant states of `swervenav train` (44 / 45 / 48 values)
     steer_in_state: bool = False
     shield: bool = False  # DAgger rounds: the clone drives through the SafetyShield, as `eval --shield` runs it
@@ -62,9 +62,11 @@ def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=
             progress: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
     """States and DWA actions of ``episodes`` routes; ``policy`` drives if given (DAgger), DWA labels.
 
-    Each route is drawn from its own seed (taken from ``rng`` in order), so the data do
-    not depend on ``cfg.workers``: routes run in that many processes and come back in
-    order. A floor whose start and goal A* cannot join is skipped for the next seed.
+    In one process (``cfg.workers`` 1) the routes are drawn from ``rng`` itself, one after
+    the other (the shipped policy's clone was made so). In several, each route is drawn
+    from its own seed, taken from ``rng`` in order, and the routes come back in order, so
+    the data do not depend on how many processes there are (but differ from one
+    process's). A floor whose start and goal A* cannot join is skipped for the next.
     """
     from tqdm import tqdm
 
@@ -74,8 +76,12 @@ def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=
                dynamic_ncols=True, leave=False)
     with _pool(cfg.workers) as run_map:
         while done < episodes:
-            seeds = [int(rng.integers(2**62)) for _ in range(episodes - done)]
-            for route in run_map(_route, [(cfg, seed, policy) for seed in seeds]):
+            if cfg.workers <= 1:
+                routes = iter(lambda: _route((cfg, rng, policy)), "never")  # one stream, route after route
+            else:
+                seeds = [int(rng.integers(2**62)) for _ in range(episodes - done)]
+                routes = run_map(_route, [(cfg, seed, policy) for seed in seeds])
+            for route in routes:
                 if route is None:  # the flood fill let a door pass that A*'s inflated grid does not
                     continue
                 o, a, success = route
@@ -85,6 +91,8 @@ def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=
                 act += a
                 bar.update(1)
                 bar.set_postfix(success=f"{ok / done:.2f}")
+                if done == episodes:
+                    break
     bar.close()
     return np.asarray(obs, np.float32).reshape(-1, _state_len(cfg)), np.asarray(act, np.float32).reshape(-1, 3), \
         ok / max(episodes, 1)
@@ -97,8 +105,8 @@ def _route(job: tuple) -> tuple[list, list, bool] | None:
     from services.planner.astar import PlanningError
     from services.sim.layouts import random_layout
 
-    cfg, seed, policy = job
-    rng = np.random.default_rng(seed)
+    cfg, seed, policy = job  # seed: an int, or the Generator to draw from
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     robot = default_robot()
     ecfg = EvalConfig(backend="fast", lookahead=cfg.lookahead, shield=cfg.shield, min_dwell=cfg.min_dwell,
                       dwa_margin=cfg.expert_margin)
@@ -236,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="[s] the fuzzy controller's mode dwell in every rollout (as `eval --min-dwell`)")
     p.add_argument("--structure", type=float, default=0.0, metavar="P",
                    help="share of floors with an industrial structure (as `swervenav train --structure`)")
-    p.add_argument("--workers", type=int, default=d.workers, help="processes that drive routes (same data for any)")
+    p.add_argument("--workers", type=int, default=d.workers, help="processes that drive routes (1: routes from one random stream; any N > 1: the same data as each other)")
     p.add_argument("--expert-margin", type=float, default=None, metavar="M",
                    help="[m] the DWA expert's least footprint clearance (default: dwa.yaml's, 0.1)")
     a = p.parse_args(argv)
