@@ -33,7 +33,7 @@ re-planned from several initial bands - straight, and along an A* route around t
 LiDAR points on a small local grid - and the collision-free one of least cost wins
 (when none is, the re-plan waits ``explore_cooldown`` steps). The command is the
 twist from s_0 to s_1 clipped to the velocity limits and the dynamic window - or, with
-``realisable`` (default), the command the fuzzy low level executes closest to the band:
+``realisable`` (default), the twist the fuzzy low level drives that best tracks the band:
 the low level drives one motion mode at a time, so a mixed twist such as (0, 0.1, 0.1)
 is driven as something else, and a robot sent such twists re-steers instead of moving
 (see :meth:`TEBPlanner._track`).
