@@ -29,7 +29,8 @@ from services.sim.observation import OBS_DIM
 PAPER_MS = 1.43
 
 
-def _ours_updates(n: int) -> float:
+def _ours_updater():
+    """One SAC update at batch 128 on a filled buffer, as a callable (warmed up)."""
     torch.manual_seed(0)
     agent = SAC(OBS_DIM, 3, SACConfig())
     buf = ReplayBuffer(OBS_DIM, 3, 20000)
@@ -38,13 +39,11 @@ def _ours_updates(n: int) -> float:
             rng.normal(size=(10000, OBS_DIM)), np.zeros(10000))
     for _ in range(5):
         agent.update(buf.sample(128))
-    t0 = time.perf_counter()
-    for _ in range(n):
-        agent.update(buf.sample(128))
-    return n / (time.perf_counter() - t0)
+    return lambda k: [agent.update(buf.sample(128)) for _ in range(k)]
 
 
-def _sb3_updates(n: int) -> float | None:
+def _sb3_updater():
+    """stable-baselines3's SAC, configured the same, as ``k -> k gradient steps`` (None if absent)."""
     try:
         from stable_baselines3 import SAC as SB3SAC
     except ImportError:
@@ -57,9 +56,27 @@ def _sb3_updates(n: int) -> float | None:
                    verbose=0)
     model.learn(total_timesteps=1100)  # fills the buffer (and trains a little)
     model.train(gradient_steps=5, batch_size=128)
-    t0 = time.perf_counter()
-    model.train(gradient_steps=n, batch_size=128)
-    return n / (time.perf_counter() - t0)
+    return lambda k: model.train(gradient_steps=k, batch_size=128)
+
+
+def _update_rates(n: int, rounds: int = 5) -> tuple[float, float | None]:
+    """Updates/s of ours and SB3's, timed in alternating chunks of n / rounds updates.
+
+    On a shared machine the speed drifts within seconds; timing one after the other put
+    that drift into the ratio (0.85x-1.45x over four runs here), alternating chunks
+    and taking each side's median chunk rate keeps it out.
+    """
+    ours, sb3 = _ours_updater(), _sb3_updater()
+    k = max(1, n // rounds)
+    rates: dict[str, list[float]] = {"ours": [], "sb3": []}
+    for _ in range(rounds):
+        for name, run in (("ours", ours), ("sb3", sb3)):
+            if run is None:
+                continue
+            t0 = time.perf_counter()
+            run(k)
+            rates[name].append(k / (time.perf_counter() - t0))
+    return float(np.median(rates["ours"])), (float(np.median(rates["sb3"])) if rates["sb3"] else None)
 
 
 def _shield_context():
@@ -99,8 +116,7 @@ def measure(quick: bool = False) -> dict:
     obs = np.random.default_rng(0).uniform(0, 1, OBS_DIM).astype(np.float32)
     lat = time_calls(lambda: policy.act(obs), 500 if quick else 5000)
     n = 30 if quick else 200
-    ours = _ours_updates(n)
-    sb3 = _sb3_updates(n)
+    ours, sb3 = _update_rates(n)
     med = float(np.median(lat) * 1e6)
     shield = _shield_latency(20 if quick else 200)
     return {**shield, "median_us": med, "p99_us": float(np.percentile(lat, 99) * 1e6), "speedup_vs_paper": PAPER_MS * 1e3 / med,
