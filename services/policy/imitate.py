@@ -77,7 +77,7 @@ def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=
     with _pool(cfg.workers) as run_map:
         while done < episodes:
             if cfg.workers <= 1:
-                routes = iter(lambda: _route((cfg, rng, policy)), "never")  # one stream, route after route
+                routes = [_route((cfg, rng, policy))]  # one stream, route after route
             else:
                 seeds = [int(rng.integers(2**62)) for _ in range(episodes - done)]
                 routes = run_map(_route, [(cfg, seed, policy) for seed in seeds])
@@ -91,8 +91,6 @@ def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=
                 act += a
                 bar.update(1)
                 bar.set_postfix(success=f"{ok / done:.2f}")
-                if done == episodes:
-                    break
     bar.close()
     return np.asarray(obs, np.float32).reshape(-1, _state_len(cfg)), np.asarray(act, np.float32).reshape(-1, 3), \
         ok / max(episodes, 1)
