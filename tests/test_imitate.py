@@ -77,3 +77,64 @@ def test_routes_in_two_or_three_processes_give_the_same_data():
     assert two[2] == three[2]
     one = collect(ImitateConfig(), 3, np.random.default_rng(7))  # one process: one stream, other routes
     assert len(one[0]) > 50 and not np.array_equal(one[1][:50], two[1][:50])
+
+
+def _two_mode_data(n: int = 2000, seed: int = 0):
+    """States x in [-1, 1]^4: DWA turns in SM for x0 < -0.2, slides in OM for x0 > 0.2, and
+    in between (where both cost about the same) picks either at random."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-1, 1, (n, 4)).astype(np.float32)
+    turn, slide = np.array([0.9, 0.0, 0.5], np.float32), np.array([0.5, -0.6, 0.0], np.float32)
+    slides = np.where(np.abs(x[:, 0]) < 0.2, rng.random(n) < 0.5, x[:, 0] > 0)
+    return x, np.where(slides[:, None], slide, turn).astype(np.float32)
+
+
+def test_labels_get_the_fuzzy_selectors_mode():
+    from services.policy.imitate import label_modes
+
+    act = np.array([[0.9, 0.0, 0.5], [0.5, -0.6, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]], np.float32)
+    assert label_modes(act).tolist() == [0, 1, 2, 3]  # SM, OM, LM, RM
+
+
+def test_the_mode_head_commits_where_a_plain_clone_blends():
+    """Where both modes are DWA's choice a plain regression outputs their average, vy and wz
+    together, which the fuzzy layer drives as one mode, dropping the other; the mode
+    head outputs one mode's twist."""
+    from services.policy.imitate import label_modes
+
+    obs, act = _two_mode_data()
+    cfg = ImitateConfig(steps=1500, batch=128, lr=3e-3)
+    torch.manual_seed(0)
+    plain, head = Actor(4, 3, 32), Actor(4, 3, 32, modes=4)
+    fit(plain, obs, act, cfg, torch.Generator().manual_seed(0))
+    fit(head, obs, act, cfg, torch.Generator().manual_seed(0))
+    both = torch.tensor([[0.0, 0.3, -0.5, 0.1], [0.05, -0.6, 0.2, 0.8]])  # where DWA picks either
+    out_plain, out_head = plain.deterministic(both).numpy(), head.deterministic(both).numpy()
+    assert np.all((np.abs(out_plain[:, 1]) > 0.1) & (np.abs(out_plain[:, 2]) > 0.1))  # the average: vy and wz
+    assert np.all((out_head[:, 1] == 0) | (out_head[:, 2] == 0))  # one mode's twist: never both
+    clear = torch.tensor([[-0.6, 0.3, -0.5, 0.1], [0.6, 0.3, -0.5, 0.1]])  # one mode is DWA's
+    assert label_modes(head.deterministic(clear).numpy()).tolist() == [0, 1]
+    x, act = _two_mode_data(500, seed=1)
+    sure = np.abs(x[:, 0]) > 0.25
+    with torch.no_grad():
+        k = head.heads(torch.as_tensor(x[sure]))[1].argmax(-1).numpy()
+    assert (k == label_modes(act[sure])).mean() > 0.97
+
+
+def test_a_mode_head_policy_round_trips_and_acts_as_its_torch_actor(tmp_path):
+    from services.policy.networks import Policy
+
+    torch.manual_seed(1)
+    actor = Actor(OBS_DIM, 3, 16, modes=4)
+    Policy(actor, {"obs_dim": OBS_DIM, "act_dim": 3, "hidden": 16, "modes": 4}).save(tmp_path)
+    pol = Policy.load(tmp_path)
+    x = np.random.default_rng(2).normal(size=(200, OBS_DIM)).astype(np.float32)
+    want = actor.deterministic(torch.as_tensor(x)).numpy()
+    np.testing.assert_allclose(pol.act(x), want, atol=1e-5)
+    np.testing.assert_allclose(pol.act(x[3]), want[3], atol=1e-5)
+    means, logits = actor.heads(torch.as_tensor(x))
+    k = logits.argmax(-1).numpy()
+    masks = np.array([[1, 0, 1], [1, 1, 0], [0, 1, 0], [0, 0, 1]])
+    assert np.all(want[masks[k] == 0] == 0)  # what the chosen mode cannot drive is exactly zero
+    with np.testing.assert_raises(ValueError):
+        Actor(OBS_DIM, 2, 16, modes=4)  # the mode masks are for (vx, vy, wz)

@@ -11,6 +11,14 @@ limits a in [-1, 1]^3. The actor is fitted by
     min_theta  E_(s, a) |tanh(m_theta(s)) - a|^2
 
 (the deterministic action of the deployed policy), with the log-std left as it starts.
+With a mode head (``--mode-head``, :class:`services.policy.networks.Actor`) the label's
+motion mode k(a) (the fuzzy selector's, on DWA's twist) trains the logits and only that
+mode's mean is regressed:
+
+    min_theta  E_(s, a) |tanh(M[k] m_k(s)) - a|^2 + w_mode CE(l(s), k),   k = k(a),
+
+so states where DWA turns in SM and states where it slides in OM no longer pull one
+output towards their average.
 DAgger rounds (``--dagger``) then let the cloned policy drive, label the states it
 visits with DWA's action for them, and refit on everything, which fixes the drift of a
 pure clone into states the expert never visits.
@@ -51,6 +59,8 @@ class ImitateConfig:
     min_dwell: float | None = None  # [s] the fuzzy controller's mode dwell in every rollout (None: its default)
     structure: float = 0.0  # share of route floors with an industrial structure (`swervenav train --structure`)
     expert_margin: float | None = None  # [m] the DWA expert's safety margin (None: dwa.yaml's 0.1)
+    mode_head: bool = False  # the actor commits to one motion mode (networks.Actor's mode head)
+    w_mode: float = 0.1  # weight of the mode head's cross-entropy against the twist MSE
 
     def state(self):
         from services.sim.observation import TaskConfig
@@ -163,23 +173,45 @@ def _with_policy(ecfg, policy):
     return replace(ecfg, policy=str(policy))
 
 
+def label_modes(act: np.ndarray) -> np.ndarray:
+    """(N,) motion mode the fuzzy selector picks for each action (over the limits)."""
+    from services.common.robot import default_robot
+    from services.fuzzy.controller import ModeSelector
+
+    robot = default_robot()
+    return ModeSelector(robot).select_batch(np.asarray(act, dtype=float) * robot.limits)[0]
+
+
+def bc_loss(actor, o, a, k=None, w_mode: float = 0.1):
+    """The BC loss of one minibatch; with a mode head, the label mode ``k`` picks the mean."""
+    import torch
+    from torch.nn import functional as F
+
+    if not actor.modes:
+        return ((torch.tanh(actor(o)[0]) - a) ** 2).mean()
+    means, logits = actor.heads(o)
+    mean = means.gather(1, k[:, None, None].expand(-1, 1, means.shape[-1])).squeeze(1)
+    return ((torch.tanh(mean) - a) ** 2).mean() + w_mode * F.cross_entropy(logits, k)
+
+
 def fit(actor, obs: np.ndarray, act: np.ndarray, cfg: ImitateConfig, gen) -> float:
     """``cfg.steps`` Adam steps of the BC loss on minibatches; the final loss."""
     import torch
 
     o, a = torch.as_tensor(obs), torch.as_tensor(act)
+    k = torch.as_tensor(label_modes(act)) if actor.modes else None
     opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
     loss = torch.tensor(0.0)
     for _ in range(cfg.steps):
         idx = torch.randint(0, len(o), (cfg.batch,), generator=gen)
-        loss = ((torch.tanh(actor(o[idx])[0]) - a[idx]) ** 2).mean()
+        loss = bc_loss(actor, o[idx], a[idx], None if k is None else k[idx], cfg.w_mode)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
     return float(loss.detach())
 
 
-def run(cfg: ImitateConfig, out: Path, progress: bool = True) -> dict:
+def run(cfg: ImitateConfig, out: Path, progress: bool = True, save_data: bool = False) -> dict:
     import torch
 
     from services.policy.networks import Actor, Policy
@@ -196,8 +228,8 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True) -> dict:
     log.append({"round": 0, "driver": "dwa", "episodes": cfg.episodes, "samples": len(obs), "success": sr})
     _say(progress, f"DWA: {cfg.episodes} routes, {len(obs)} samples, success {100 * sr:.0f} %")
     n_obs = obs_dim(cfg.state())
-    actor = Actor(n_obs, 3, cfg.hidden)
-    meta = {"obs_dim": n_obs, "act_dim": 3, "hidden": cfg.hidden, "action_mode": "hierarchical",
+    actor = Actor(n_obs, 3, cfg.hidden, modes=4 if cfg.mode_head else 0)
+    meta = {"obs_dim": n_obs, "act_dim": 3, "hidden": cfg.hidden, "modes": actor.modes, "action_mode": "hierarchical",
             "velocity_in_state": cfg.velocity_in_state, "steer_in_state": cfg.steer_in_state,
             "shield": cfg.shield, "min_dwell": cfg.min_dwell, "expert_margin": cfg.expert_margin,
             "trained_by": "behaviour cloning of DWA + DAgger (services/policy/imitate.py)"}
@@ -214,6 +246,8 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True) -> dict:
         loss = fit(actor, obs, act, cfg, gen)
         _say(progress, f"fit {k}: loss {loss:.4f}")
     Policy(actor, {**meta, "samples": int(len(obs))}).save(out)
+    if save_data:
+        np.savez_compressed(out / "data.npz", obs=obs, act=act)
     summary = {"config": asdict(cfg), "rounds": log, "final_loss": loss, "wall_s": time.monotonic() - t0,
                "train_scenarios": TRAIN_NOTE}
     (out / "imitate.json").write_text(json.dumps(summary, indent=2))
@@ -245,6 +279,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=d.workers, help="processes that drive routes (1: routes from one random stream; any N > 1: the same data as each other)")
     p.add_argument("--expert-margin", type=float, default=None, metavar="M",
                    help="[m] the DWA expert's least footprint clearance (default: dwa.yaml's, 0.1)")
+    p.add_argument("--mode-head", action="store_true",
+                   help="the actor commits to one motion mode: a mean per mode and mode logits (networks.Actor)")
+    p.add_argument("--save-data", action="store_true", help="also write the states and labels to DIR/data.npz")
     a = p.parse_args(argv)
     if a.expert_margin is not None and not (a.expert_margin >= 0 and np.isfinite(a.expert_margin)):
         p.error(f"--expert-margin must be a finite value >= 0, got {a.expert_margin}")
@@ -257,8 +294,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = ImitateConfig(episodes=a.episodes, dagger=a.dagger, dagger_episodes=a.dagger_episodes, steps=a.steps,
                         seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state,
                         shield=a.shield, min_dwell=a.min_dwell, structure=a.structure,
-                        expert_margin=a.expert_margin, workers=a.workers)
-    run(cfg, Path(a.out))
+                        expert_margin=a.expert_margin, workers=a.workers, mode_head=a.mode_head)
+    run(cfg, Path(a.out), save_data=a.save_data)
     return 0
 
 

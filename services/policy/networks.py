@@ -9,6 +9,17 @@ sigma(s) = softplus(.) + sigma_min; a sampled action is squashed,
 with log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)) for numerical stability.
 The deterministic deployment action is tanh(m(s)).
 
+Mode head (``modes`` = 4, optional): the fuzzy layer drives a twist in one motion mode
+(SM drops vy, OM drops wz, LM keeps only vy, RM only wz), and a regression on DWA's
+twists averages across them: between "turn in SM" and "slide in OM" it lands on a
+blend the fuzzy layer then drives as a slide. The head gives each mode k its own mean
+m_k(s) and logits l(s); the actor commits to k* = argmax_k l_k(s) and zeroes what that
+mode cannot drive,
+
+    m(s) = M[k*] * m_k*(s),   M = [[1,0,1], [1,1,0], [0,1,0], [0,0,1]]  (SM, OM, LM, RM),
+
+so SAC's sampling, squashing and losses above stay as they are around m(s).
+
 Critic: Q(s, a): (s, a) -> 512 -> 512 (ReLU) -> 1; SAC uses two (twin) and their
 targets.
 """
@@ -35,17 +46,42 @@ def mlp(inp: int, hidden: int, layers: int = 2) -> nn.Sequential:
     return nn.Sequential(*mods)
 
 
+# What each motion mode drives of (vx, vy, wz), in Mode order (SM, OM, LM, RM).
+MODE_MASKS = np.array([[1, 0, 1], [1, 1, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float32)
+
+
 class Actor(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512, modes: int = 0):
         super().__init__()
+        if modes not in (0, len(MODE_MASKS)) or (modes and act_dim != MODE_MASKS.shape[1]):
+            raise ValueError(f"a mode head needs modes={len(MODE_MASKS)} and act_dim=3, got {modes}, {act_dim}")
+        self.modes = modes
         self.body = mlp(obs_dim, hidden)
-        self.mean = nn.Linear(hidden, act_dim)
+        self.mean = nn.Linear(hidden, act_dim * max(modes, 1))
         self.std = nn.Linear(hidden, act_dim)
+        if modes:
+            self.mode = nn.Linear(hidden, modes)
+            self.register_buffer("masks", torch.from_numpy(MODE_MASKS), persistent=False)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(pre-tanh mean, standard deviation)."""
+        """(pre-tanh mean, standard deviation); with a mode head, the committed mode's masked mean."""
         h = self.body(obs)
-        return self.mean(h), F.softplus(self.std(h)) + SIGMA_MIN
+        std = F.softplus(self.std(h)) + SIGMA_MIN
+        if not self.modes:
+            return self.mean(h), std
+        means, logits = self._heads(h)
+        k = logits.argmax(-1)
+        return means.gather(-2, k[..., None, None].expand(*k.shape, 1, means.shape[-1])).squeeze(-2), std
+
+    def _heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        means = self.mean(h).unflatten(-1, (self.modes, -1)) * self.masks
+        return means, self.mode(h)
+
+    def heads(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mode head: (masked pre-tanh means (..., 4, 3), mode logits (..., 4))."""
+        if not self.modes:
+            raise ValueError("this actor has no mode head")
+        return self._heads(self.body(obs))
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised squashed sample a in (-1, 1) and its log-probability (B,)."""
@@ -94,10 +130,11 @@ class Policy:
         self._layers: list[tuple[np.ndarray, np.ndarray]] | None = None
 
     def _numpy_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(W^T, b) of body and mean layers as float32 numpy: one observation through
+        """(W^T, b) of body, mean (and mode) layers as float32 numpy: one observation through
         three small matmuls costs tens of microseconds, torch's dispatch alone more."""
         if self._layers is None:
             lin = [m for m in self.actor.body if isinstance(m, nn.Linear)] + [self.actor.mean]
+            lin += [self.actor.mode] if self.actor.modes else []
             self._layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in lin]
         return self._layers
 
@@ -112,7 +149,8 @@ class Policy:
             raise PolicyError(f"{meta_file}: policy metadata not found")
         try:
             meta = json.loads(meta_file.read_text())
-            actor = Actor(int(meta["obs_dim"]), int(meta["act_dim"]), int(meta.get("hidden", 512)))
+            actor = Actor(int(meta["obs_dim"]), int(meta["act_dim"]), int(meta.get("hidden", 512)),
+                          int(meta.get("modes", 0)))
             state = torch.load(pt, map_location="cpu", weights_only=True)
             actor.load_state_dict(state)
         except (json.JSONDecodeError, KeyError, ValueError) as exc:
@@ -135,7 +173,13 @@ class Policy:
             raise ValueError(f"observation must be finite with {self.obs_dim} values, got shape {x.shape}")
         h = x
         layers = self._numpy_layers()
-        for w, b in layers[:-1]:
+        n_body = len(layers) - (2 if self.actor.modes else 1)
+        for w, b in layers[:n_body]:
             h = np.maximum(h @ w + b, 0.0)
-        w, b = layers[-1]
-        return np.tanh(h @ w + b)
+        w, b = layers[n_body]
+        mean = h @ w + b
+        if self.actor.modes:
+            k = np.argmax(h @ layers[-1][0] + layers[-1][1], axis=-1)
+            means = mean.reshape(*mean.shape[:-1], self.actor.modes, -1) * MODE_MASKS
+            mean = np.take_along_axis(means, k[..., None, None], axis=-2)[..., 0, :]
+        return np.tanh(mean)

@@ -41,6 +41,7 @@ class SACConfig:
     buffer_size: int = 500_000  # replay capacity (preallocated)
     init_alpha: float = 0.2  # initial entropy temperature
     autotune: bool = True  # automatic entropy tuning
+    modes: int = 0  # the actor's motion-mode head (networks.Actor): 4, or 0 for the method's plain actor
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -110,10 +111,19 @@ def actor_loss(q1: nn.Module, q2: nn.Module, actor: Actor, alpha: torch.Tensor, 
 
 
 def prior_loss(actor: Actor, prior: Actor, obs) -> torch.Tensor:
-    """mean |tanh m(s) - tanh m_prior(s)|^2 (summed over action dims)."""
+    """mean |tanh m(s) - tanh m_prior(s)|^2 (summed over action dims).
+
+    With a mode head, + CE(l(s), argmax l_prior(s)): SAC's gradient reaches only the
+    committed mode's mean, never the argmax, so this term is what keeps the mode choice
+    the prior's while the shared layers move.
+    """
     with torch.no_grad():
         target = torch.tanh(prior(obs)[0])
-    return ((torch.tanh(actor(obs)[0]) - target) ** 2).sum(-1).mean()
+        k = prior.heads(obs)[1].argmax(-1) if prior.modes else None
+    loss = ((torch.tanh(actor(obs)[0]) - target) ** 2).sum(-1).mean()
+    if k is not None:
+        loss = loss + torch.nn.functional.cross_entropy(actor.heads(obs)[1], k)
+    return loss
 
 
 def alpha_loss(log_alpha: torch.Tensor, logp: torch.Tensor, target_entropy: float) -> torch.Tensor:
@@ -132,7 +142,7 @@ class SAC:
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig = SACConfig()):
         self.cfg = cfg
-        self.actor = Actor(obs_dim, act_dim, cfg.hidden)
+        self.actor = Actor(obs_dim, act_dim, cfg.hidden, cfg.modes)
         self.q1, self.q2 = Critic(obs_dim, act_dim, cfg.hidden), Critic(obs_dim, act_dim, cfg.hidden)
         self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
         for p in (*self.q1_t.parameters(), *self.q2_t.parameters()):

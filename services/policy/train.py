@@ -28,7 +28,7 @@ import math
 import signal
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -129,6 +129,8 @@ class Trainer:
                               controller=controller_settings(cfg),
                               route_pool=routes, route_frac=cfg.route_frac, route_steps=cfg.route_steps,
                               route_lookahead=cfg.route_lookahead)
+        if cfg.init_actor and not resume:  # the clone's actor shape, mode head included, is the run's
+            self.cfg = cfg = replace(cfg, sac=replace(cfg.sac, modes=_actor_modes(cfg.init_actor)))
         self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac)
         if cfg.init_actor and not resume:
             self._init_actor(cfg.init_actor)
@@ -153,7 +155,7 @@ class Trainer:
                 "action_mode": self.cfg.mode, "episodes": self.episode, "env_steps": self.env_steps,
                 "updates": self.agent.updates, "seed": self.cfg.seed,
                 "velocity_in_state": self.cfg.velocity_in_state, "steer_in_state": self.cfg.steer_in_state,
-                "min_dwell": self.cfg.min_dwell, "init_actor": self.cfg.init_actor}
+                "min_dwell": self.cfg.min_dwell, "init_actor": self.cfg.init_actor, "modes": self.cfg.sac.modes}
         return Policy(self.agent.actor, meta)
 
     def _init_actor(self, directory: str) -> None:
@@ -401,6 +403,13 @@ def demo_action(env: FastVecNav, obs: np.ndarray, rng: np.random.Generator, nois
         act = np.concatenate([steer / robot.steer_range, speed / robot.wheel_speed_max], axis=1)
     act = act + rng.normal(0.0, noise, act.shape)
     return np.clip(act, -1.0, 1.0).astype(np.float32)
+
+
+def _actor_modes(directory: str) -> int:
+    """The mode head size of the policy in ``directory`` (0: a plain actor; PolicyError if unreadable)."""
+    from services.policy.networks import Policy
+
+    return int(Policy.load(directory).actor.modes)
 
 
 def _robot():
