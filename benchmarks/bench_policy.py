@@ -22,7 +22,8 @@ import numpy as np
 import torch
 
 from benchmarks.common import table, time_calls
-from services.policy.networks import Actor, Policy
+from services.policy import DEFAULT_POLICY
+from services.policy.networks import Policy
 from services.policy.sac import SAC, ReplayBuffer, SACConfig
 from services.sim.observation import OBS_DIM
 
@@ -112,8 +113,8 @@ def _shield_latency(n: int) -> dict:
 
 def measure(quick: bool = False) -> dict:
     torch.set_num_threads(2)
-    policy = Policy(Actor(OBS_DIM, 3), {"obs_dim": OBS_DIM, "act_dim": 3})
-    obs = np.random.default_rng(0).uniform(0, 1, OBS_DIM).astype(np.float32)
+    policy = Policy.load(DEFAULT_POLICY)  # the shipped one, its state variant and head included
+    obs = np.random.default_rng(0).uniform(0, 1, policy.obs_dim).astype(np.float32)
     lat = time_calls(lambda: policy.act(obs), 500 if quick else 5000)
     n = 30 if quick else 200
     ours, sb3 = _update_rates(n)

@@ -49,13 +49,13 @@ from services.common.robot import RobotConfig, default_robot
 from services.fuzzy.controller import ControllerSettings
 from services.planner.follower import WaypointFollower
 from services.planner.local import LocalContext, make_local_planner, to_body
+from services.policy import DEFAULT_POLICY
 from services.sim.env import WheelMapper
 from services.sim.lidar import LidarConfig, beams_body, reduce_scan
 from services.sim.observation import TaskConfig, goal_polar, make_obs, policy_state
 from services.sim.scenario import SHIPPED, Scenario, load_scenario
 
 METHODS = ("proposed", "pure", "dwa", "teb")
-DEFAULT_POLICY = Path(__file__).parent / "policy" / "trained"
 PAPER = {  # Wang et al., Table (PP m, AS m/s, PE %, SR %)
     ("S1", "dwa"): (0.184, 0.358, 98.7, 90.0), ("S1", "teb"): (0.097, 0.437, 92.4, 73.3),
     ("S1", "proposed"): (0.199, 0.506, 74.8, 96.7), ("S2", "dwa"): (0.185, 0.384, 99.5, 84.8),

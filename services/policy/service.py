@@ -84,6 +84,7 @@ from services.common.msgs import (
 from services.common.process import FixedRate, service_main, sync_tokens
 from services.common.robot import ConfigError, RobotConfig
 from services.planner.local import LocalContext, make_local_planner, to_body
+from services.policy import DEFAULT_POLICY
 from services.sim.lidar import LidarConfig, denormalise
 from services.sim.observation import TaskConfig, goal_polar, make_obs, obs_dim, policy_state
 
@@ -96,7 +97,6 @@ SUBSCRIBES = ("scan", "points", "imu", "odom", "waypoint", "wheel_state", "cance
 PUBLISHES = ("cmd_vel",)
 INPUTS = ("scan", "points", "imu", "odom", "waypoint", "wheel_state")  # per-robot data kept with its receive time
 NEEDS = {"proposed": ("scan", "imu", "odom"), "dwa": ("scan", "points", "odom"), "teb": ("scan", "points", "odom")}
-DEFAULT_POLICY = Path(__file__).with_name("trained")
 INBOX_SIZE = 1024
 
 
