@@ -138,3 +138,28 @@ def test_a_mode_head_policy_round_trips_and_acts_as_its_torch_actor(tmp_path):
     assert np.all(want[masks[k] == 0] == 0)  # what the chosen mode cannot drive is exactly zero
     with np.testing.assert_raises(ValueError):
         Actor(OBS_DIM, 2, 16, modes=4)  # the mode masks are for (vx, vy, wz)
+
+
+def test_select_keeps_the_candidate_that_reaches_most_validation_routes(tmp_path, capsys):
+    import json
+
+    import pytest
+
+    from services.policy.imitate import main, run
+    from services.policy.networks import Policy
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--out", "/nonexistent/never", "--select", "0"])
+    assert exc.value.code == 2 and "--select and --val-routes must be >= 1" in capsys.readouterr().err
+    cfg = ImitateConfig(episodes=2, dagger=0, steps=300, batch=64, lr=1e-3, hidden=32, mode_head=True,
+                        select=3, val_routes=3)
+    summary = run(cfg, tmp_path, progress=False)
+    sel = summary["selection"]
+    assert [c["candidate"] for c in sel["candidates"]] == ["chained", "fresh fit, seed 1", "fresh fit, seed 2"]
+    rates = [c["validation_success"] for c in sel["candidates"]]
+    assert all(0.0 <= r <= 1.0 for r in rates)
+    chosen = next(c for c in sel["candidates"] if c["candidate"] == sel["chosen"])
+    assert chosen["validation_success"] == max(rates)  # ties: the first of the best
+    assert summary["final_loss"] == chosen["fit_loss"] and all(c["fit_loss"] > 0 for c in sel["candidates"])
+    assert json.loads((tmp_path / "imitate.json").read_text())["selection"]["chosen"] == sel["chosen"]
+    assert not (tmp_path / "candidate").exists() and Policy.load(tmp_path).actor.modes == 4

@@ -61,6 +61,9 @@ class ImitateConfig:
     expert_margin: float | None = None  # [m] the DWA expert's safety margin (None: dwa.yaml's 0.1)
     mode_head: bool = False  # the actor commits to one motion mode (networks.Actor's mode head)
     w_mode: float = 0.1  # weight of the mode head's cross-entropy against the twist MSE
+    select: int = 1  # candidates after the last round: the chained actor + (select - 1) fresh fits on all the data
+    val_routes: int = 40  # held-out procedural routes each candidate drives (no shield); the best is kept
+    val_seed: int = 1_000_003  # their seed: other floors than the training routes', never S1-S3
 
     def state(self):
         from services.sim.observation import TaskConfig
@@ -245,13 +248,54 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True, save_data: bool = 
                        f"{len(obs)} samples")
         loss = fit(actor, obs, act, cfg, gen)
         _say(progress, f"fit {k}: loss {loss:.4f}")
-    Policy(actor, {**meta, "samples": int(len(obs))}).save(out)
+    meta = {**meta, "samples": int(len(obs))}
+    selection = None
+    if cfg.select > 1:
+        actor, selection = select_fit(cfg, obs, act, actor, loss, meta, out, progress)
+        loss = selection["loss"]
+    Policy(actor, meta).save(out)
     if save_data:
         np.savez_compressed(out / "data.npz", obs=obs, act=act)
     summary = {"config": asdict(cfg), "rounds": log, "final_loss": loss, "wall_s": time.monotonic() - t0,
-               "train_scenarios": TRAIN_NOTE}
+               "train_scenarios": TRAIN_NOTE, **({"selection": selection} if selection else {})}
     (out / "imitate.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def select_fit(cfg: ImitateConfig, obs: np.ndarray, act: np.ndarray, chained, chained_loss: float, meta: dict,
+               out: Path, progress: bool = False):
+    """The chained actor or one of ``cfg.select - 1`` fresh fits, whichever reaches most validation routes.
+
+    Fits of one recipe on the same data spread widely in closed loop (mode head, three
+    seeds: 43 / 43 / 27 of the 90 S1-S3 tasks), and success on held-out procedural routes
+    ranks them about as S1-S3 do, so the choice never looks at the evaluation. Returns
+    (actor, {"candidates": [...], "chosen": name, "loss": its final fit loss}).
+    """
+    import shutil
+    from dataclasses import replace
+
+    import torch
+
+    from services.policy.networks import Actor, Policy
+
+    candidates = [("chained", chained, chained_loss)]
+    for j in range(1, cfg.select):
+        torch.manual_seed(cfg.seed + j)
+        fresh = Actor(chained.body[0].in_features, 3, cfg.hidden, modes=chained.modes)
+        loss = fit(fresh, obs, act, cfg, torch.Generator().manual_seed(cfg.seed + j))
+        candidates.append((f"fresh fit, seed {cfg.seed + j}", fresh, loss))
+        _say(progress, f"fresh fit {j}: loss {loss:.4f}")
+    where, vcfg = out / "candidate", replace(cfg, shield=False)
+    rows, best = [], None
+    for name, actor, loss in candidates:
+        Policy(actor, meta).save(where)
+        sr = collect(vcfg, cfg.val_routes, np.random.default_rng(cfg.val_seed), policy=where, progress=progress)[2]
+        rows.append({"candidate": name, "validation_success": sr, "fit_loss": loss})
+        _say(progress, f"{name}: reached {100 * sr:.0f} % of {cfg.val_routes} validation routes")
+        if best is None or sr > best[0]:
+            best = (sr, actor, name, loss)
+    shutil.rmtree(where)
+    return best[1], {"candidates": rows, "chosen": best[2], "loss": best[3]}
 
 
 def _say(enabled: bool, text: str) -> None:
@@ -281,10 +325,16 @@ def main(argv: list[str] | None = None) -> int:
                    help="[m] the DWA expert's least footprint clearance (default: dwa.yaml's, 0.1)")
     p.add_argument("--mode-head", action="store_true",
                    help="the actor commits to one motion mode: a mean per mode and mode logits (networks.Actor)")
+    p.add_argument("--select", type=int, default=d.select, metavar="K",
+                   help="after the last round keep the best of the chained actor and K-1 fresh fits on "
+                        f"--val-routes held-out procedural routes (default {d.select}: the chained actor)")
+    p.add_argument("--val-routes", type=int, default=d.val_routes)
     p.add_argument("--save-data", action="store_true", help="also write the states and labels to DIR/data.npz")
     a = p.parse_args(argv)
     if a.expert_margin is not None and not (a.expert_margin >= 0 and np.isfinite(a.expert_margin)):
         p.error(f"--expert-margin must be a finite value >= 0, got {a.expert_margin}")
+    if a.select < 1 or a.val_routes < 1:
+        p.error(f"--select and --val-routes must be >= 1, got {a.select} and {a.val_routes}")
     if a.workers < 1:
         p.error(f"--workers must be >= 1, got {a.workers}")
     if a.min_dwell is not None and not a.min_dwell >= 0:
@@ -294,7 +344,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = ImitateConfig(episodes=a.episodes, dagger=a.dagger, dagger_episodes=a.dagger_episodes, steps=a.steps,
                         seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state,
                         shield=a.shield, min_dwell=a.min_dwell, structure=a.structure,
-                        expert_margin=a.expert_margin, workers=a.workers, mode_head=a.mode_head)
+                        expert_margin=a.expert_margin, workers=a.workers, mode_head=a.mode_head,
+                        select=a.select, val_routes=a.val_routes)
     run(cfg, Path(a.out), save_data=a.save_data)
     return 0
 
