@@ -37,6 +37,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="A*'s extra cost near obstacles (default: GlobalPlanner's, 4; 0: the shortest path)")
     p.add_argument("--dwa-margin", type=float, default=None, metavar="M",
                    help="[m] dwa: least footprint clearance of an admissible trajectory (default: dwa.yaml's, 0.1)")
+    p.add_argument("--dock", type=float, default=None, metavar="S",
+                   help="[s] after arriving, the final approach onto the goal for up to S s (to 0.05 m), then brake; "
+                        "PP is measured at rest (default: EvalConfig's, 3; 0: brake on arrival)")
     p.add_argument("--compare", action="store_true", help="all four methods on all scenarios, Markdown table")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -54,6 +57,11 @@ def run(args: argparse.Namespace) -> int:
     cfg = EvalConfig(backend=args.backend)
     if args.policy:
         cfg.policy = args.policy
+    if args.dock is not None:
+        if not (math.isfinite(args.dock) and args.dock >= 0):
+            print(f"error: --dock must be >= 0, got {args.dock}", file=sys.stderr)
+            return 2
+        cfg.dock_time = args.dock
     if args.lookahead is not None:
         if not args.lookahead > 0:
             print(f"error: --lookahead must be > 0, got {args.lookahead}", file=sys.stderr)

@@ -16,11 +16,17 @@ One trial = one scenario task driven end to end:
 
 Metrics (the method's definitions):
 
-- SR: reached within 0.2 m of the goal without collision before the time limit
-  T = 20 s + 4 s/m * L* (twice the time at 0.5 m/s, plus a start-up allowance).
-- PP: final position error [m], over successful trials.
-- AS: travelled distance / time [m/s]; PE: L* / travelled distance [%]
-  (over successful trials).
+- SR: arrived within 0.2 m of the goal without collision before the time limit
+  T = 20 s + 4 s/m * L* (twice the time at 0.5 m/s, plus a start-up allowance), and
+  came to rest there (below).
+- The final approach: after arriving, the docking controller (services/planner/dock.py,
+  not the method's) translates the robot onto the goal for up to 3 s or until within
+  0.05 m, then a zero command brakes it to rest (< 0.01 m/s on every axis, at most
+  2 s), still without collision. A robot that rests outside 0.2 m has overshot (a
+  failure, counted apart). ``dock_time`` 0: it brakes on arrival.
+- PP: final position error [m] at rest, over successful trials.
+- AS: travelled distance / time to arrival [m/s]; PE: L* / travelled distance to
+  arrival [%] (over successful trials).
 - drag: mean per-step robot drag [m/s] (kinematics.total_drag of the measured
   wheels); jerk: mean |d a / dt| of the body [m/s^3]; modes: share of steps per mode;
   realised: how much of the local layer's command the robot executes,
@@ -47,10 +53,11 @@ import numpy as np
 from services.common.kinematics import MODE_NAMES
 from services.common.robot import RobotConfig, default_robot
 from services.fuzzy.controller import ControllerSettings
+from services.planner.dock import DockSettings, dock_clear, dock_twist
 from services.planner.follower import WaypointFollower
 from services.planner.local import LocalContext, make_local_planner, to_body
 from services.policy import DEFAULT_POLICY
-from services.sim.env import WheelMapper
+from services.sim.env import ACTION_DIMS, WheelMapper
 from services.sim.lidar import LidarConfig, beams_body, reduce_scan
 from services.sim.observation import TaskConfig, goal_polar, make_obs, policy_state
 from services.sim.scenario import SHIPPED, Scenario, load_scenario
@@ -71,7 +78,11 @@ class EvalConfig:
     lookahead: float = 2.0  # [m] local goal distance along the A* path (the shipped policy trained to 2.5 m)
     base_time: float = 20.0  # [s] time limit T = base_time + time_per_m * L*
     time_per_m: float = 4.0  # [s/m]
-    goal_tol: float = 0.2  # [m]
+    goal_tol: float = 0.2  # [m] arrived within this distance of the goal
+    dock_time: float = 3.0  # [s] after arriving, the final approach (services/planner/dock.py) for at most this long
+    dock: DockSettings = field(default_factory=DockSettings)  # ... to within dock.tol, then braking to rest (PP there)
+    stop_time: float = 2.0  # [s] longest braking (zero command through the fuzzy controller's ramps)
+    rest_speed: float = 0.01  # [m/s, rad/s] at rest below this on every body axis
     policy: str = str(DEFAULT_POLICY)  # proposed policy directory
     pure_policy: str = str(Path(__file__).parent / "policy" / "trained_pure")
     shield: bool = False  # proposed: a SafetyShield between the policy and the fuzzy controller (not the method's)
@@ -102,6 +113,7 @@ class Trial:
     trajectory: list[list[float]] = field(default_factory=list)  # [x, y, mode index]
     realised: float = float("nan")  # share of the commanded |twist| the robot executed
     struck: bool = False  # the collision was a moving obstacle running into the robot (see struck_by_mover)
+    overshoot: bool = False  # arrived, but came to rest outside the goal tolerance
 
 
 def struck_by_mover(robot_xy, robot_vel, mover_xy, mover_vel) -> bool:
@@ -229,7 +241,10 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
         mode_counts = np.zeros(len(MODE_NAMES))
         traj = [[state.x, state.y, 0]]
         collision, struck = None, False
-        while steps * task_cfg.dt < limit:
+        def control(driver: str) -> bool:
+            """One 10 Hz step driven by ``local`` (the method, towards the carrot), ``dock`` (the
+            final approach onto the goal) or ``brake`` (zero); False where the dock is not clear."""
+            nonlocal state, steps, travelled, drag_sum, jerk_sum, commanded, executed, prev_acc, collision, struck
             ranges = world.scan_ranges()
             sectors, _ = reduce_scan(robot, lidar, ranges)
             local_goal = follower.local_goal(state.x, state.y)
@@ -239,14 +254,22 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
             obs = make_obs(robot, lidar, task_cfg, sectors, d, b, world.imu(), twist, steer)[0]
             hit = ranges < lidar.max_range - 1e-6
             points = (origins + ranges[:, None] * dirs)[hit]
-            ctx = LocalContext(to_body(state.pose, local_goal[None])[0], state.twist, points, obs, task_cfg.dt)
-            out = np.asarray(local.act(ctx), dtype=float)
-            action = out if isinstance(local, PolicyPlanner) else out / robot.limits
-            if record is not None:
-                if label is None:
-                    record.append((obs, action))
-                else:
-                    record.append((obs, action, np.asarray(label.act(ctx), dtype=float) / robot.limits))
+            if driver == "dock":
+                if not dock_clear(robot, state.pose, goal, points, cfg.dock):
+                    return False
+                action = dock_twist(state.pose, goal, cfg.dock) / robot.limits
+            elif driver == "local":
+                ctx = LocalContext(to_body(state.pose, local_goal[None])[0], state.twist, points, obs, task_cfg.dt)
+                out = np.asarray(local.act(ctx), dtype=float)
+                action = out if isinstance(local, PolicyPlanner) else out / robot.limits
+                if record is not None and not arrived:  # the navigation only (routes end at arrival)
+                    if label is None:
+                        record.append((obs, action))
+                    else:
+                        record.append((obs, action, np.asarray(label.act(ctx), dtype=float) / robot.limits))
+            else:
+                action = np.zeros(ACTION_DIMS[action_mode])
+            pursue = driver == "local"
             steer, speed = mapper(action[None], task_cfg.dt, state.steer[None])
             prev_xy = np.array([state.x, state.y])
             state = world.step(steer[0], speed[0], task_cfg.dt)
@@ -255,7 +278,7 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
             drag_sum += float(np.sqrt(np.sum(state.drag**2)))
             acc = np.array([state.ax, state.ay])
             jerk_sum += float(np.linalg.norm(acc - prev_acc)) / task_cfg.dt
-            if action_mode == "hierarchical":
+            if action_mode == "hierarchical" and pursue:
                 commanded += float(np.abs(np.clip(action, -1.0, 1.0) * robot.limits).sum())
                 executed += float(np.abs(state.twist).sum())
             prev_acc = acc
@@ -266,17 +289,34 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
             if state.collision is not None:
                 collision = state.collision
                 struck = _struck(scn, collision, steps * task_cfg.dt, task_cfg.dt, (state.x, state.y), prev_xy)
+            return True
+
+        def error() -> float:
+            return math.hypot(state.x - goal[0], state.y - goal[1])
+
+        arrived = False
+        while steps * task_cfg.dt < limit and collision is None:
+            control("local")
+            arrived = collision is None and error() <= cfg.goal_tol
+            if arrived:
                 break
-            if math.hypot(state.x - goal[0], state.y - goal[1]) <= cfg.goal_tol:
-                break
-        err = math.hypot(state.x - goal[0], state.y - goal[1])
-    success = collision is None and err <= cfg.goal_tol
-    t = steps * task_cfg.dt
+        t_arrival, travelled_arrival = steps * task_cfg.dt, travelled
+        if arrived:  # the final approach onto the goal (not for pure: its actions are wheels), then brake to rest
+            dock_end = steps + round(cfg.dock_time / task_cfg.dt) if action_mode == "hierarchical" else steps
+            while collision is None and steps < dock_end and error() > cfg.dock.tol and control("dock"):
+                pass
+            stop_end = steps + round(cfg.stop_time / task_cfg.dt)
+            while collision is None and steps < stop_end and float(np.abs(state.twist).max()) > cfg.rest_speed:
+                control("brake")
+        err = error()
+    success = arrived and collision is None and err <= cfg.goal_tol
+    t = t_arrival
     shares = {n: float(c / max(steps, 1)) for n, c in zip(MODE_NAMES, mode_counts)}
-    return Trial(scn.name, task_index, method, bool(success), collision, bool(not success and collision is None),
-                 float(err), float(t), float(travelled), float(path.reference_length), drag_sum / max(steps, 1),
+    return Trial(scn.name, task_index, method, bool(success), collision, bool(not arrived and collision is None),
+                 float(err), float(t), float(travelled_arrival), float(path.reference_length), drag_sum / max(steps, 1),
                  jerk_sum / max(steps, 1), shares, traj,
-                 realised=executed / commanded if commanded > 0 else float("nan"), struck=struck)
+                 realised=executed / commanded if commanded > 0 else float("nan"), struck=struck,
+                 overshoot=bool(arrived and collision is None and err > cfg.goal_tol))
 
 
 def aggregate(trials: list[Trial], method: str) -> dict:
@@ -299,6 +339,7 @@ def aggregate(trials: list[Trial], method: str) -> dict:
         "collisions": sum(t.collision is not None for t in trials),
         "timeouts": sum(t.timeout for t in trials),
         "struck": sum(t.struck for t in trials),
+        "overshoots": sum(t.overshoot for t in trials),
     }
 
 
@@ -347,8 +388,9 @@ def format_table(results: dict[str, dict]) -> str:
             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for env, r in results.items():
         modes = "/".join(f"{100 * r['modes'][m]:.0f}" for m in MODE_NAMES)
+        over = f" + {r['overshoots']} overshot" if r.get("overshoots") else ""  # rested outside the tolerance
         rows.append(f"| {env} | {r['method']} | {r['PP']:.3f} | {r['AS']:.3f} | {r['PE']:.1f} | "
-                    f"{r['SR']:.1f} ({r['successes']}/{r['trials']}) | {r['collisions']} ({r.get('struck', 0)}) / {r['timeouts']} | "
+                    f"{r['SR']:.1f} ({r['successes']}/{r['trials']}) | {r['collisions']} ({r.get('struck', 0)}) / {r['timeouts']}{over} | "
                     f"{r['drag']:.4f} | {r['jerk']:.2f} | {100 * r['realised']:.0f} | {modes} |")
     return "\n".join(rows)
 

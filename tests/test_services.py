@@ -189,11 +189,31 @@ def test_planner_plans_publishes_waypoints_and_reaches(planner):
     assert prog.state == "active" and prog.goal_id == 1 and prog.remaining == pytest.approx(path.length, abs=0.01)
     assert math.dist((wp.x, wp.y), START[:2]) == pytest.approx(3.0, abs=0.05)  # lookahead 3 m
     assert out[key("1", "progress")].state == "idle" and key("1", "waypoint") not in out
-    planner.handle(key("0", "odom"), odom(4.6, 17.05), 0.2)
+    planner.handle(key("0", "odom"), odom(4.6, 17.05), 0.2)  # arrived (0.11 m): the final approach
     out = outputs(planner, 0.3)
+    wp, prog = out[key("0", "waypoint")], out[key("0", "progress")]
+    assert prog.state == "active" and "final approach" in prog.detail
+    assert wp.dock and (wp.x, wp.y) == pytest.approx(GOAL)  # onto the goal itself
+    planner.handle(key("0", "odom"), odom(GOAL[0] + 0.03, GOAL[1]), 0.35)  # within the docking tolerance
+    out = outputs(planner, 0.4)
     assert out[key("0", "progress")].state == "reached" and key("0", "waypoint") not in out
-    planner.handle(key("0", "goal"), encode(Goal(1.0, *GOAL, 1)), 0.3)  # the same goal again: ignored
-    assert outputs(planner, 0.4)[key("0", "progress")].state == "reached"
+    planner.handle(key("0", "goal"), encode(Goal(1.0, *GOAL, 1)), 0.4)  # the same goal again: ignored
+    assert outputs(planner, 0.5)[key("0", "progress")].state == "reached"
+
+
+def test_the_final_approach_ends_after_dock_time_where_the_robot_stands(planner):
+    planner.handle(key("0", "odom"), odom(*START), 0.0)
+    planner.handle(key("0", "goal"), encode(Goal(1.0, *GOAL, 1)), 0.0)
+    outputs(planner, 0.1)
+    t, states, docks = 0.1, [], 0
+    while t < 4.0:  # the robot stands 0.11 m off the goal: 3 s of approach (30 ticks), then reached
+        t += 0.1
+        planner.handle(key("0", "odom"), odom(4.6, 17.05), t)
+        out = outputs(planner, t)
+        states.append(out[key("0", "progress")].state)
+        docks += key("0", "waypoint") in out and out[key("0", "waypoint")].dock
+    assert states.index("reached") == 30 and set(states[30:]) == {"reached"} and docks == 30
+    assert PlannerNode(PlannerServiceConfig(dock_time=0.0), ROBOT).dock_ticks == 0  # reached on arrival
 
 
 def test_planner_reports_planning_errors_without_crashing(planner):
@@ -507,3 +527,23 @@ def test_policy_shield_replaces_an_unsafe_command_and_needs_fresh_points(random_
     assert node.counters.get("shield.interventions") == 1
     policy_inputs(node, "0", 2.0, skip=("points",))
     assert node.tick(2.05, 3.0) == [] and node.counters.get("stale.points") == 1  # points from t = 1 s
+
+
+def test_policy_service_drives_the_final_approach_on_a_dock_waypoint(random_policy):
+    """A dock waypoint is driven by the docking controller, not the policy: onto the goal, slowly,
+    or not at all where the way is blocked or no points are fresh."""
+    from services.planner.dock import DockSettings
+
+    node = PolicyNode(PolicyServiceConfig(method="proposed", policy=str(random_policy)), ROBOT)
+    x, y, yaw = START
+    goal = (x + 0.15 * math.cos(yaw), y + 0.15 * math.sin(yaw))  # 0.15 m straight ahead
+    policy_inputs(node, "0", 0.0, skip=("waypoint",))
+    node.handle(key("0", "waypoint"), encode(Waypoint(1.0, *goal, 1, dock=True)), 0.0)
+    cmd = node.tick(0.05, 1.0)[0][1]
+    assert cmd.vx == pytest.approx(min(0.15, DockSettings.speed, math.sqrt(2 * DockSettings.decel * 0.15)), abs=1e-6)
+    assert abs(cmd.vy) < 1e-6 and cmd.wz == 0.0 and node.counters.get("dock") == 1
+    node.handle(key("0", "points"), encode(ScanPoints(1.0, [(1.3, 0.0)])), 0.1)  # 0.1 m off the bumper
+    assert node.tick(0.15, 1.0)[0][1].vx == 0.0 and node.counters.get("dock.blocked") == 1
+    node.handle(key("0", "waypoint"), encode(Waypoint(1.0, *goal, 1, dock=True)), 0.5)
+    policy_inputs(node, "0", 0.5, skip=("waypoint", "points"))
+    assert node.tick(0.55, 1.0)[0][1].vx == 0.0 and node.counters.get("dock.no_points") == 1  # points 450 ms old

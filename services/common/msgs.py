@@ -401,13 +401,16 @@ class Path(Message):
 
 @dataclass(frozen=True)
 class Waypoint(Message):
-    """The path point the robot is heading for now (``index`` into the current path)."""
+    """The path point the robot is heading for now (``index`` into the current path);
+    ``dock``: it is the goal and the robot has arrived, the final approach onto it
+    (services/planner/dock.py) drives instead of the local method."""
 
     TYPE: ClassVar[str] = "waypoint"
     stamp: float = _stamp()
     x: float = spec()  # [m]
     y: float = spec()  # [m]
     index: int = spec(0, MAX_PATH_POINTS)
+    dock: bool = False
 
 
 @dataclass(frozen=True)

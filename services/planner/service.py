@@ -20,9 +20,12 @@ liveliness      swervenav/alive/planner/<robot>      for every robot served
 ==============  ===================================  ==========================================
 
 States (:class:`services.common.msgs.Progress`): ``idle`` (no goal, cancelled, reset),
-``active`` (a path, waypoints flowing while the odometry is fresh), ``reached``
-(within ``--goal-tol`` of the goal: no more waypoints, so the policy goes quiet and the
-fuzzy watchdog stops the robot), ``failed`` (:class:`PlanningError`: the goal is outside
+``active`` (a path, waypoints flowing while the odometry is fresh; once within
+``--goal-tol`` of the goal, the final approach: for at most ``--dock-time`` the waypoint
+is the goal itself with ``dock`` set, and the policy service drives the docking
+controller of :mod:`services.planner.dock` instead of the local method), ``reached``
+(within the docking tolerance, 0.05 m, or the approach time is up: no more waypoints, so
+the policy goes quiet and the fuzzy watchdog stops the robot), ``failed`` (:class:`PlanningError`: the goal is outside
 the map, in an obstacle or unreachable; ``detail`` says which; never a crash).
 
 Re-planning, kept simple: from the robot's pose, for the same goal, when
@@ -53,7 +56,7 @@ import numpy as np
 import zenoh
 
 from services.common import msgs
-from services.common.args import positive, robots
+from services.common.args import non_negative, positive, robots
 from services.common.inbox import Inbox
 from services.common.bus import BusConfig, Publishers, add_bus_args, bus_from_args, open_session
 from services.common.msgs import (
@@ -78,6 +81,7 @@ from services.common.msgs import (
 from services.common.process import FixedRate, service_main, sync_tokens
 from services.common.robot import ConfigError, RobotConfig
 from services.planner.astar import GlobalPlanner, PlanningError
+from services.planner.dock import DockSettings
 from services.planner.follower import WaypointFollower
 from services.sim.scenario import Scenario, load_scenario
 
@@ -108,6 +112,7 @@ class PlannerServiceConfig:
     resolution: float = 0.1  # [m] grid cell
     robot: str | None = None  # robot config file; None: the shipped robot
     bus: BusConfig = field(default_factory=BusConfig)
+    dock_time: float = 3.0  # [s sim] after arriving, the final approach onto the goal for at most this long (0: none)
 
 
 # ---- the core, no bus ------------------------------------------------------------------
@@ -129,6 +134,7 @@ class RobotPlan:
     best_remaining: float = math.inf  # [m] stuck detection
     ticks_since_progress: int = 0
     path_sent: float = -math.inf  # [s] monotonic time the path was last published
+    dock_ticks: int = -1  # ticks of the final approach so far (-1: not arrived yet)
 
     def remaining(self) -> float:
         if self.follower is None:
@@ -147,6 +153,7 @@ class PlannerNode:
         self._lock = threading.Lock()
         self.period = 1.0 / config.rate_hz  # [s sim] per tick
         self.stuck_ticks = max(1, int(round(config.stuck_s / self.period)))
+        self.dock_ticks = int(round(config.dock_time / self.period))
         self.odom_timeout = config.odom_timeout_ms / 1e3  # [s]
         self.scenario_name = config.scenario
         self.scenario = load_scenario(config.scenario)
@@ -302,6 +309,7 @@ class PlannerNode:
             self.counters.add("replans")
         r.best_remaining, r.ticks_since_progress = math.inf, 0
         r.path_sent = -math.inf
+        r.dock_ticks = -1
         self.counters.add("plans")
         log.info("robot %s: goal %d: %s, %d points", r.id, r.goal.id, r.detail, len(path.points))
         return True
@@ -323,11 +331,8 @@ class PlannerNode:
             if r.replan_reason:
                 reason, r.replan_reason = r.replan_reason, ""
                 self._plan(r, reason)
-            if r.state == "active" and distance <= self.config.goal_tol:
-                r.state, r.detail = "reached", f"within {distance:.2f} m of the goal"
-                r.follower = None
-                self.counters.add("reached")
-                log.info("robot %s: goal %d reached (%.2f m)", r.id, r.goal.id, distance)
+            if r.state == "active" and (r.dock_ticks >= 0 or distance <= self.config.goal_tol):
+                out += self._arrive(r, distance, stamp)
             elif r.state == "active" and r.follower is not None:
                 out += self._follow(r, now, stamp)
         elif r.state == "active":
@@ -341,6 +346,24 @@ class PlannerNode:
         out.append((key(r.id, "progress"), Progress(stamp, goal_id, r.state, remaining, distance,
                                                       r.replans, r.detail[: msgs.MAX_STR])))
         return out
+
+    def _arrive(self, r: RobotPlan, distance: float, stamp: float) -> list[tuple[str, Message]]:
+        """Arrived within the goal tolerance: the final approach (a ``dock`` waypoint on the goal)
+        until within DockSettings.tol or ``dock_time``, then reached (the policy service idles:
+        no waypoint, zero command)."""
+        if r.dock_ticks < 0:
+            log.info("robot %s: goal %d: arrived (%.2f m), final approach", r.id, r.goal.id, distance)
+            r.dock_ticks = 0
+        if distance <= DockSettings.tol or r.dock_ticks >= self.dock_ticks:
+            r.state, r.detail = "reached", f"within {distance:.2f} m of the goal"
+            r.follower = None
+            self.counters.add("reached")
+            log.info("robot %s: goal %d reached (%.2f m)", r.id, r.goal.id, distance)
+            return []
+        r.dock_ticks += 1
+        r.detail = f"final approach, {distance:.2f} m"
+        index = min(len(r.arc) - 1 if r.arc is not None else 0, msgs.MAX_PATH_POINTS)
+        return [(key(r.id, "waypoint"), Waypoint(stamp, float(r.goal.x), float(r.goal.y), index, dock=True))]
 
     def _follow(self, r: RobotPlan, now: float, stamp: float) -> list[tuple[str, Message]]:
         f = r.follower
@@ -397,6 +420,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"[m] local goal distance along the path (default: {d.lookahead:g})")
     p.add_argument("--goal-tol", type=positive, default=d.goal_tol,
                    help=f"[m] goal reached within this distance (default: {d.goal_tol:g})")
+    p.add_argument("--dock-time", type=non_negative, default=d.dock_time,
+                   help=f"[s sim] after arriving, the final approach onto the goal for at most this long "
+                        f"(0: reached on arrival; default: {d.dock_time:g})")
     p.add_argument("--stuck-s", type=positive, default=d.stuck_s,
                    help=f"[s sim] re-plan after this long without progress (default: {d.stuck_s:g})")
     p.add_argument("--odom-timeout-ms", type=positive, default=d.odom_timeout_ms,
@@ -412,7 +438,7 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(args: argparse.Namespace) -> PlannerServiceConfig:
     return PlannerServiceConfig(args.scenario, args.robots, args.rate, args.rate_hz, args.lookahead,
                                 args.goal_tol, args.stuck_s, args.odom_timeout_ms, args.resolution,
-                                args.robot, bus_from_args(args))
+                                args.robot, bus_from_args(args), args.dock_time)
 
 
 class PlannerService:
@@ -426,7 +452,7 @@ class PlannerService:
         self.params: dict[str, bool | int | float | str] = {
             "scenario": config.scenario, "robots": config.robots, "rate": float(config.rate),
             "rate_hz": float(config.rate_hz), "lookahead": float(config.lookahead),
-            "goal_tol": float(config.goal_tol), "stuck_s": float(config.stuck_s),
+            "goal_tol": float(config.goal_tol), "stuck_s": float(config.stuck_s), "dock_time": float(config.dock_time),
             "odom_timeout_ms": float(config.odom_timeout_ms), "resolution": float(config.resolution),
             "inflation": float(node.planner.inflation), "inbox_size": INBOX_SIZE,
         }

@@ -83,6 +83,7 @@ from services.common.msgs import (
 )
 from services.common.process import FixedRate, service_main, sync_tokens
 from services.common.robot import ConfigError, RobotConfig
+from services.planner.dock import dock_clear, dock_twist
 from services.planner.local import LocalContext, make_local_planner, to_body
 from services.policy import DEFAULT_POLICY
 from services.sim.lidar import LidarConfig, denormalise
@@ -271,6 +272,10 @@ class PolicyNode:
             else:
                 if r.imu_window:
                     inputs["imu_mean"] = self.imu_mean(r)  # type: ignore[assignment]
+                if wp.dock and "points" not in inputs:  # the final approach checks its way against them
+                    points = r.fresh("points", now, self.deadline)
+                    if points is not None:
+                        inputs["points"] = points
                 ready.append((r, inputs))
         if not ready:
             return []
@@ -329,6 +334,33 @@ class PolicyNode:
         return np.mean(np.asarray(got, dtype=float), axis=0)
 
     def _act(self, ready: list[tuple[RobotInputs, dict[str, Message]]]) -> np.ndarray:
+        docking = [k for k, (_, inputs) in enumerate(ready) if inputs["waypoint"].dock]  # type: ignore[union-attr]
+        if not docking:
+            return self._act_method(ready)
+        twists = np.zeros((len(ready), 3))
+        rest = [k for k in range(len(ready)) if k not in docking]
+        if rest:
+            twists[rest] = self._act_method([ready[k] for k in rest])
+        for k in docking:
+            twists[k] = self.dock(ready[k][1])
+        return twists
+
+    def dock(self, inputs: dict[str, Message]) -> np.ndarray:
+        """The final approach onto a ``dock`` waypoint (the goal), or zero where the footprint
+        would pass within the margin of a LiDAR point on the way."""
+        odom: Odom = inputs["odom"]  # type: ignore[assignment]
+        wp: Waypoint = inputs["waypoint"]  # type: ignore[assignment]
+        pose, goal = np.array([odom.x, odom.y, odom.yaw]), np.array([wp.x, wp.y])
+        if "points" not in inputs:
+            self.counters.add("dock.no_points")
+            return np.zeros(3)
+        if not dock_clear(self.robot, pose, goal, self.context(inputs).points):
+            self.counters.add("dock.blocked")
+            return np.zeros(3)
+        self.counters.add("dock")
+        return dock_twist(pose, goal)
+
+    def _act_method(self, ready: list[tuple[RobotInputs, dict[str, Message]]]) -> np.ndarray:
         if self.config.method == "proposed":
             obs = np.concatenate([self.observation(inputs) for _, inputs in ready])
             twists = np.asarray(self.policy.act(obs), dtype=float).reshape(len(ready), -1) * self.robot.limits
