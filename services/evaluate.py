@@ -54,7 +54,7 @@ from services.common.kinematics import MODE_NAMES
 from services.common.robot import RobotConfig, default_robot
 from services.fuzzy.controller import ControllerSettings
 from services.planner.dock import DockSettings, dock_clear, dock_twist
-from services.planner.follower import WaypointFollower
+from services.planner.follower import LOOKAHEAD, WaypointFollower
 from services.planner.local import LocalContext, make_local_planner, to_body
 from services.policy import DEFAULT_POLICY
 from services.sim.env import ACTION_DIMS, WheelMapper
@@ -75,7 +75,7 @@ PAPER = {  # Wang et al., Table (PP m, AS m/s, PE %, SR %)
 @dataclass
 class EvalConfig:
     backend: str = "pybullet"  # pybullet | fast
-    lookahead: float = 2.0  # [m] local goal distance along the A* path (the shipped policy trained to 2.5 m)
+    lookahead: float = LOOKAHEAD  # [m] local goal distance along the A* path (the policies' route carrot)
     base_time: float = 20.0  # [s] time limit T = base_time + time_per_m * L*
     time_per_m: float = 4.0  # [s/m]
     goal_tol: float = 0.2  # [m] arrived within this distance of the goal

@@ -32,6 +32,7 @@ from services.common.msgs import (
 )
 from services.common.robot import default_robot
 from services.launcher import Stack
+from services.planner.follower import LOOKAHEAD
 from services.planner.service import PlannerNode, PlannerServiceConfig
 from services.policy.service import PolicyNode, PolicyServiceConfig
 from services.sim.lidar import LidarConfig, normalise
@@ -187,7 +188,7 @@ def test_planner_plans_publishes_waypoints_and_reaches(planner):
     path, wp, prog = out[key("0", "path")], out[key("0", "waypoint")], out[key("0", "progress")]
     assert path.points[0] == pytest.approx(START[:2]) and path.points[-1] == pytest.approx(GOAL)
     assert prog.state == "active" and prog.goal_id == 1 and prog.remaining == pytest.approx(path.length, abs=0.01)
-    assert math.dist((wp.x, wp.y), START[:2]) == pytest.approx(3.0, abs=0.05)  # lookahead 3 m
+    assert math.dist((wp.x, wp.y), START[:2]) == pytest.approx(LOOKAHEAD, abs=0.05)  # the carrot the policies train on
     assert out[key("1", "progress")].state == "idle" and key("1", "waypoint") not in out
     planner.handle(key("0", "odom"), odom(4.6, 17.05), 0.2)  # arrived (0.11 m): the final approach
     out = outputs(planner, 0.3)

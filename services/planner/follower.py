@@ -20,10 +20,13 @@ import numpy as np
 from services.planner.astar import Path
 
 
+LOOKAHEAD = 2.0  # [m] the carrot's distance along the path: what the policies train on, eval and the stack use
+
+
 class WaypointFollower:
     """Carrot ``lookahead`` [m] ahead of the robot's projection on a path."""
 
-    def __init__(self, path: Path | np.ndarray, lookahead: float = 3.0, window: float | None = None):
+    def __init__(self, path: Path | np.ndarray, lookahead: float = LOOKAHEAD, window: float | None = None):
         pts = path.points if isinstance(path, Path) else np.asarray(path, dtype=float).reshape(-1, 2)
         if len(pts) == 0:
             raise ValueError("WaypointFollower: empty path")

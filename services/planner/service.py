@@ -82,7 +82,7 @@ from services.common.process import FixedRate, service_main, sync_tokens
 from services.common.robot import ConfigError, RobotConfig
 from services.planner.astar import GlobalPlanner, PlanningError
 from services.planner.dock import DockSettings
-from services.planner.follower import WaypointFollower
+from services.planner.follower import LOOKAHEAD, WaypointFollower
 from services.sim.scenario import Scenario, load_scenario
 
 log = logging.getLogger(__name__)
@@ -105,7 +105,7 @@ class PlannerServiceConfig:
     robots: int = 1  # robots "0" .. "N-1"
     rate: float = 1.0  # the sim's time scale (sim seconds per wall second)
     rate_hz: float = 10.0  # [Hz sim] waypoint / progress rate
-    lookahead: float = 3.0  # [m] local goal distance along the path
+    lookahead: float = LOOKAHEAD  # [m] local goal distance along the path
     goal_tol: float = 0.2  # [m] reached within this distance of the goal
     stuck_s: float = 10.0  # [s sim] no progress for this long: re-plan
     odom_timeout_ms: float = 500.0  # [ms wall] older odometry: no waypoints

@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from services.planner.follower import LOOKAHEAD
+
 TRAIN_NOTE = "random procedural layouts only (S1, S2, S3 are held out for evaluation)"
 
 
@@ -45,7 +47,7 @@ class ImitateConfig:
     dagger_episodes: int = 60  # routes the cloned policy drives per round
     dist_min: float = 3.0  # [m] straight-line start-goal distance of a route
     dist_max: float = 12.0
-    lookahead: float = 2.0  # [m] the evaluation's local goal distance along the A* path
+    lookahead: float = LOOKAHEAD  # [m] the evaluation's local goal distance along the A* path
     steps: int = 6000  # gradient steps per fit
     batch: int = 256
     lr: float = 3e-4

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from services.fuzzy.controller import ControllerSettings
+from services.planner.follower import LOOKAHEAD
 from services.policy.networks import Policy
 from services.policy.sac import SAC, ReplayBuffer, SACConfig
 from services.sim.env import FastVecNav, PoolConfig, layout_pool
@@ -71,7 +72,7 @@ class TrainConfig:
     route_min: float = 3.0  # [m] straight-line start-goal distance of a route
     route_max: float = 12.0
     route_steps: int = 300  # steps per route episode
-    route_lookahead: float = 2.0  # [m] carrot distance along the path (the evaluation's)
+    route_lookahead: float = LOOKAHEAD  # [m] carrot distance along the path (the evaluation's)
     time_penalty: float = 0.0  # reward shaping: cost per step (0 = the method's reward)
     realise_weight: float = 0.0  # reward shaping: cost of the command's part the motion mode drops (0 = off)
     yaw_weight: float | None = None  # reward shaping: weight of |wz| (None = l_st = 0.5, the method's)

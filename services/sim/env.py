@@ -37,6 +37,7 @@ from services.common import kinematics as kin
 from services.common.kinematics import MODE_NAMES
 from services.common.robot import RobotConfig, default_robot
 from services.fuzzy.controller import BatchFuzzyController, ControllerSettings
+from services.planner.follower import LOOKAHEAD
 from services.sim.fast import FastSingle, FastWorld
 from services.sim.layouts import random_layout
 from services.sim.occupancy import distance_field
@@ -229,7 +230,7 @@ class FastVecNav:
                  lidar: LidarConfig = LidarConfig(), task_config: TaskConfig = TaskConfig(),
                  controller: ControllerSettings = ControllerSettings(), seed: int = 0,
                  route_pool: list[Scenario] | None = None, route_frac: float = 0.0, route_steps: int = 300,
-                 route_lookahead: float = 2.0):
+                 route_lookahead: float = LOOKAHEAD):
         self.robot = robot or default_robot()
         self.lidar, self.cfg, self.n = lidar, task_config, n
         if route_frac > 0 and not route_pool:
