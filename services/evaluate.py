@@ -241,6 +241,7 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
         mode_counts = np.zeros(len(MODE_NAMES))
         traj = [[state.x, state.y, 0]]
         collision, struck = None, False
+
         def control(driver: str) -> bool:
             """One 10 Hz step driven by ``local`` (the method, towards the carrot), ``dock`` (the
             final approach onto the goal) or ``brake`` (zero); False where the dock is not clear."""
@@ -269,7 +270,6 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
                         record.append((obs, action, np.asarray(label.act(ctx), dtype=float) / robot.limits))
             else:
                 action = np.zeros(ACTION_DIMS[action_mode])
-            pursue = driver == "local"
             steer, speed = mapper(action[None], task_cfg.dt, state.steer[None])
             prev_xy = np.array([state.x, state.y])
             state = world.step(steer[0], speed[0], task_cfg.dt)
@@ -278,7 +278,7 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
             drag_sum += float(np.sqrt(np.sum(state.drag**2)))
             acc = np.array([state.ax, state.ay])
             jerk_sum += float(np.linalg.norm(acc - prev_acc)) / task_cfg.dt
-            if action_mode == "hierarchical" and pursue:
+            if action_mode == "hierarchical" and driver == "local":  # what the method asked for
                 commanded += float(np.abs(np.clip(action, -1.0, 1.0) * robot.limits).sum())
                 executed += float(np.abs(state.twist).sum())
             prev_acc = acc
