@@ -25,7 +25,7 @@ browser:
 demo: $(STAMP)
 	$(BIN)/swervenav up --scenario S2 --task 5
 
-# How services/policy/trained was produced (about 30 + 42 min on 2 cores): a mode-head DWA clone with
+# How services/policy/trained was produced, exactly (re-run end to end 2026-12-17: 44 + 53 min beside other jobs): a mode-head DWA clone with
 # DAgger through the safety shield, labelled by DWA with a 0.25 m margin, the best of 3 fits on validation routes, then SAC fine-tuned from it. Copy runs/policy's
 # policy.pt, policy.json, config.json, metrics.csv and curves.png into services/policy/trained.
 policy: $(STAMP)
