@@ -347,3 +347,20 @@ def test_sac_fine_tunes_a_mode_head_clone_and_keeps_its_modes(tmp_path):
         assert float(prior_loss(tr.agent.actor, tr.agent.prior, obs)) == pytest.approx(want, rel=1e-5)
         tr.agent.actor.mode.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 50.0]))  # now it always picks RM
         assert float(prior_loss(tr.agent.actor, tr.agent.prior, obs)) > 5.0  # the prior's modes pull back
+
+
+def test_max_updates_stops_training_at_exactly_that_many_updates(tmp_path, capsys):
+    """An exact stop point (a wall-clock limit stops wherever the clock says)."""
+    import json
+
+    from services.cli import main
+    from services.policy.train import Trainer, TrainConfig
+
+    cfg = TrainConfig(episodes=1000, envs=2, layouts=2, tasks_per_layout=2, learning_starts=40, max_updates=25,
+                      sac=SACConfig(hidden=16, batch_size=8))
+    summary = Trainer(cfg, tmp_path / "run", progress=False).run()
+    # the step that fills the buffer to learning_starts (the 20th of 2 envs) makes the first update
+    assert summary["updates"] == 25 and summary["env_steps"] == 2 * (40 // 2 + 25 - 1)
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["max_updates"] == 25
+    assert main(["train", "--max-updates", "0", "--out", str(tmp_path / "bad"), "--no-progress"]) == 2
+    assert "--max-updates must be >= 1" in capsys.readouterr().err

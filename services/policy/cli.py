@@ -30,6 +30,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--updates-per-step", type=int, default=None, help="SAC updates per vectorised step")
     p.add_argument("--time-limit", type=float, default=None,
                    help="stop once the run has trained this many minutes (with --resume: in all, the earlier time too)")
+    p.add_argument("--max-updates", type=int, default=None, metavar="N",
+                   help="stop once the agent has made N SAC updates (an exact stop point, unlike --time-limit)")
     p.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--velocity-in-state", action="store_true",
@@ -127,6 +129,11 @@ def run_train(args: argparse.Namespace) -> int:
         cfg.updates_per_step = args.updates_per_step
     if args.time_limit is not None:
         cfg.time_limit_min = args.time_limit
+    if args.max_updates is not None:
+        if args.max_updates < 1:
+            print(f"error: --max-updates must be >= 1, got {args.max_updates}", file=sys.stderr)
+            return 2
+        cfg.max_updates = args.max_updates
     trainer = Trainer(cfg, out, resume=resume, progress=not args.no_progress)
     summary = trainer.run()
     print(json.dumps(summary))

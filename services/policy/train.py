@@ -90,6 +90,7 @@ class TrainConfig:
     curriculum_step: float = 0.1  # level increment; at level 1 the pool's own tasks are used
     checkpoint_every: int = 200  # episodes between checkpoints
     time_limit_min: float = 0.0  # stop after this many minutes (0 = no limit)
+    max_updates: int = 0  # stop once the agent has made this many SAC updates (0 = no limit): an exact stop point
     sac: SACConfig = field(default_factory=SACConfig)
     train_scenarios: str = "random procedural layouts only (S1, S2, S3 are held out for evaluation)"
 
@@ -247,6 +248,8 @@ class Trainer:
         try:
             while self.episode < cfg.episodes:
                 if cfg.time_limit_min and self._wall() > cfg.time_limit_min * 60:
+                    break
+                if cfg.max_updates and self.agent.updates >= cfg.max_updates:
                     break
                 if len(self.buffer) < cfg.learning_starts and cfg.warmup == "demo":
                     act = demo_action(self.env, obs, self.rng, cfg.warmup_noise)
