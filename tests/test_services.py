@@ -548,3 +548,7 @@ def test_policy_service_drives_the_final_approach_on_a_dock_waypoint(random_poli
     node.handle(key("0", "waypoint"), encode(Waypoint(1.0, *goal, 1, dock=True)), 0.5)
     policy_inputs(node, "0", 0.5, skip=("waypoint", "points"))
     assert node.tick(0.55, 1.0)[0][1].vx == 0.0 and node.counters.get("dock.no_points") == 1  # points 450 ms old
+    far = (x + 3.0 * math.cos(yaw), y + 3.0 * math.sin(yaw))  # a dock waypoint 3 m away: refused, counted
+    policy_inputs(node, "0", 1.0, skip=("waypoint",))
+    node.handle(key("0", "waypoint"), encode(Waypoint(1.0, *far, 1, dock=True)), 1.0)
+    assert node.tick(1.05, 1.0)[0][1].vx == 0.0 and node.counters.get("dock.too_far") == 1

@@ -33,6 +33,7 @@ class DockSettings:
     speed: float = 0.2  # [m/s] v_dock, the fastest approach
     decel: float = 0.5  # [m/s^2] a of the stopping profile (half the robot's limit: the ramps lag)
     margin: float = 0.05  # [m] least footprint clearance on the way to the goal
+    reach: float = 0.5  # [m] farthest goal it approaches (it arrives from 0.2 m; anything farther is a bad waypoint)
 
 
 def _body_error(pose: np.ndarray, goal: np.ndarray) -> tuple[float, float]:

@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 from collections import deque
 import threading
@@ -83,7 +84,7 @@ from services.common.msgs import (
 )
 from services.common.process import FixedRate, service_main, sync_tokens
 from services.common.robot import ConfigError, RobotConfig
-from services.planner.dock import dock_clear, dock_twist
+from services.planner.dock import DockSettings, dock_clear, dock_twist
 from services.planner.local import LocalContext, make_local_planner, to_body
 from services.policy import DEFAULT_POLICY
 from services.sim.lidar import LidarConfig, denormalise
@@ -353,6 +354,9 @@ class PolicyNode:
         pose, goal = np.array([odom.x, odom.y, odom.yaw]), np.array([wp.x, wp.y])
         if "points" not in inputs:
             self.counters.add("dock.no_points")
+            return np.zeros(3)
+        if math.dist(pose[:2], goal) > DockSettings.reach:  # the planner docks from 0.2 m: not a path to drive
+            self.counters.add("dock.too_far")
             return np.zeros(3)
         if not dock_clear(self.robot, pose, goal, self.context(inputs).points):
             self.counters.add("dock.blocked")
