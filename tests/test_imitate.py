@@ -126,14 +126,17 @@ def test_a_mode_head_policy_round_trips_and_acts_as_its_torch_actor(tmp_path):
 
     torch.manual_seed(1)
     actor = Actor(OBS_DIM, 3, 16, modes=4)
+    with torch.no_grad():
+        actor.mode.weight.mul_(30.0)  # logits that vary enough for every mode to win somewhere
     Policy(actor, {"obs_dim": OBS_DIM, "act_dim": 3, "hidden": 16, "modes": 4}).save(tmp_path)
     pol = Policy.load(tmp_path)
     x = np.random.default_rng(2).normal(size=(200, OBS_DIM)).astype(np.float32)
     want = actor.deterministic(torch.as_tensor(x)).numpy()
     np.testing.assert_allclose(pol.act(x), want, atol=1e-5)
-    np.testing.assert_allclose(pol.act(x[3]), want[3], atol=1e-5)
     means, logits = actor.heads(torch.as_tensor(x))
     k = logits.argmax(-1).numpy()
+    assert set(k) == {0, 1, 2, 3}  # the one-observation path below meets every mode
+    np.testing.assert_allclose(np.stack([pol.act(r) for r in x]), want, atol=1e-5)
     masks = np.array([[1, 0, 1], [1, 1, 0], [0, 1, 0], [0, 0, 1]])
     assert np.all(want[masks[k] == 0] == 0)  # what the chosen mode cannot drive is exactly zero
     with np.testing.assert_raises(ValueError):

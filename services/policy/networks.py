@@ -169,7 +169,7 @@ class Policy:
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic action for one (41,) or a batch (N, 41) of observations."""
         x = np.asarray(obs, dtype=np.float32)
-        if x.shape[-1] != self.obs_dim or not np.all(np.isfinite(x)):
+        if x.shape[-1] != self.obs_dim or not np.isfinite(x).all():
             raise ValueError(f"observation must be finite with {self.obs_dim} values, got shape {x.shape}")
         h = x
         layers = self._numpy_layers()
@@ -179,7 +179,11 @@ class Policy:
         w, b = layers[n_body]
         mean = h @ w + b
         if self.actor.modes:
-            k = np.argmax(h @ layers[-1][0] + layers[-1][1], axis=-1)
+            logits = h @ layers[-1][0] + layers[-1][1]
+            if x.ndim == 1:  # the deployed case: plain indexing, take_along_axis costs ~20 us here
+                k = int(logits.argmax())
+                return np.tanh(mean[3 * k:3 * k + 3] * MODE_MASKS[k])
+            k = np.argmax(logits, axis=-1)
             means = mean.reshape(*mean.shape[:-1], self.actor.modes, -1) * MODE_MASKS
             mean = np.take_along_axis(means, k[..., None, None], axis=-2)[..., 0, :]
         return np.tanh(mean)
