@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from services.policy.imitate import ImitateConfig, collect, fit
@@ -166,3 +167,53 @@ def test_select_keeps_the_candidate_that_reaches_most_validation_routes(tmp_path
     assert summary["final_loss"] == chosen["fit_loss"] and all(c["fit_loss"] > 0 for c in sel["candidates"])
     assert json.loads((tmp_path / "imitate.json").read_text())["selection"]["chosen"] == sel["chosen"]
     assert not (tmp_path / "candidate").exists() and Policy.load(tmp_path).actor.modes == 4
+
+
+def test_an_annealed_fit_ends_on_the_ema_of_cosine_decayed_steps():
+    """fit(anneal=True) by hand: lr_i = lr/2 (1 + cos(pi i / N)), theta_ema <- d theta_ema + (1 - d) theta."""
+    import copy
+    import math
+
+    from services.policy.imitate import bc_loss, label_modes
+
+    rng = np.random.default_rng(5)
+    obs = rng.normal(size=(64, OBS_DIM)).astype(np.float32)
+    act = rng.uniform(-1, 1, (64, 3)).astype(np.float32)
+    cfg = ImitateConfig(batch=16, lr=1e-2, ema_decay=0.5)
+    torch.manual_seed(0)
+    start = Actor(OBS_DIM, 3, 8, modes=4)
+    annealed = copy.deepcopy(start)
+    fit(annealed, obs, act, cfg, torch.Generator().manual_seed(0), steps=4, anneal=True)
+
+    ref, ema = copy.deepcopy(start), [p.detach().clone() for p in start.parameters()]
+    opt = torch.optim.Adam(ref.parameters(), lr=cfg.lr)
+    gen, k = torch.Generator().manual_seed(0), torch.as_tensor(label_modes(act))
+    lrs = []
+    for i in range(4):
+        opt.param_groups[0]["lr"] = cfg.lr * 0.5 * (1 + math.cos(math.pi * i / 4))
+        lrs.append(opt.param_groups[0]["lr"])
+        idx = torch.randint(0, 64, (16,), generator=gen)
+        opt.zero_grad()
+        bc_loss(ref, torch.as_tensor(obs[idx]), torch.as_tensor(act[idx]), k[idx]).backward()
+        opt.step()
+        ema = [0.5 * e + 0.5 * p.detach() for e, p in zip(ema, ref.parameters())]
+    assert lrs[0] == cfg.lr and lrs[2] == pytest.approx(cfg.lr / 2)  # the cosine: full, ..., half, ...
+    for got, want in zip(annealed.parameters(), ema):
+        torch.testing.assert_close(got.detach(), want)  # the averaged weights, not the last step's
+    assert not all(torch.equal(g, p) for g, p in zip(annealed.parameters(), ref.parameters()))
+    plain = copy.deepcopy(start)
+    fit(plain, obs, act, cfg, torch.Generator().manual_seed(0), steps=4)
+    assert not all(torch.equal(g, p) for g, p in zip(plain.parameters(), ref.parameters()))  # other steps
+
+
+def test_select_steps_and_anneal_need_fresh_fits(capsys):
+    import pytest
+
+    from services.policy.imitate import main
+
+    for argv in (["--select-anneal"], ["--select", "1", "--select-steps", "100"], ["--select", "3", "--select-steps", "0"]):
+        with pytest.raises(SystemExit) as exc:
+            main(["--out", "/nonexistent/never", *argv])
+        assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "K must be >= 2" in err and "--select-steps must be >= 1" in err

@@ -66,6 +66,9 @@ class ImitateConfig:
     select: int = 1  # candidates after the last round: the chained actor + (select - 1) fresh fits on all the data
     val_routes: int = 40  # held-out procedural routes each candidate drives (no shield); the best is kept
     val_seed: int = 1_000_003  # their seed: other floors than the training routes', never S1-S3
+    select_steps: int | None = None  # gradient steps of each fresh fit (None: ``steps``)
+    select_anneal: bool = False  # fresh fits: cosine-decayed learning rate and EMA weights (``fit``)
+    ema_decay: float = 0.999  # the EMA's decay per step when annealing
 
     def state(self):
         from services.sim.observation import TaskConfig
@@ -199,20 +202,47 @@ def bc_loss(actor, o, a, k=None, w_mode: float = 0.1):
     return ((torch.tanh(mean) - a) ** 2).mean() + w_mode * F.cross_entropy(logits, k)
 
 
-def fit(actor, obs: np.ndarray, act: np.ndarray, cfg: ImitateConfig, gen) -> float:
-    """``cfg.steps`` Adam steps of the BC loss on minibatches; the final loss."""
+def fit(actor, obs: np.ndarray, act: np.ndarray, cfg: ImitateConfig, gen, steps: int | None = None,
+        anneal: bool = False) -> float:
+    """``steps`` (default ``cfg.steps``) Adam steps of the BC loss on minibatches; the final loss.
+
+    ``anneal``: the learning rate decays on a cosine from ``cfg.lr`` to 0,
+
+        lr_i = lr / 2 (1 + cos(pi i / N)),
+
+    and the actor ends with the exponential moving average of its weights,
+    theta_ema <- d theta_ema + (1 - d) theta (d = ``cfg.ema_decay``), instead of the last
+    step's: a constant-rate fit stops wherever its last minibatches left it, and such
+    fits of one recipe spread from 27 to 43 of the 90 S1-S3 tasks (see the README).
+    """
+    import copy
+    import math
+
     import torch
 
+    steps = cfg.steps if steps is None else steps
     o, a = torch.as_tensor(obs), torch.as_tensor(act)
     k = torch.as_tensor(label_modes(act)) if actor.modes else None
     opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
+    ema = copy.deepcopy(actor) if anneal else None
     loss = torch.tensor(0.0)
-    for _ in range(cfg.steps):
+    for i in range(steps):
+        if anneal:
+            for group in opt.param_groups:
+                group["lr"] = cfg.lr * 0.5 * (1.0 + math.cos(math.pi * i / steps))
         idx = torch.randint(0, len(o), (cfg.batch,), generator=gen)
         loss = bc_loss(actor, o[idx], a[idx], None if k is None else k[idx], cfg.w_mode)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if ema is not None:
+            with torch.no_grad():
+                for pe, p in zip(ema.parameters(), actor.parameters()):
+                    pe.lerp_(p, 1.0 - cfg.ema_decay)
+    if ema is not None:
+        actor.load_state_dict(ema.state_dict())
+        with torch.no_grad():  # the loss the saved (averaged) weights have on the last minibatch
+            loss = bc_loss(actor, o[idx], a[idx], None if k is None else k[idx], cfg.w_mode)
     return float(loss.detach())
 
 
@@ -284,7 +314,8 @@ def select_fit(cfg: ImitateConfig, obs: np.ndarray, act: np.ndarray, chained, ch
     for j in range(1, cfg.select):
         torch.manual_seed(cfg.seed + j)
         fresh = Actor(chained.body[0].in_features, 3, cfg.hidden, modes=chained.modes)
-        loss = fit(fresh, obs, act, cfg, torch.Generator().manual_seed(cfg.seed + j))
+        loss = fit(fresh, obs, act, cfg, torch.Generator().manual_seed(cfg.seed + j), cfg.select_steps,
+                   cfg.select_anneal)
         candidates.append((f"fresh fit, seed {cfg.seed + j}", fresh, loss))
         _say(progress, f"fresh fit {j}: loss {loss:.4f}")
     where, vcfg = out / "candidate", replace(cfg, shield=False)
@@ -331,10 +362,18 @@ def main(argv: list[str] | None = None) -> int:
                    help="after the last round keep the best of the chained actor and K-1 fresh fits on "
                         f"--val-routes held-out procedural routes (default {d.select}: the chained actor)")
     p.add_argument("--val-routes", type=int, default=d.val_routes)
+    p.add_argument("--select-steps", type=int, default=None, metavar="N",
+                   help="gradient steps of each fresh fit of --select (default: --steps)")
+    p.add_argument("--select-anneal", action="store_true",
+                   help="fresh fits of --select: cosine-decayed learning rate and EMA weights")
     p.add_argument("--save-data", action="store_true", help="also write the states and labels to DIR/data.npz")
     a = p.parse_args(argv)
     if a.expert_margin is not None and not (a.expert_margin >= 0 and np.isfinite(a.expert_margin)):
         p.error(f"--expert-margin must be a finite value >= 0, got {a.expert_margin}")
+    if a.select_steps is not None and a.select_steps < 1:
+        p.error(f"--select-steps must be >= 1, got {a.select_steps}")
+    if (a.select_steps is not None or a.select_anneal) and a.select < 2:
+        p.error("--select-steps and --select-anneal shape the fresh fits of --select K: K must be >= 2")
     if a.select < 1 or a.val_routes < 1:
         p.error(f"--select and --val-routes must be >= 1, got {a.select} and {a.val_routes}")
     if a.workers < 1:
@@ -347,7 +386,8 @@ def main(argv: list[str] | None = None) -> int:
                         seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state,
                         shield=a.shield, min_dwell=a.min_dwell, structure=a.structure,
                         expert_margin=a.expert_margin, workers=a.workers, mode_head=a.mode_head,
-                        select=a.select, val_routes=a.val_routes)
+                        select=a.select, val_routes=a.val_routes, select_steps=a.select_steps,
+                        select_anneal=a.select_anneal)
     run(cfg, Path(a.out), save_data=a.save_data)
     return 0
 
