@@ -25,7 +25,7 @@ browser:
 demo: $(STAMP)
 	$(BIN)/swervenav up --scenario S2 --task 5
 
-# How services/policy/trained was produced (about 23 + 42 min; re-run end to end 2026-12-17, see the README): a mode-head DWA clone with
+# How services/policy/trained was produced (about 23 + 42 min; re-run end to end 2026-12-17, reproducing its policy.pt bit for bit, see the README): a mode-head DWA clone with
 # DAgger through the safety shield, labelled by DWA with a 0.25 m margin, the best of 3 fits on validation routes, then SAC fine-tuned from it. Copy runs/policy's
 # policy.pt, policy.json, config.json, metrics.csv and curves.png into services/policy/trained.
 policy: $(STAMP)
