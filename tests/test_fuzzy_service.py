@@ -101,6 +101,27 @@ def test_node_teleop_drives_only_in_teleop_mode(node):
     assert run_ticks(node, 2.2, 0.1, both)[-1][1].wheel.source == "policy"
 
 
+def test_the_acceleration_limit_steps_once_per_command_as_in_training():
+    """A command that wakes the node 2 ms after a tick, from rest, is limited over the
+    command's period (as the 10 Hz training loop does), not over the 2 ms: clipped per
+    component over 2 ms, (0.109, 0, 0.003) became (0.002, 0, 0.002), a 1 m radius that
+    the selector reads as RM (the demo's live start, traced), and the robot locked in RM."""
+    node = FuzzyNode(default_robot(), DEADLINE, RATE)  # the service's default settings
+    node.tick(0.0, 0.0)  # no command yet: protective stop
+    cmd = CmdVel(0.002, 0.109, 0.0, 0.003)
+    node.handle("cmd_vel", encode(cmd), received=0.002)
+    first = node.tick(0.002, 0.002)  # woken by the command
+    assert first.mode.mode == "SM" and first.mode.memberships["RM"] == 0.0
+    want = node.controller.twist
+    assert want == pytest.approx((min(0.109, 0.1), 0.0, 0.003))  # one 0.1 s step of 1 m/s^2
+    for t in (0.02, 0.04, 0.06):  # the same command on the next ticks: held, not advanced
+        out = node.tick(t, t)
+        assert out.mode.mode == "SM" and node.controller.twist == want
+    node.handle("cmd_vel", encode(CmdVel(0.1, 0.3, 0.0, 0.0)), received=0.1)
+    node.tick(0.1, 0.1)  # the next command advances by the 98 ms since the last one
+    assert node.controller.twist[0] == pytest.approx(0.1 + 0.098)
+
+
 def test_node_uses_fresh_measured_wheel_angles(node):
     rm = encode(CmdVel(0.0, 0.0, 0.0, 0.2))
     aligned = (-1.1, 1.1, 1.1, -1.1)  # close to the RM shape

@@ -350,11 +350,16 @@ class FuzzyController:
         return best
 
     def step(self, vx: float, vy: float, wz: float, dt: float = 0.1,
-             measured_steer: np.ndarray | None = None) -> WheelCommand:
-        """One control step: the wheel command to send now."""
+             measured_steer: np.ndarray | None = None, accel_dt: float | None = None) -> WheelCommand:
+        """One control step: the wheel command to send now.
+
+        ``accel_dt`` [s] is the time the acceleration limit advances by (default ``dt``):
+        the fuzzy service ticks at 50 Hz but advances it once per new command (see
+        :meth:`services.fuzzy.node.FuzzyNode.tick`), as training and evaluation do at 10 Hz.
+        """
         check_command(vx, vy, wz)
         if self.settings.accel_limit and not self.settings.paper_exact:
-            vx, vy, wz = self.limit_accel(vx, vy, wz, dt)
+            vx, vy, wz = self.limit_accel(vx, vy, wz, dt if accel_dt is None else accel_dt)
         deg = self.selector.degrees(vx, vy, wz)
         mode = self._choose(deg, dt)
         if mode != self.mode:

@@ -103,6 +103,8 @@ class FuzzyNode:
         self.active_source = "none"
         self._wheel_state: tuple[WheelState, float] | None = None
         self._last_tick: float | None = None
+        self._last_cmd: CmdVel | None = None  # the command the acceleration limit last advanced on
+        self._last_advance: float | None = None  # [s] when
 
     # ---- inputs ------------------------------------------------------------------
     def handle(self, topic: str, payload: bytes, received: float) -> Message | None:
@@ -154,8 +156,20 @@ class FuzzyNode:
         measured = None
         if self._wheel_state is not None and now - self._wheel_state[1] <= self.deadline:
             measured = list(self._wheel_state[0].steer)
+        # The acceleration limit advances once per new command, by the time since the last
+        # one (at most 5 periods): as in training and evaluation, where it steps at the
+        # policy's 10 Hz. Advanced per 50 Hz tick, a command that woke the service 2 ms after
+        # a tick was clipped to (2 mm/s, 0, 2 mrad/s) from rest, a 1 m turning radius the
+        # selector reads as RM: the demo robot locked in RM at its start (2 of 6 live runs).
+        if cmd is not self._last_cmd:
+            accel_dt = 5 * self.period if self._last_advance is None else \
+                min(max(now - self._last_advance, 0.0), 5 * self.period)
+            self._last_cmd, self._last_advance = cmd, now
+        else:
+            accel_dt = 0.0  # the same command: hold its limited twist
         switches = self.controller.switches
-        out = self.controller.step(cmd.vx, cmd.vy, cmd.wz, dt * self.time_scale, measured)
+        out = self.controller.step(cmd.vx, cmd.vy, cmd.wz, dt * self.time_scale, measured,
+                                   accel_dt * self.time_scale)
         self.counters.add("mode_switches", self.controller.switches - switches)
         self.counters.add("ticks")
         self.stopped, self.active_source = False, cmd.source
