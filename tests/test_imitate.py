@@ -207,8 +207,6 @@ def test_an_annealed_fit_ends_on_the_ema_of_cosine_decayed_steps():
 
 
 def test_select_steps_and_anneal_need_fresh_fits(capsys):
-    import pytest
-
     from services.policy.imitate import main
 
     for argv in (["--select-anneal"], ["--select", "1", "--select-steps", "100"], ["--select", "3", "--select-steps", "0"]):

@@ -142,7 +142,8 @@ class FuzzyNode:
     # ---- control step ------------------------------------------------------------
     def tick(self, now: float, stamp: float) -> TickOutput:
         """One control step at monotonic time ``now`` [s]; ``stamp`` [s] goes on the outputs."""
-        dt = self.period if self._last_tick is None else min(max(now - self._last_tick, 0.0), 5 * self.period)
+        cap = 5 * self.period  # [s] the longest step a late tick or command may take
+        dt = self.period if self._last_tick is None else min(max(now - self._last_tick, 0.0), cap)
         self._last_tick = now
         cmd = None if self.estopped else self.arbiter.select(now)
         if cmd is None:
@@ -162,8 +163,7 @@ class FuzzyNode:
         # a tick was clipped to (2 mm/s, 0, 2 mrad/s) from rest, a 1 m turning radius the
         # selector reads as RM: the demo robot locked in RM at its start (2 of 6 live runs).
         if cmd is not self._last_cmd:
-            accel_dt = 5 * self.period if self._last_advance is None else \
-                min(max(now - self._last_advance, 0.0), 5 * self.period)
+            accel_dt = cap if self._last_advance is None else min(max(now - self._last_advance, 0.0), cap)
             self._last_cmd, self._last_advance = cmd, now
         else:
             accel_dt = 0.0  # the same command: hold its limited twist
