@@ -29,7 +29,7 @@ defaults:
   rate: 1.0
   method: proposed
   policy: services/policy/trained
-  shield: "off"            # on: the policy service's safety shield (proposed only; not the method's)
+  shield: "off"            # on: the policy service's safety shield; dwa: DWA as its fallback (proposed only; not the method's)
   dashboard_port: 8080
   api_port: 8000
 

@@ -10,8 +10,9 @@
   figures are reported as missing.
 - Shield: one :meth:`services.planner.shield.SafetyShield.filter` call on a real S2
   scan with a wall 1 m ahead of the bumper, for a command it passes (one roll-out) and
-  one it replaces (the fall-back set), beside one DWA step on the same context (the
-  planner whose footprint check it borrows).
+  one it replaces (the fall-back set), and one it hands to DWA (``--shield dwa``: the
+  check, then a DWA step), beside one DWA step on the same context (the planner whose
+  footprint check it borrows).
 """
 
 from __future__ import annotations
@@ -103,12 +104,15 @@ def _shield_latency(n: int) -> dict:
     from services.planner.shield import SafetyShield
 
     robot, ctx = _shield_context()
-    shield, dwa = SafetyShield(robot), DWAPlanner(robot)
+    shield, fallback, dwa = SafetyShield(robot), SafetyShield(robot, fallback="dwa"), DWAPlanner(robot)
+    into = np.array([0.75, 0.0, 0.0])  # fails the check: 1 m to the wall
     passed = time_calls(lambda: shield.filter(ctx, np.zeros(3)), n, warmup=5)
-    replaced = time_calls(lambda: shield.filter(ctx, np.array([0.75, 0.0, 0.0])), n, warmup=5)
+    replaced = time_calls(lambda: shield.filter(ctx, into), n, warmup=5)
+    handed = time_calls(lambda: fallback.filter(ctx, into), n, warmup=5)
     dwa_step = time_calls(lambda: dwa.act(ctx), n, warmup=5)
     return {"shield_pass_us": float(np.median(passed) * 1e6), "shield_replace_us": float(np.median(replaced) * 1e6),
-            "dwa_step_us": float(np.median(dwa_step) * 1e6), "points": len(ctx.points)}
+            "shield_dwa_us": float(np.median(handed) * 1e6), "dwa_step_us": float(np.median(dwa_step) * 1e6),
+            "points": len(ctx.points)}
 
 
 def measure(quick: bool = False) -> dict:
@@ -136,5 +140,7 @@ def render(f: dict) -> str:
          f"{f['dwa_step_us']:.0f} (DWA step)", f"{f['dwa_step_us'] / f['shield_pass_us']:.1f}x"),
         ("shield, command replaced [us]", f"{f['shield_replace_us']:.0f}", f"{f['dwa_step_us']:.0f} (DWA step)",
          f"{f['dwa_step_us'] / f['shield_replace_us']:.1f}x"),
+        ("shield dwa, command handed to DWA [us]", f"{f['shield_dwa_us']:.0f}", f"{f['dwa_step_us']:.0f} (DWA step)",
+         f"{f['dwa_step_us'] / f['shield_dwa_us']:.1f}x"),
     ]
     return table(rows, "swervenav bench policy")

@@ -28,8 +28,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plots", metavar="DIR", default=None, help="trajectory and comparison plots")
     p.add_argument("--workers", type=int, default=2, help="parallel processes")
     p.add_argument("--lookahead", type=float, default=None, help="[m] local goal distance along the A* path")
-    p.add_argument("--shield", action="store_true",
-                   help="proposed: the safety shield between the policy and the fuzzy controller "
+    p.add_argument("--shield", nargs="?", const="on", default=None, choices=("on", "dwa"),
+                   help="proposed: the safety shield between the policy and the fuzzy controller; "
+                   "'dwa': DWA drives for a while wherever the policy's command fails the shield's check "
                    "(services/planner/shield.yaml; not part of the method)")
     p.add_argument("--min-dwell", type=float, default=None, metavar="S",
                    help="[s] the fuzzy controller's minimum time in a mode (default: ControllerSettings', 0.5)")
@@ -70,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     if args.shield and not (args.compare or args.method == "proposed"):
         print(f"error: --shield applies to --method proposed, not {args.method}", file=sys.stderr)
         return 2
-    cfg.shield = args.shield
+    cfg.shield = args.shield or False
     if args.min_dwell is not None:
         if not args.min_dwell >= 0:
             print(f"error: --min-dwell must be >= 0, got {args.min_dwell}", file=sys.stderr)

@@ -11,7 +11,8 @@ One trial = one scenario task driven end to end:
    ``dwa``/``teb``) gives a body twist, the fuzzy controller (with its transition
    supervisor) the wheel commands - except ``pure``, whose actions are the wheels.
    ``--shield`` puts :class:`services.planner.shield.SafetyShield` between ``proposed``
-   and the fuzzy controller (a safety layer the method does not have).
+   and the fuzzy controller (a safety layer the method does not have; ``--shield dwa``:
+   DWA drives for a while wherever the policy's command fails its check).
 4. The world (pybullet by default, or the fast backend) steps at 10 Hz.
 
 Metrics (the method's definitions):
@@ -85,14 +86,16 @@ class EvalConfig:
     rest_speed: float = 0.01  # [m/s, rad/s] at rest below this on every body axis
     policy: str = str(DEFAULT_POLICY)  # proposed policy directory
     pure_policy: str = str(Path(__file__).parent / "policy" / "trained_pure")
-    shield: bool = False  # proposed: a SafetyShield between the policy and the fuzzy controller (not the method's)
+    shield: bool | str = False  # proposed: a SafetyShield before the fuzzy controller (True/"on", "dwa"; not the method's)
     min_dwell: float | None = None  # [s] minimum time in a mode (None: the policy's own, else the default)
     clearance_weight: float | None = None  # A*'s cost near obstacles (None: GlobalPlanner's default; 0: shortest)
     dwa_margin: float | None = None  # [m] DWA's safety margin (None: dwa.yaml's); also DAgger's DWA expert
 
     def label(self, method: str) -> str:
-        """The method's name in tables and JSON (``proposed+shield`` with the shield)."""
-        return f"{method}+shield" if self.shield and method == "proposed" else method
+        """The method's name in tables and JSON (``proposed+shield``, ``proposed+shield-dwa``)."""
+        if method != "proposed" or self.shield in (False, None, "off"):
+            return method
+        return "proposed+shield-dwa" if self.shield == "dwa" else "proposed+shield"
 
 
 @dataclass
@@ -152,7 +155,8 @@ class PolicyPlanner:
         self.shield = shield
 
     def reset(self) -> None:
-        pass
+        if self.shield is not None:
+            self.shield.reset()
 
     def act(self, ctx: LocalContext) -> np.ndarray:
         action = self.policy.act(ctx.obs)
@@ -164,12 +168,9 @@ class PolicyPlanner:
 
 def make_method(method: str, robot: RobotConfig, cfg: EvalConfig):
     if method == "proposed":
-        shield = None
-        if cfg.shield:
-            from services.planner.shield import SafetyShield
+        from services.planner.shield import make_shield
 
-            shield = SafetyShield(robot)
-        return PolicyPlanner(cfg.policy, shield), "hierarchical"
+        return PolicyPlanner(cfg.policy, make_shield(robot, cfg.shield)), "hierarchical"
     if method == "pure":
         return PolicyPlanner(cfg.pure_policy), "pure"
     if method == "dwa" and cfg.dwa_margin is not None:

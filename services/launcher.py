@@ -564,10 +564,10 @@ class Launcher:
             min_dwell = _trained_dwell(policy)  # the dwell the policy was trained through, if it says
         self.values = stack.variables(port=args.port, scenario=scenario, robots=args.robots, task=args.task,
                                       rate=args.rate, method=args.method, policy=policy,
-                                      shield="on" if getattr(args, "shield", False) else None,
+                                      shield=getattr(args, "shield", None),
                                       min_dwell=None if min_dwell is None else f"{min_dwell:g}",
                                       dashboard_port=args.dashboard_port, api_port=args.api_port)
-        if self.values.get("shield", "off") == "on" and self.values.get("method") != "proposed":
+        if self.values.get("shield", "off") != "off" and self.values.get("method") != "proposed":
             raise ConfigError(f"--shield applies to --method proposed, not {self.values.get('method')}")
         self.robots = int(self.values["robots"])
         self.endpoint = stack.endpoint(self.values)
@@ -903,8 +903,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--method", choices=("proposed", "dwa", "teb"), default=None,
                     help="local planner: the SAC policy (proposed), DWA or TEB (default: proposed)")
     up.add_argument("--policy", default=None, metavar="DIR", help="policy directory (default: services/policy/trained)")
-    up.add_argument("--shield", action="store_true",
-                    help="proposed: the policy service's safety shield on (services/planner/shield.yaml)")
+    up.add_argument("--shield", nargs="?", const="on", default=None, choices=("on", "dwa"),
+                    help="proposed: the policy service's safety shield on; 'dwa': DWA drives for a while wherever "
+                         "the policy's command fails its check (services/planner/shield.yaml)")
     up.add_argument("--min-dwell", type=non_negative, default=None, metavar="S",
                     help="[s] the fuzzy controller's minimum time in a mode (default: the one the policy was "
                          "trained with if its policy.json says, else 0.5)")

@@ -44,6 +44,7 @@ def launcher(*argv: str) -> Launcher:
     (["--method", "proposed", "--policy", "/nonexistent/policy"], "no trained policy"),
     (["--scenario", "S9", "--method", "dwa"], "scenario not found"),
     (["--method", "dwa", "--shield"], "--shield applies to --method proposed"),
+    (["--method", "teb", "--shield", "dwa"], "--shield applies to --method proposed"),
 ])
 def test_bad_options_are_refused_before_anything_starts(argv, message):
     with pytest.raises(ConfigError, match=message):
@@ -65,8 +66,9 @@ def test_shield_reaches_the_policy_service_command_line():
         (inst,) = [i for i in one.stack.instances(one.values, one.robots, optional=False) if i.name == "policy"]
         return inst.argv
 
-    on, off = policy_argv("--shield"), policy_argv()
+    on, dwa, off = policy_argv("--shield"), policy_argv("--shield", "dwa"), policy_argv()
     assert on[on.index("--shield") + 1] == "on" and off[off.index("--shield") + 1] == "off"
+    assert dwa[dwa.index("--shield") + 1] == "dwa"
 
 
 def test_the_fuzzy_service_gets_the_dwell_the_policy_was_trained_with(tmp_path):

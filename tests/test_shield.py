@@ -92,6 +92,42 @@ def test_closed_loop_it_slides_along_a_wall_towards_a_goal_beyond_its_end():
     assert math.dist(poses[-1, :2], (8.0, 4.5)) < 0.5
 
 
+def test_closed_loop_dwa_as_the_fallback_drives_round_where_the_nearest_command_holds_still():
+    """The goal is straight ahead past a wall's end: the reckless planner asks for straight
+    ahead, the nearest admissible command is to stop at the wall, and DWA, on the same local
+    goal, goes round the end; once past it the planner's own commands drive again."""
+    wall = [((4.0, -3.0), (4.0, 0.0))]
+    nearest = SafetyShield(ROBOT)
+    poses, _ = closed_loop(Shielded(Straight(), nearest), (8.0, 0.0), wall, t_max=40.0)
+    assert_no_contact(poses, wall)
+    assert math.dist(poses[-1, :2], (8.0, 0.0)) > 4.0 and poses[-1, 0] < 4.0 - HALF[0]  # held at the wall
+    dwa = SafetyShield(ROBOT, fallback="dwa")
+    poses, cmds = closed_loop(Shielded(Straight(), dwa), (8.0, 0.0), wall, t_max=40.0)
+    assert_no_contact(poses, wall)
+    assert math.dist(poses[-1, :2], (8.0, 0.0)) < 0.2
+    assert 0 < dwa.interventions < dwa.steps  # DWA drove part of the way, not all of it
+    vx, vy, wz = cmds[-1]  # the last command was the planner's own: full speed, no turn
+    assert wz == 0.0 and math.hypot(vx / ROBOT.vx_max, vy / ROBOT.vy_max) == pytest.approx(1.0)
+
+
+def test_dwa_fallback_holds_for_its_time_and_reset_hands_back():
+    shield = SafetyShield(ROBOT, fallback="dwa", hold=0.5)
+    points = wall_points([((HALF[0] + 1.0, -10.0), (HALF[0] + 1.0, 10.0))])
+    into = LocalContext(np.array([8.0, 0.0]), np.array([0.5, 0.0, 0.0]), points, None, 0.1)
+    away = np.array([-0.1, 0.0, 0.0])  # safe on its own
+    assert np.array_equal(shield.filter(into, away), away) and shield.interventions == 0
+    shield.filter(into, np.array([0.75, 0.0, 0.0]))  # fails: DWA for 0.5 s = 5 steps, this one included
+    assert [np.array_equal(shield.filter(into, away), away) for _ in range(5)] == [False] * 4 + [True]
+    assert shield.interventions == 5
+    shield.filter(into, np.array([0.75, 0.0, 0.0]))
+    shield.reset()
+    assert np.array_equal(shield.filter(into, away), away)
+    with pytest.raises(ConfigError, match="fallback"):
+        SafetyShield(ROBOT, fallback="stop")
+    with pytest.raises(ConfigError, match="hold"):
+        SafetyShield(ROBOT, fallback="dwa", hold=-1.0)
+
+
 def test_a_non_finite_command_is_passed_on_for_the_caller_to_drop():
     """A NaN from the policy must end in no command at all, not in a window command the
     shield would pick for it."""
@@ -117,6 +153,14 @@ def test_policy_service_shield_needs_points_and_only_fits_the_policy(tmp_path):
         PolicyNode(PolicyServiceConfig(method="dwa", shield=True), ROBOT)
     node = PolicyNode(PolicyServiceConfig(method="proposed", shield=True), ROBOT)
     assert "points" in node.needs and node.robots["0"].shield is not None
+    assert node.robots["0"].shield.dwa is None
+    from services.policy.service import build_parser, config_from_args
+
+    for flag, mode in (([], False), (["--shield"], "on"), (["--shield", "dwa"], "dwa")):
+        config = config_from_args(build_parser().parse_args(flag))
+        assert config.shield == mode
+    node = PolicyNode(config, ROBOT)
+    assert "points" in node.needs and node.robots["0"].shield.dwa is not None
 
 
 def test_eval_with_the_shield_labels_it_and_refuses_other_methods(tmp_path, capsys):
@@ -127,6 +171,10 @@ def test_eval_with_the_shield_labels_it_and_refuses_other_methods(tmp_path, caps
                  "--workers", "1", "--json", str(out), "--no-progress"]) == 0
     s2 = json.loads(out.read_text())["S2"]
     assert s2["method"] == "proposed+shield" and s2["trials"] == 1
+    from services.evaluate import EvalConfig
+
+    assert EvalConfig(shield="dwa").label("proposed") == "proposed+shield-dwa"
+    assert EvalConfig(shield="dwa").label("dwa") == "dwa" and EvalConfig().label("proposed") == "proposed"
     assert main(["eval", "--method", "dwa", "--shield", "--trials", "1"]) == 2
     assert "--shield applies to --method proposed" in capsys.readouterr().err
 
@@ -136,3 +184,4 @@ def test_bench_policy_times_the_shield_beside_a_dwa_step():
 
     f = bench_policy._shield_latency(3)
     assert f["points"] > 61 and 0 < f["shield_pass_us"] < f["shield_replace_us"] and f["dwa_step_us"] > 0
+    assert f["shield_dwa_us"] > f["dwa_step_us"] * 0.5 and f["shield_dwa_us"] > f["shield_pass_us"]

@@ -15,8 +15,15 @@ same footprint check DWA uses, and changes nothing while the policy's command is
 
    (``a`` itself when it is admissible); none admissible: the one with most clearance.
 
+With ``fallback: dwa`` (``--shield dwa``) step 3 is DWA instead: a request that fails the
+check hands the robot to :class:`~services.planner.dwa.DWAPlanner` for ``hold`` seconds
+(renewed while the policy's requests keep failing), and the policy drives again after.
+The nearest admissible command keeps the robot safe but often holds it still where the
+policy keeps asking for the blocked direction; DWA, planning to the same local goal,
+drives it round the obstacle.
+
 ``shield.yaml`` holds the parameters (:class:`ShieldParams`). The method's hierarchy
-(SAC -> fuzzy) has no such layer; ``swervenav eval --shield`` measures what it adds.
+(SAC -> fuzzy) has no such layer; ``swervenav eval --shield [on|dwa]`` measures what it adds.
 """
 
 from __future__ import annotations
@@ -28,13 +35,15 @@ from typing import Any
 
 import numpy as np
 
-from services.common.robot import RobotConfig
+from services.common.robot import ConfigError, RobotConfig
 from services.fuzzy.controller import ModeSelector, target_wheels_batch
-from services.planner.dwa import dynamic_window, footprint_clearance, predict_trajectories, thin_points
+from services.planner.dwa import DWAPlanner, dynamic_window, footprint_clearance, predict_trajectories, thin_points
 from services.planner.local import LocalContext, load_params
 
 DEFAULT_PARAMS = Path(__file__).with_name("shield.yaml")
 SCALES = (1.0, 0.75, 0.5, 0.25)  # the request itself first, then slower along the same direction
+FALLBACKS = ("nearest", "dwa")
+SHIELD_MODES = ("off", "on", "dwa")  # on: shield.yaml's fallback; dwa: the DWA fallback
 
 
 @dataclass(frozen=True)
@@ -49,6 +58,8 @@ class ShieldParams:
     vx_min: float = -0.2  # [m/s] slowest (reverse) fallback vx
     safety_margin: float = 0.1  # [m] least footprint clearance of an admissible command
     voxel: float = 0.05  # [m] LiDAR points thinned to one per voxel
+    fallback: str = "nearest"  # what replaces a failing request: "nearest" admissible command | "dwa"
+    hold: float = 2.0  # [s] fallback "dwa": how long DWA drives after a failing request
 
     @classmethod
     def load(cls, path: str | Path | None = None, **overrides: Any) -> "ShieldParams":
@@ -61,13 +72,23 @@ class SafetyShield:
     def __init__(self, robot: RobotConfig, params: ShieldParams | None = None, **overrides: Any):
         self.robot = robot
         self.params = p = params or ShieldParams.load(**overrides)
+        if p.fallback not in FALLBACKS:
+            raise ConfigError(f"shield fallback must be one of {', '.join(FALLBACKS)}, got {p.fallback!r}")
+        if not p.hold >= 0.0:
+            raise ConfigError(f"shield hold must be >= 0 s, got {p.hold!r}")
         self.times = np.arange(1, int(round(p.horizon / p.sim_dt)) + 1) * p.sim_dt  # (K,) [s]
         self.half = (robot.footprint_length / 2, robot.footprint_width / 2)  # [m]
         self.reach = max(robot.vx_max, robot.vy_max) * p.horizon + math.hypot(*self.half) + p.safety_margin
         self.scale = np.array([robot.vx_max, robot.vy_max, robot.wz_max])
         self.selector = ModeSelector(robot)
+        self.dwa = DWAPlanner(robot) if p.fallback == "dwa" else None
         self.interventions = 0  # steps whose command the shield changed
         self.steps = 0
+        self.held = 0  # fallback "dwa": control steps DWA still drives
+
+    def reset(self) -> None:
+        """A new goal: the policy drives again."""
+        self.held = 0
 
     def filter(self, ctx: LocalContext, action: np.ndarray) -> np.ndarray:
         """The command to send instead of ``action`` (vx, vy, wz) at this step."""
@@ -77,11 +98,21 @@ class SafetyShield:
         if not np.all(np.isfinite(a)):  # not the shield's to mend: the caller drops it (no command)
             return a.copy()
         pts = thin_points(ctx.points, p.voxel, self.reach)
-        if len(pts) == 0:
-            return a.copy()
-        now = float(footprint_clearance(np.zeros(3), pts, *self.half))
-        floor = min(p.safety_margin, 0.9 * now)
-        if self._clearance(a[None], pts)[0] >= floor:  # the common case: one roll-out, unchanged
+        if len(pts):
+            now = float(footprint_clearance(np.zeros(3), pts, *self.half))
+            floor = min(p.safety_margin, 0.9 * now)
+            safe = self._clearance(a[None], pts)[0] >= floor  # the common case: one roll-out
+        else:
+            safe = True
+        if self.dwa is not None:
+            if not safe:
+                self.held = max(1, math.ceil(p.hold / ctx.dt - 1e-9))
+            if self.held == 0:
+                return a.copy()
+            self.held -= 1
+            self.interventions += 1
+            return self.dwa.act(ctx)
+        if safe:
             return a.copy()
         self.interventions += 1
         window = dynamic_window(self.robot, p, np.asarray(ctx.twist, dtype=float)[:3], ctx.dt)
@@ -100,3 +131,15 @@ class SafetyShield:
 
     def describe(self) -> dict[str, Any]:
         return asdict(self.params)
+
+
+def make_shield(robot: RobotConfig, mode: bool | str | None) -> SafetyShield | None:
+    """The shield a ``--shield`` value asks for: off (None, False, "off"), shield.yaml's
+    fallback (True, "on"), or DWA as the fallback ("dwa")."""
+    if mode in (None, False, "off"):
+        return None
+    if mode in (True, "on"):
+        return SafetyShield(robot)
+    if mode == "dwa":
+        return SafetyShield(robot, fallback="dwa")
+    raise ConfigError(f"--shield must be one of {', '.join(SHIELD_MODES)}, got {mode!r}")

@@ -9,3 +9,5 @@ n_wz: 7                    # samples of wz
 vx_min: -0.2               # [m/s] slowest (reverse) vx of the fallback set
 safety_margin: 0.1         # [m] least footprint clearance of an admissible command
 voxel: 0.05                # [m] LiDAR points thinned to one per voxel
+fallback: nearest          # a request that fails the check: "nearest" admissible command, or "dwa" (DWA drives for `hold`)
+hold: 2.0                  # [s] fallback dwa: how long DWA drives once a request failed (renewed while they keep failing)

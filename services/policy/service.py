@@ -34,7 +34,8 @@ waypoint gets:
   polar of the waypoint from the odometry, the IMU), one batched ``Policy.act`` for all
   robots, twist = action x (vx_max, vy_max, wz_max); with ``--shield`` each twist then
   passes :class:`services.planner.shield.SafetyShield` on the robot's hit points
-  (``points`` becomes a needed input; changed commands counted as ``shield.interventions``);
+  (``points`` becomes a needed input; changed commands counted as ``shield.interventions``;
+  ``--shield dwa``: DWA drives for shield.yaml's ``hold`` after a command fails the check);
 - ``dwa`` / ``teb``: :func:`services.planner.local.make_local_planner` on the waypoint
   and the hit points in the body frame, one planner per robot.
 
@@ -86,6 +87,7 @@ from services.common.process import FixedRate, service_main, sync_tokens
 from services.common.robot import ConfigError, RobotConfig
 from services.planner.dock import DockSettings, dock_clear, dock_twist
 from services.planner.local import LocalContext, make_local_planner, to_body
+from services.planner.shield import SHIELD_MODES
 from services.policy import DEFAULT_POLICY
 from services.sim.lidar import LidarConfig, denormalise
 from services.sim.observation import TaskConfig, goal_polar, make_obs, obs_dim, policy_state
@@ -116,7 +118,8 @@ class PolicyServiceConfig:
     robot: str | None = None  # robot config file; None: the shipped robot
     bus: BusConfig = field(default_factory=BusConfig)
     trigger: str = "scan"  # scan: answer every new scan at once | timer: every control tick
-    shield: bool = False  # proposed: SafetyShield on the policy's command (needs ``points``; not the method's)
+    shield: bool | str = False  # proposed: SafetyShield on the policy's command: False/"off", True/"on", "dwa"
+    # (needs ``points``; not the method's)
 
 
 # ---- the core, no bus ------------------------------------------------------------------
@@ -172,9 +175,10 @@ class PolicyNode:
             self.task = policy_state(self.policy.meta, self.task)
             if self.task.steer_in_state:
                 self.needs = self.needs + ("wheel_state",)
-        if config.shield and config.method != "proposed":
+        self.shielded = config.shield not in (False, None, "off")
+        if self.shielded and config.method != "proposed":
             raise ConfigError(f"--shield applies to --method proposed, not {config.method}")
-        if config.shield:
+        if self.shielded:
             self.needs = self.needs + ("points",)
         self.reset_id = -1
         self.robots: dict[str, RobotInputs] = {}
@@ -189,10 +193,10 @@ class PolicyNode:
         if self.config.method in ("dwa", "teb"):
             r.planner = make_local_planner(self.config.method, self.robot)
             r.planner.reset()
-        if self.config.shield:
-            from services.planner.shield import SafetyShield
+        if self.shielded:
+            from services.planner.shield import make_shield
 
-            r.shield = SafetyShield(self.robot)
+            r.shield = make_shield(self.robot, self.config.shield)
         return r
 
     def robot_ids(self) -> list[str]:
@@ -233,9 +237,10 @@ class PolicyNode:
         if isinstance(msg, Cancel):
             r.latest.pop("waypoint", None)
         else:
-            if topic == "waypoint" and r.fresh("waypoint", received, self.waypoint_timeout) is None \
-                    and r.planner is not None:
-                r.planner.reset()  # a new stream of waypoints: a fresh local planner
+            if topic == "waypoint" and r.fresh("waypoint", received, self.waypoint_timeout) is None:
+                for fresh in (r.planner, r.shield):  # a new stream of waypoints: a fresh local layer
+                    if fresh is not None:
+                        fresh.reset()
             if topic == "scan" and r.new_scan():  # the previous scan was never looked at: skipped
                 self.counters.add("overtaken.scan")
             r.latest[topic] = (msg, received)
@@ -368,7 +373,7 @@ class PolicyNode:
         if self.config.method == "proposed":
             obs = np.concatenate([self.observation(inputs) for _, inputs in ready])
             twists = np.asarray(self.policy.act(obs), dtype=float).reshape(len(ready), -1) * self.robot.limits
-            if self.config.shield:
+            if self.shielded:
                 for k, (r, inputs) in enumerate(ready):
                     before = r.shield.interventions
                     twists[k] = r.shield.filter(self.context(inputs), twists[k])
@@ -446,9 +451,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"[ms] inputs older than this are stale: no command (default: {d.deadline_ms:g})")
     p.add_argument("--waypoint-timeout-ms", type=positive, default=d.waypoint_timeout_ms,
                    help=f"[ms] no waypoint for this long: idle (default: {d.waypoint_timeout_ms:g})")
-    p.add_argument("--shield", nargs="?", const="on", default="off", choices=("on", "off"),
+    p.add_argument("--shield", nargs="?", const="on", default="off", choices=SHIELD_MODES,
                    help="proposed: replace a command that would come within the margin of a LiDAR point by the "
-                   "nearest safe one (services/planner/shield.yaml; not part of the method; default: off)")
+                   "nearest safe one; 'dwa': let DWA drive for a while instead (services/planner/shield.yaml; "
+                   "not part of the method; default: off)")
     p.add_argument("--robot", default=None, metavar="FILE", help="robot config file (default: the shipped robot)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_bus_args(p)
@@ -458,7 +464,7 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(args: argparse.Namespace) -> PolicyServiceConfig:
     return PolicyServiceConfig(args.method, args.policy, args.robots, args.rate, args.control_hz,
                                args.deadline_ms, args.waypoint_timeout_ms, args.robot, bus_from_args(args),
-                               args.trigger, args.shield == "on")
+                               args.trigger, False if args.shield == "off" else args.shield)
 
 
 class PolicyService:
@@ -479,7 +485,7 @@ class PolicyService:
         }
         if config.method == "proposed":
             self.params["policy"] = str(config.policy)[: msgs.MAX_STR]
-            self.params["shield"] = config.shield
+            self.params["shield"] = {False: "off", True: "on"}.get(config.shield, config.shield)
         self._tokens: dict[str, object] = {}
 
     def on_sample(self, sample: zenoh.Sample) -> None:
