@@ -90,6 +90,7 @@ class EvalConfig:
     min_dwell: float | None = None  # [s] minimum time in a mode (None: the policy's own, else the default)
     clearance_weight: float | None = None  # A*'s cost near obstacles (None: GlobalPlanner's default; 0: shortest)
     dwa_margin: float | None = None  # [m] DWA's safety margin (None: dwa.yaml's); also DAgger's DWA expert
+    movers: bool | None = None  # DWA and the shield predict moving clusters (None: their yaml's); DAgger: False
 
     def label(self, method: str) -> str:
         """The method's name in tables and JSON (``proposed+shield``, ``proposed+shield-dwa``)."""
@@ -170,12 +171,16 @@ def make_method(method: str, robot: RobotConfig, cfg: EvalConfig):
     if method == "proposed":
         from services.planner.shield import make_shield
 
-        return PolicyPlanner(cfg.policy, make_shield(robot, cfg.shield)), "hierarchical"
+        kw = {} if cfg.movers is None else {"predict_movers": cfg.movers}
+        return PolicyPlanner(cfg.policy, make_shield(robot, cfg.shield, **kw)), "hierarchical"
     if method == "pure":
         return PolicyPlanner(cfg.pure_policy), "pure"
-    if method == "dwa" and cfg.dwa_margin is not None:
-        return make_local_planner("dwa", robot, safety_margin=cfg.dwa_margin), "hierarchical"
-    if method in ("dwa", "teb"):
+    if method == "dwa":
+        kw = {} if cfg.dwa_margin is None else {"safety_margin": cfg.dwa_margin}
+        if cfg.movers is not None:
+            kw["predict_movers"] = cfg.movers
+        return make_local_planner("dwa", robot, **kw), "hierarchical"
+    if method == "teb":
         return make_local_planner(method, robot), "hierarchical"
     raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
 
@@ -261,7 +266,8 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
                     return False
                 action = dock_twist(state.pose, goal, cfg.dock) / robot.limits
             elif driver == "local":
-                ctx = LocalContext(to_body(state.pose, local_goal[None])[0], state.twist, points, obs, task_cfg.dt)
+                ctx = LocalContext(to_body(state.pose, local_goal[None])[0], state.twist, points, obs, task_cfg.dt,
+                                   np.asarray(state.pose, dtype=float))
                 out = np.asarray(local.act(ctx), dtype=float)
                 action = out if isinstance(local, PolicyPlanner) else out / robot.limits
                 if record is not None and not arrived:  # the navigation only (routes end at arrival)

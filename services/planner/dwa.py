@@ -23,6 +23,10 @@ since a 4WISD robot can crab. One control step:
 5. ``calc_final_input``: the admissible sample of least cost (if none is admissible,
    the one with the most clearance, to back out of a tight spot).
 
+Moving obstacles (``predict_movers``, needs the odometry pose in the context): the
+points of clusters that :class:`services.planner.movers.MoverTracker` sees moving are
+checked at p + v t at each roll-out time t instead of where they are now.
+
 Parameters: ``dwa.yaml`` beside this file, loaded into :class:`DWAParams`.
 """
 
@@ -39,6 +43,7 @@ import numpy as np
 from services.common.robot import RobotConfig
 from services.fuzzy.controller import ModeSelector, target_wheels_batch
 from services.planner.local import LocalContext, load_params
+from services.planner.movers import MoverTracker
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +73,7 @@ class DWAParams:
     brake_gain: float = 0.8  # [-] v_desired = min(vx_max, gain sqrt(2 ax_max d_goal))
     stop_dist: float = 0.03  # [m] goal distance below which the robot only brakes
     realisable: bool = True  # roll out each sample as the fuzzy controller will execute it
+    predict_movers: bool = True  # check moving clusters where they will be (MoverTracker; needs ctx.pose)
 
     @classmethod
     def load(cls, path: str | Path | None = None, **overrides: Any) -> "DWAParams":
@@ -136,6 +142,32 @@ def footprint_clearance(poses: np.ndarray, points: np.ndarray, half_length: floa
     return np.where(depth < 0, depth, d).reshape(lead)
 
 
+def rollout_clearance(poses: np.ndarray, times: np.ndarray, static: np.ndarray, movers: np.ndarray | None = None,
+                      velocity: np.ndarray | None = None, half_length: float = 0.0, half_width: float = 0.0) -> np.ndarray:
+    """(S,) least footprint clearance [m] along roll-outs ``poses`` (S, K, 3) at ``times`` (K,):
+    the ``static`` points (N, 2) where they are, the ``movers`` (M, 2) at p + v t_k with their
+    ``velocity`` (M, 2) [m/s] (all in the body frame of now)."""
+    clear = footprint_clearance(poses, static, half_length, half_width).min(axis=1)
+    if movers is not None and len(movers):
+        ahead = np.stack([footprint_clearance(poses[:, k], movers + velocity * t, half_length, half_width)
+                          for k, t in enumerate(times)], axis=1)
+        clear = np.minimum(clear, ahead.min(axis=1))
+    return clear
+
+
+def split_movers(ctx: LocalContext, tracker: MoverTracker | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(static points, mover points, mover velocities) of ``ctx``: its ``movers`` if an upstream
+    tracker filled them, else ``tracker``'s (given the odometry pose), else none move."""
+    points = np.asarray(ctx.points, dtype=float).reshape(-1, 2)
+    if ctx.movers is not None:
+        moving, vel = ctx.movers
+    elif tracker is not None and ctx.pose is not None:
+        moving, vel = tracker.update(ctx.pose, points, ctx.dt)
+    else:
+        return points, points[:0], points[:0]
+    return points[~moving], points[moving], vel[moving]
+
+
 def thin_points(points: np.ndarray, voxel: float, reach: float) -> np.ndarray:
     """Points within ``reach`` [m] of the body centre, one per ``voxel`` [m] cell."""
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
@@ -161,10 +193,13 @@ class DWAPlanner:
         circum = math.hypot(*self.half)
         self.reach = max(robot.vx_max, robot.vy_max) * p.horizon + circum + p.clearance_saturation  # [m]
         self.selector = ModeSelector(robot)
+        self.tracker = MoverTracker() if p.predict_movers else None
         self.last: dict[str, Any] = {}
 
     def reset(self) -> None:
         self.last = {}
+        if self.tracker is not None:
+            self.tracker.reset()
 
     def act(self, ctx: LocalContext) -> np.ndarray:
         p, robot = self.params, self.robot
@@ -178,14 +213,16 @@ class DWAPlanner:
         if math.hypot(*goal) < p.stop_dist:
             samples = samples[np.argmin(np.abs(samples).sum(axis=1))][None]  # brake as hard as allowed
         poses = predict_trajectories(samples, self.times)
-        pts = thin_points(ctx.points, p.voxel, self.reach)
-        clear = footprint_clearance(poses, pts, *self.half).min(axis=1)  # (S,) [m]
+        static, mover, vel = split_movers(ctx, self.tracker)
+        pts = thin_points(static, p.voxel, self.reach)
+        clear = rollout_clearance(poses, self.times, pts, mover, vel, *self.half)  # (S,) [m]
+        pts = np.vstack([pts, mover])
         now = float(footprint_clearance(np.zeros(3), pts, *self.half))
         admissible = clear >= min(p.safety_margin, 0.9 * now)
         cost = self.calc_costs(samples, poses, clear, goal)
         best = self.calc_final_input(cost, clear, admissible)
         self.last = {"samples": samples, "poses": poses, "cost": cost, "admissible": admissible,
-                     "best": best, "points": len(pts)}
+                     "best": best, "points": len(pts), "moving": len(mover)}
         return samples[best].copy()
 
     def calc_costs(self, samples: np.ndarray, poses: np.ndarray, clear: np.ndarray, goal: np.ndarray) -> np.ndarray:

@@ -19,3 +19,4 @@ w_wz: 0.05                 # [s/rad] |wz| usage
 brake_gain: 0.8            # [-] v_desired = min(vx_max, gain * sqrt(2 ax_max d_goal))
 stop_dist: 0.03            # [m] inside this goal distance the robot only brakes
 realisable: true          # roll samples out as the fuzzy controller will execute them
+predict_movers: true      # moving clusters checked where they will be (services/planner/movers.py; needs the odometry pose)

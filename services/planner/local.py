@@ -33,6 +33,8 @@ class LocalContext:
     points: np.ndarray  # (N, 2) LiDAR hit points in the body frame [m] (may be empty)
     obs: np.ndarray | None = None  # the 41-value policy state (unused by DWA/TEB)
     dt: float = 0.1  # control period [s]
+    pose: np.ndarray | None = None  # (3,) odometry pose (x [m], y [m], th [rad]) in the world (DWA's mover tracker)
+    movers: tuple[np.ndarray, np.ndarray] | None = None  # (mask (N,), velocities (N, 2)) of moving points, if tracked
 
 
 @runtime_checkable

@@ -29,7 +29,7 @@ drives it round the obstacle.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,8 +37,10 @@ import numpy as np
 
 from services.common.robot import ConfigError, RobotConfig
 from services.fuzzy.controller import ModeSelector, target_wheels_batch
-from services.planner.dwa import DWAPlanner, dynamic_window, footprint_clearance, predict_trajectories, thin_points
+from services.planner.dwa import (DWAPlanner, dynamic_window, footprint_clearance, predict_trajectories,
+                                  rollout_clearance, split_movers, thin_points)
 from services.planner.local import LocalContext, load_params
+from services.planner.movers import MoverTracker
 
 DEFAULT_PARAMS = Path(__file__).with_name("shield.yaml")
 SCALES = (1.0, 0.75, 0.5, 0.25)  # the request itself first, then slower along the same direction
@@ -60,6 +62,7 @@ class ShieldParams:
     voxel: float = 0.05  # [m] LiDAR points thinned to one per voxel
     fallback: str = "nearest"  # what replaces a failing request: "nearest" admissible command | "dwa"
     hold: float = 2.0  # [s] fallback "dwa": how long DWA drives after a failing request
+    predict_movers: bool = True  # check moving clusters where they will be (MoverTracker; needs ctx.pose)
 
     @classmethod
     def load(cls, path: str | Path | None = None, **overrides: Any) -> "ShieldParams":
@@ -81,7 +84,9 @@ class SafetyShield:
         self.reach = max(robot.vx_max, robot.vy_max) * p.horizon + math.hypot(*self.half) + p.safety_margin
         self.scale = np.array([robot.vx_max, robot.vy_max, robot.wz_max])
         self.selector = ModeSelector(robot)
-        self.dwa = DWAPlanner(robot) if p.fallback == "dwa" else None
+        self.tracker = MoverTracker() if p.predict_movers else None
+        # the DWA fallback gets the shield's movers with the context: one tracker sees every step
+        self.dwa = DWAPlanner(robot, predict_movers=False) if p.fallback == "dwa" else None
         self.interventions = 0  # steps whose command the shield changed
         self.steps = 0
         self.held = 0  # fallback "dwa": control steps DWA still drives
@@ -89,6 +94,8 @@ class SafetyShield:
     def reset(self) -> None:
         """A new goal: the policy drives again."""
         self.held = 0
+        if self.tracker is not None:
+            self.tracker.reset()
 
     def filter(self, ctx: LocalContext, action: np.ndarray) -> np.ndarray:
         """The command to send instead of ``action`` (vx, vy, wz) at this step."""
@@ -97,11 +104,15 @@ class SafetyShield:
         self.steps += 1
         if not np.all(np.isfinite(a)):  # not the shield's to mend: the caller drops it (no command)
             return a.copy()
-        pts = thin_points(ctx.points, p.voxel, self.reach)
-        if len(pts):
-            now = float(footprint_clearance(np.zeros(3), pts, *self.half))
+        if ctx.movers is None and self.tracker is not None and ctx.pose is not None:
+            ctx = replace(ctx, movers=self.tracker.update(ctx.pose, np.asarray(ctx.points, dtype=float).reshape(-1, 2),
+                                                          ctx.dt))  # once per step, for the DWA fallback too
+        static, mover, vel = split_movers(ctx, None)
+        pts = thin_points(static, p.voxel, self.reach)
+        if len(pts) or len(mover):
+            now = float(footprint_clearance(np.zeros(3), np.vstack([pts, mover]), *self.half))
             floor = min(p.safety_margin, 0.9 * now)
-            safe = self._clearance(a[None], pts)[0] >= floor  # the common case: one roll-out
+            safe = self._clearance(a[None], pts, mover, vel)[0] >= floor  # the common case: one roll-out
         else:
             safe = True
         if self.dwa is not None:
@@ -117,29 +128,29 @@ class SafetyShield:
         self.interventions += 1
         window = dynamic_window(self.robot, p, np.asarray(ctx.twist, dtype=float)[:3], ctx.dt)
         requests = np.vstack([np.outer(SCALES[1:], a), window])
-        clear = self._clearance(requests, pts)
+        clear = self._clearance(requests, pts, mover, vel)
         admissible = clear >= floor
         if not admissible.any():
             return requests[int(np.argmax(clear))].copy()
         gap = (((requests - a) / self.scale) ** 2).sum(axis=1)
         return requests[int(np.argmin(np.where(admissible, gap, np.inf)))].copy()
 
-    def _clearance(self, requests: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    def _clearance(self, requests: np.ndarray, pts: np.ndarray, mover: np.ndarray, vel: np.ndarray) -> np.ndarray:
         """(S,) least footprint clearance [m] over the horizon of what each request really drives."""
         driven = target_wheels_batch(self.selector, requests)[4]
-        return footprint_clearance(predict_trajectories(driven, self.times), pts, *self.half).min(axis=1)
+        return rollout_clearance(predict_trajectories(driven, self.times), self.times, pts, mover, vel, *self.half)
 
     def describe(self) -> dict[str, Any]:
         return asdict(self.params)
 
 
-def make_shield(robot: RobotConfig, mode: bool | str | None) -> SafetyShield | None:
+def make_shield(robot: RobotConfig, mode: bool | str | None, **overrides: Any) -> SafetyShield | None:
     """The shield a ``--shield`` value asks for: off (None, False, "off"), shield.yaml's
-    fallback (True, "on"), or DWA as the fallback ("dwa")."""
+    fallback (True, "on"), or DWA as the fallback ("dwa"); ``overrides`` go to its params."""
     if mode in (None, False, "off"):
         return None
     if mode in (True, "on"):
-        return SafetyShield(robot)
+        return SafetyShield(robot, **overrides)
     if mode == "dwa":
-        return SafetyShield(robot, fallback="dwa")
+        return SafetyShield(robot, fallback="dwa", **overrides)
     raise ConfigError(f"--shield must be one of {', '.join(SHIELD_MODES)}, got {mode!r}")

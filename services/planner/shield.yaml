@@ -11,3 +11,4 @@ safety_margin: 0.1         # [m] least footprint clearance of an admissible comm
 voxel: 0.05                # [m] LiDAR points thinned to one per voxel
 fallback: nearest          # a request that fails the check: "nearest" admissible command, or "dwa" (DWA drives for `hold`)
 hold: 2.0                  # [s] fallback dwa: how long DWA drives once a request failed (renewed while they keep failing)
+predict_movers: true       # moving clusters checked where they will be (services/planner/movers.py; needs the odometry pose)

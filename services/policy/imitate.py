@@ -125,7 +125,8 @@ def _route(job: tuple) -> tuple[list, list, bool] | None:
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     robot = default_robot()
     ecfg = EvalConfig(backend="fast", lookahead=cfg.lookahead, shield=cfg.shield, min_dwell=cfg.min_dwell,
-                      dwa_margin=cfg.expert_margin, dock_time=0.0, stop_time=0.0)  # a route ends on arrival
+                      dwa_margin=cfg.expert_margin, dock_time=0.0, stop_time=0.0,  # a route ends on arrival
+                      movers=False)  # the shipped clone's labels predate DWA's mover tracker (`make policy`)
     scn = random_layout(rng, robot, n_tasks=1, dist_range=(cfg.dist_min, cfg.dist_max), structure=cfg.structure)
     record: list = []
     try:

@@ -388,7 +388,7 @@ class PolicyNode:
         pts: ScanPoints = inputs["points"]  # type: ignore[assignment]
         pose = (odom.x, odom.y, odom.yaw)
         return LocalContext(to_body(pose, [(wp.x, wp.y)])[0], np.array([odom.vx, odom.vy, odom.wz]),
-                            np.asarray(pts.points, dtype=float).reshape(-1, 2), None, self.dt)
+                            np.asarray(pts.points, dtype=float).reshape(-1, 2), None, self.dt, np.array(pose))
 
     # ---- health ----------------------------------------------------------------------
     def status(self, robot_id: str, stamp: float, state: ServiceState,
