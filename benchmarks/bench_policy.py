@@ -12,12 +12,14 @@
   scan with a wall 1 m ahead of the bumper, for a command it passes (one roll-out) and
   one it replaces (the fall-back set), and one it hands to DWA (``--shield dwa``: the
   check, then a DWA step), beside one DWA step on the same context (the planner whose
-  footprint check it borrows).
+  footprint check it borrows); and a DWA step with its mover tracker running (the
+  context given an odometry pose), beside the same step without it.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -104,15 +106,18 @@ def _shield_latency(n: int) -> dict:
     from services.planner.shield import SafetyShield
 
     robot, ctx = _shield_context()
-    shield, fallback, dwa = SafetyShield(robot), SafetyShield(robot, fallback="dwa"), DWAPlanner(robot)
+    shield, fallback = SafetyShield(robot), SafetyShield(robot, fallback="dwa")
+    dwa, tracked = DWAPlanner(robot, predict_movers=False), DWAPlanner(robot, predict_movers=True)
     into = np.array([0.75, 0.0, 0.0])  # fails the check: 1 m to the wall
     passed = time_calls(lambda: shield.filter(ctx, np.zeros(3)), n, warmup=5)
     replaced = time_calls(lambda: shield.filter(ctx, into), n, warmup=5)
     handed = time_calls(lambda: fallback.filter(ctx, into), n, warmup=5)
     dwa_step = time_calls(lambda: dwa.act(ctx), n, warmup=5)
+    posed = replace(ctx, pose=np.zeros(3))  # the tracker needs the odometry pose
+    dwa_movers = time_calls(lambda: tracked.act(posed), n, warmup=5)
     return {"shield_pass_us": float(np.median(passed) * 1e6), "shield_replace_us": float(np.median(replaced) * 1e6),
             "shield_dwa_us": float(np.median(handed) * 1e6), "dwa_step_us": float(np.median(dwa_step) * 1e6),
-            "points": len(ctx.points)}
+            "dwa_movers_step_us": float(np.median(dwa_movers) * 1e6), "points": len(ctx.points)}
 
 
 def measure(quick: bool = False) -> dict:
@@ -142,5 +147,7 @@ def render(f: dict) -> str:
          f"{f['dwa_step_us'] / f['shield_replace_us']:.1f}x"),
         ("shield dwa, command handed to DWA [us]", f"{f['shield_dwa_us']:.0f}", f"{f['dwa_step_us']:.0f} (DWA step)",
          f"{f['dwa_step_us'] / f['shield_dwa_us']:.1f}x"),
+        ("DWA step with the mover tracker [us]", f"{f['dwa_movers_step_us']:.0f}", f"{f['dwa_step_us']:.0f} (without)",
+         f"{f['dwa_step_us'] / f['dwa_movers_step_us']:.1f}x"),
     ]
     return table(rows, "swervenav bench policy")
