@@ -94,7 +94,9 @@ class EvalConfig:
 
     def label(self, method: str) -> str:
         """The method's name in tables and JSON (``proposed+shield``, ``proposed+shield-dwa``)."""
-        if method != "proposed" or self.shield in (False, None, "off"):
+        from services.planner.shield import shield_wanted
+
+        if method != "proposed" or not shield_wanted(self.shield):
             return method
         return "proposed+shield-dwa" if self.shield == "dwa" else "proposed+shield"
 

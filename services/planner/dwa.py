@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -142,29 +142,33 @@ def footprint_clearance(poses: np.ndarray, points: np.ndarray, half_length: floa
     return np.where(depth < 0, depth, d).reshape(lead)
 
 
-def rollout_clearance(poses: np.ndarray, times: np.ndarray, static: np.ndarray, movers: np.ndarray | None = None,
-                      velocity: np.ndarray | None = None, half_length: float = 0.0, half_width: float = 0.0) -> np.ndarray:
+def rollout_clearance(poses: np.ndarray, times: np.ndarray, static: np.ndarray, movers: np.ndarray,
+                      velocity: np.ndarray, half_length: float, half_width: float) -> np.ndarray:
     """(S,) least footprint clearance [m] along roll-outs ``poses`` (S, K, 3) at ``times`` (K,):
     the ``static`` points (N, 2) where they are, the ``movers`` (M, 2) at p + v t_k with their
     ``velocity`` (M, 2) [m/s] (all in the body frame of now)."""
     clear = footprint_clearance(poses, static, half_length, half_width).min(axis=1)
-    if movers is not None and len(movers):
+    if len(movers):
         ahead = np.stack([footprint_clearance(poses[:, k], movers + velocity * t, half_length, half_width)
                           for k, t in enumerate(times)], axis=1)
         clear = np.minimum(clear, ahead.min(axis=1))
     return clear
 
 
-def split_movers(ctx: LocalContext, tracker: MoverTracker | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(static points, mover points, mover velocities) of ``ctx``: its ``movers`` if an upstream
-    tracker filled them, else ``tracker``'s (given the odometry pose), else none move."""
+def track_movers(ctx: LocalContext, tracker: MoverTracker | None) -> LocalContext:
+    """``ctx`` with ``movers`` filled by ``tracker`` (given the odometry pose), unless an
+    upstream tracker filled them already or there is nothing to track with."""
+    if ctx.movers is not None or tracker is None or ctx.pose is None:
+        return ctx
+    return replace(ctx, movers=tracker.update(ctx.pose, np.asarray(ctx.points, dtype=float).reshape(-1, 2), ctx.dt))
+
+
+def split_movers(ctx: LocalContext) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(static points, mover points, mover velocities) of ``ctx`` (none move without ``movers``)."""
     points = np.asarray(ctx.points, dtype=float).reshape(-1, 2)
-    if ctx.movers is not None:
-        moving, vel = ctx.movers
-    elif tracker is not None and ctx.pose is not None:
-        moving, vel = tracker.update(ctx.pose, points, ctx.dt)
-    else:
+    if ctx.movers is None:
         return points, points[:0], points[:0]
+    moving, vel = ctx.movers
     return points[~moving], points[moving], vel[moving]
 
 
@@ -213,7 +217,7 @@ class DWAPlanner:
         if math.hypot(*goal) < p.stop_dist:
             samples = samples[np.argmin(np.abs(samples).sum(axis=1))][None]  # brake as hard as allowed
         poses = predict_trajectories(samples, self.times)
-        static, mover, vel = split_movers(ctx, self.tracker)
+        static, mover, vel = split_movers(track_movers(ctx, self.tracker))
         pts = thin_points(static, p.voxel, self.reach)
         clear = rollout_clearance(poses, self.times, pts, mover, vel, *self.half)  # (S,) [m]
         pts = np.vstack([pts, mover])

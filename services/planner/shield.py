@@ -29,7 +29,7 @@ drives it round the obstacle.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +38,7 @@ import numpy as np
 from services.common.robot import ConfigError, RobotConfig
 from services.fuzzy.controller import ModeSelector, target_wheels_batch
 from services.planner.dwa import (DWAPlanner, dynamic_window, footprint_clearance, predict_trajectories,
-                                  rollout_clearance, split_movers, thin_points)
+                                  rollout_clearance, split_movers, thin_points, track_movers)
 from services.planner.local import LocalContext, load_params
 from services.planner.movers import MoverTracker
 
@@ -104,10 +104,8 @@ class SafetyShield:
         self.steps += 1
         if not np.all(np.isfinite(a)):  # not the shield's to mend: the caller drops it (no command)
             return a.copy()
-        if ctx.movers is None and self.tracker is not None and ctx.pose is not None:
-            ctx = replace(ctx, movers=self.tracker.update(ctx.pose, np.asarray(ctx.points, dtype=float).reshape(-1, 2),
-                                                          ctx.dt))  # once per step, for the DWA fallback too
-        static, mover, vel = split_movers(ctx, None)
+        ctx = track_movers(ctx, self.tracker)  # once per step, for the DWA fallback too
+        static, mover, vel = split_movers(ctx)
         pts = thin_points(static, p.voxel, self.reach)
         if len(pts) or len(mover):
             now = float(footprint_clearance(np.zeros(3), np.vstack([pts, mover]), *self.half))
@@ -144,10 +142,15 @@ class SafetyShield:
         return asdict(self.params)
 
 
+def shield_wanted(mode: bool | str | None) -> bool:
+    """Whether a ``--shield`` value asks for a shield (None, False and "off" do not)."""
+    return mode not in (None, False, "off")
+
+
 def make_shield(robot: RobotConfig, mode: bool | str | None, **overrides: Any) -> SafetyShield | None:
     """The shield a ``--shield`` value asks for: off (None, False, "off"), shield.yaml's
     fallback (True, "on"), or DWA as the fallback ("dwa"); ``overrides`` go to its params."""
-    if mode in (None, False, "off"):
+    if not shield_wanted(mode):
         return None
     if mode in (True, "on"):
         return SafetyShield(robot, **overrides)

@@ -87,7 +87,7 @@ from services.common.process import FixedRate, service_main, sync_tokens
 from services.common.robot import ConfigError, RobotConfig
 from services.planner.dock import DockSettings, dock_clear, dock_twist
 from services.planner.local import LocalContext, make_local_planner, to_body
-from services.planner.shield import SHIELD_MODES
+from services.planner.shield import SHIELD_MODES, shield_wanted
 from services.policy import DEFAULT_POLICY
 from services.sim.lidar import LidarConfig, denormalise
 from services.sim.observation import TaskConfig, goal_polar, make_obs, obs_dim, policy_state
@@ -175,7 +175,7 @@ class PolicyNode:
             self.task = policy_state(self.policy.meta, self.task)
             if self.task.steer_in_state:
                 self.needs = self.needs + ("wheel_state",)
-        self.shielded = config.shield not in (False, None, "off")
+        self.shielded = shield_wanted(config.shield)
         if self.shielded and config.method != "proposed":
             raise ConfigError(f"--shield applies to --method proposed, not {config.method}")
         if self.shielded:
