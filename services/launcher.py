@@ -567,6 +567,11 @@ class Launcher:
                                       shield=getattr(args, "shield", None),
                                       min_dwell=None if min_dwell is None else f"{min_dwell:g}",
                                       dashboard_port=args.dashboard_port, api_port=args.api_port)
+        from services.planner.shield import SHIELD_MODES
+
+        if self.values.get("shield", "off") not in SHIELD_MODES:
+            raise ConfigError(f"stack.yaml: shield must be one of {', '.join(SHIELD_MODES)}, "
+                              f"got {self.values['shield']!r}")
         if self.values.get("shield", "off") != "off" and self.values.get("method") != "proposed":
             raise ConfigError(f"--shield applies to --method proposed, not {self.values.get('method')}")
         self.robots = int(self.values["robots"])

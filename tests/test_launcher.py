@@ -51,6 +51,16 @@ def test_bad_options_are_refused_before_anything_starts(argv, message):
         launcher(*argv).preflight()
 
 
+def test_an_unknown_shield_value_in_stack_yaml_is_refused_before_anything_starts(tmp_path):
+    from services.launcher import STACK_FILE
+
+    bad = tmp_path / "stack.yaml"
+    bad.write_text(Path(STACK_FILE).read_text().replace('shield: "off"', 'shield: "maybe"'))
+    args = cli.build_parser().parse_args(["up"])
+    with pytest.raises(ConfigError, match="shield must be one of off, on, dwa, got 'maybe'"):
+        Launcher(args, Stack.load(bad), threading.Event(), Output(io.StringIO(), colour=False))
+
+
 def test_task_gives_the_start_and_the_goal_and_goal_overrides_it():
     task3_goal = (23.457024183923945, 16.798444599691603)
     assert launcher("--task", "3", "--method", "dwa").preflight() == pytest.approx(task3_goal)
