@@ -38,6 +38,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="A*'s extra cost near obstacles (default: GlobalPlanner's, 4; 0: the shortest path)")
     p.add_argument("--dwa-margin", type=float, default=None, metavar="M",
                    help="[m] dwa: least footprint clearance of an admissible trajectory (default: dwa.yaml's, 0.1)")
+    p.add_argument("--dwa-view", choices=("points", "sectors"), default="points",
+                   help="dwa: plan on the LiDAR points, or only on the policy's 36 sector clearances (what the "
+                        "policy sees; the expert of `imitate --expert-view sectors`)")
     p.add_argument("--dock", type=float, default=None, metavar="S",
                    help="[s] after arriving, the final approach onto the goal for up to S s (to 0.05 m), then brake; "
                         "PP is measured at rest (default: EvalConfig's, 3; 0: brake on arrival)")
@@ -87,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"error: --dwa-margin must be a finite value >= 0, got {args.dwa_margin}", file=sys.stderr)
             return 2
         cfg.dwa_margin = args.dwa_margin
+    cfg.dwa_view = args.dwa_view
     methods = list(METHODS) if args.compare else [args.method]
     t0 = time.perf_counter()
     all_results, all_trials = {}, []

@@ -91,6 +91,7 @@ class EvalConfig:
     clearance_weight: float | None = None  # A*'s cost near obstacles (None: GlobalPlanner's default; 0: shortest)
     dwa_margin: float | None = None  # [m] DWA's safety margin (None: dwa.yaml's); also DAgger's DWA expert
     movers: bool | None = None  # DWA and the shield predict moving clusters (None: their yaml's); DAgger: False
+    dwa_view: str = "points"  # DWA sees the LiDAR points, or only the policy's 36 sectors ("sectors", SectorView)
 
     def label(self, method: str) -> str:
         """The method's name in tables and JSON (``proposed+shield``, ``proposed+shield-dwa``)."""
@@ -179,9 +180,16 @@ def make_method(method: str, robot: RobotConfig, cfg: EvalConfig):
         return PolicyPlanner(cfg.pure_policy), "pure"
     if method == "dwa":
         kw = {} if cfg.dwa_margin is None else {"safety_margin": cfg.dwa_margin}
-        if cfg.movers is not None:
-            kw["predict_movers"] = cfg.movers
-        return make_local_planner("dwa", robot, **kw), "hierarchical"
+        if cfg.movers is not None or cfg.dwa_view == "sectors":  # a single state has no motion to track
+            kw["predict_movers"] = bool(cfg.movers) and cfg.dwa_view != "sectors"
+        dwa = make_local_planner("dwa", robot, **kw)
+        if cfg.dwa_view == "sectors":
+            from services.planner.local import SectorView
+
+            return SectorView(dwa, robot), "hierarchical"
+        if cfg.dwa_view != "points":
+            raise ValueError(f"dwa_view must be 'points' or 'sectors', got {cfg.dwa_view!r}")
+        return dwa, "hierarchical"
     if method == "teb":
         return make_local_planner(method, robot), "hierarchical"
     raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})")

@@ -317,3 +317,55 @@ def test_teb_reaches_factory_tasks_it_used_to_time_out_on(task):
     t = run_trial(load_scenario("S2"), task, "teb", EvalConfig(backend="fast"), seed=task)
     assert t.success, (t.collision, t.timeout, t.final_error)
     assert t.time < 45.0
+
+
+# ---- a planner that sees only the policy's state ----------------------------------------
+def _sectors_of(points: np.ndarray) -> np.ndarray:
+    """The 36 sector clearances of body-frame points (the reduction of services.sim.lidar.reduce_scan)."""
+    from services.sim.lidar import N_SECTORS, LidarConfig
+
+    ang = np.arctan2(points[:, 1], points[:, 0])
+    k = np.clip(((ang + math.pi) / (2 * math.pi) * N_SECTORS).astype(int), 0, N_SECTORS - 1)
+    out = np.full(N_SECTORS, LidarConfig().max_range)
+    np.minimum.at(out, k, footprint_clearance(ROBOT, points))
+    return out
+
+
+@pytest.mark.parametrize("per_sector", [1, 3])
+def test_sector_points_reproduce_the_sector_clearances(per_sector):
+    from services.sim.lidar import LidarConfig, sector_points
+
+    rng = np.random.default_rng(0)
+    lidar = LidarConfig()
+    clear = rng.uniform(0.0, 6.0, 36)
+    clear[[3, 17]] = lidar.max_range  # no hit: no point
+    pts = sector_points(ROBOT, lidar, clear, per_sector)
+    assert pts.shape == (34 * per_sector, 2)
+    np.testing.assert_allclose(footprint_clearance(ROBOT, pts), np.repeat(np.delete(clear, [3, 17]), per_sector),
+                               atol=1e-6)
+    np.testing.assert_allclose(_sectors_of(pts), clear, atol=1e-6)  # each point in its own sector
+
+
+def test_sector_view_plans_on_the_state_alone():
+    """The view's command is DWA's on the points rebuilt from the state's sectors, whatever
+    the scan: fed the state of a wall 0.05 m ahead (inside DWA's 0.1 m margin) and no points,
+    it holds back where DWA on those (no) points drives on."""
+    from services.planner.local import SectorView
+    from services.sim.lidar import LidarConfig, denormalise, normalise, sector_points
+
+    lidar = LidarConfig()
+    obs = np.zeros(41, np.float32)
+    obs[:36] = normalise(_sectors_of(wall_points([((1.25, -3.0), (1.25, 3.0))])), lidar)
+    goal, twist = np.array([4.0, 0.0]), np.array([0.1, 0.0, 0.0])
+    view, raw = SectorView(make_local_planner("dwa", ROBOT), ROBOT), make_local_planner("dwa", ROBOT)
+    for pts in (np.zeros((0, 2)), wall_points([((-3.0, 2.0), (3.0, 2.0))])):  # no points, or another wall
+        view.reset()
+        cmd = np.asarray(view.act(LocalContext(goal=goal, twist=twist, points=pts, obs=obs.copy(), dt=DT)))
+        assert cmd[0] <= 0.0
+        raw.reset()
+        rebuilt = sector_points(ROBOT, lidar, denormalise(obs[:36].astype(float), lidar))
+        np.testing.assert_array_equal(cmd, raw.act(LocalContext(goal=goal, twist=twist, points=rebuilt, dt=DT)))
+    raw.reset()
+    assert raw.act(LocalContext(goal=goal, twist=twist, points=np.zeros((0, 2)), dt=DT))[0] > 0.0
+    with pytest.raises(ValueError, match="needs the policy state"):
+        view.act(LocalContext(goal=goal, twist=twist, points=np.zeros((0, 2)), dt=DT))

@@ -12,7 +12,7 @@ xdot = vx cos th - vy sin th,  ydot = vx sin th + vy cos th,  thdot = wz.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Callable, Protocol, TypeVar, runtime_checkable
 
@@ -42,6 +42,33 @@ class LocalPlanner(Protocol):
     def reset(self) -> None: ...
 
     def act(self, ctx: LocalContext) -> np.ndarray: ...  # (vx, vy, wz) within the robot limits
+
+
+class SectorView:
+    """A local planner that sees only what the policy sees: the 36 sector clearances.
+
+    Each step it replaces the LiDAR points with :func:`services.sim.lidar.sector_points`
+    of the state's sectors (``ctx.obs[:36]``, denormalised), so its command is a function
+    of the policy's state alone: the imitation target a policy can fit exactly
+    (``imitate --expert-view sectors``; ``eval --dwa-view sectors`` drives it).
+    """
+
+    def __init__(self, inner: LocalPlanner, robot: RobotConfig, per_sector: int = 1) -> None:
+        from services.sim.lidar import LidarConfig
+
+        self.inner, self.robot, self.per_sector, self.lidar = inner, robot, per_sector, LidarConfig()
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def act(self, ctx: LocalContext) -> np.ndarray:
+        from services.sim.lidar import N_SECTORS, denormalise, sector_points
+
+        if ctx.obs is None:
+            raise ValueError("SectorView needs the policy state in ctx.obs")
+        clear = denormalise(np.asarray(ctx.obs[:N_SECTORS], dtype=float), self.lidar)
+        pts = sector_points(self.robot, self.lidar, clear, self.per_sector)
+        return self.inner.act(replace(ctx, points=pts, movers=None))
 
 
 # ---- frames ----------------------------------------------------------------------------

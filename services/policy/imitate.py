@@ -61,6 +61,7 @@ class ImitateConfig:
     min_dwell: float | None = None  # [s] the fuzzy controller's mode dwell in every rollout (None: its default)
     structure: float = 0.0  # share of route floors with an industrial structure (`swervenav train --structure`)
     expert_margin: float | None = None  # [m] the DWA expert's safety margin (None: dwa.yaml's 0.1)
+    expert_view: str = "points"  # the DWA expert plans on the LiDAR points, or on the state's 36 sectors only
     mode_head: bool = False  # the actor commits to one motion mode (networks.Actor's mode head)
     w_mode: float = 0.1  # weight of the mode head's cross-entropy against the twist MSE
     select: int = 1  # candidates after the last round: the chained actor + (select - 1) fresh fits on all the data
@@ -125,7 +126,7 @@ def _route(job: tuple) -> tuple[list, list, bool] | None:
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     robot = default_robot()
     ecfg = EvalConfig(backend="fast", lookahead=cfg.lookahead, shield=cfg.shield, min_dwell=cfg.min_dwell,
-                      dwa_margin=cfg.expert_margin, dock_time=0.0, stop_time=0.0,  # a route ends on arrival
+                      dwa_margin=cfg.expert_margin, dwa_view=cfg.expert_view, dock_time=0.0, stop_time=0.0,  # a route ends on arrival
                       movers=False)  # the shipped clone's labels predate DWA's mover tracker (`make policy`)
     scn = random_layout(rng, robot, n_tasks=1, dist_range=(cfg.dist_min, cfg.dist_max), structure=cfg.structure)
     record: list = []
@@ -268,6 +269,7 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True, save_data: bool = 
     meta = {"obs_dim": n_obs, "act_dim": 3, "hidden": cfg.hidden, "modes": actor.modes, "action_mode": "hierarchical",
             "velocity_in_state": cfg.velocity_in_state, "steer_in_state": cfg.steer_in_state,
             "shield": cfg.shield, "min_dwell": cfg.min_dwell, "expert_margin": cfg.expert_margin,
+            "expert_view": cfg.expert_view,
             "trained_by": "behaviour cloning of DWA + DAgger (services/policy/imitate.py)"}
     loss = fit(actor, obs, act, cfg, gen)
     _say(progress, f"fit 0: loss {loss:.4f}")
@@ -357,6 +359,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=d.workers, help="processes that drive routes (1: routes from one random stream; any N > 1: the same data as each other)")
     p.add_argument("--expert-margin", type=float, default=None, metavar="M",
                    help="[m] the DWA expert's least footprint clearance (default: dwa.yaml's, 0.1)")
+    p.add_argument("--expert-view", choices=("points", "sectors"), default=d.expert_view,
+                   help="the DWA expert plans on the LiDAR points (default) or only on the state's 36 sector "
+                        "clearances, so that its labels are a function of the state (services.planner.local.SectorView)")
     p.add_argument("--mode-head", action="store_true",
                    help="the actor commits to one motion mode: a mean per mode and mode logits (networks.Actor)")
     p.add_argument("--select", type=int, default=d.select, metavar="K",
@@ -386,7 +391,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = ImitateConfig(episodes=a.episodes, dagger=a.dagger, dagger_episodes=a.dagger_episodes, steps=a.steps,
                         seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state,
                         shield=a.shield, min_dwell=a.min_dwell, structure=a.structure,
-                        expert_margin=a.expert_margin, workers=a.workers, mode_head=a.mode_head,
+                        expert_margin=a.expert_margin, expert_view=a.expert_view, workers=a.workers, mode_head=a.mode_head,
                         select=a.select, val_routes=a.val_routes, select_steps=a.select_steps,
                         select_anneal=a.select_anneal)
     run(cfg, Path(a.out), save_data=a.save_data)

@@ -100,3 +100,34 @@ def reduce_scan(robot: RobotConfig, cfg: LidarConfig, ranges: np.ndarray) -> tup
 def sector_centres() -> np.ndarray:
     """(36,) body-frame angle of each sector's centre [rad]."""
     return -math.pi + (np.arange(N_SECTORS) + 0.5) * (2 * math.pi / N_SECTORS)
+
+
+def sector_points(robot: RobotConfig, cfg: LidarConfig, clearance: np.ndarray, per_sector: int = 1) -> np.ndarray:
+    """The 36 sector clearances [m] -> body-frame points (N, 2) that reproduce them.
+
+    Sector k's point lies on a ray from the body centre at angle theta (its centre, or
+    ``per_sector`` angles spread evenly over it), at the range r where the footprint
+    clearance is the sector's,
+
+        hypot(max(r |cos theta| - a, 0), max(r |sin theta| - b, 0)) = c_k,
+
+    found by bisection (the left side grows with r); sectors at ``max_range`` give none.
+    What a planner that sees only the policy's state would see (the DWA expert of
+    ``imitate --expert-view sectors``).
+    """
+    c = np.asarray(clearance, dtype=float).reshape(N_SECTORS)
+    width = 2 * math.pi / N_SECTORS
+    offs = (np.arange(per_sector) + 0.5) / per_sector - 0.5  # fractions of a sector around its centre
+    ang = (sector_centres()[:, None] + offs[None, :] * width).ravel()
+    cc = np.repeat(c, per_sector)
+    keep = cc < cfg.max_range - 1e-6
+    ang, cc = ang[keep], cc[keep]
+    u = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    lo = np.zeros(len(cc))
+    hi = np.full(len(cc), robot.footprint_length + robot.footprint_width + cfg.max_range)
+    for _ in range(40):  # 2^-40 of ~20 m: far below a millimetre
+        mid = 0.5 * (lo + hi)
+        inside = footprint_clearance(robot, mid[:, None] * u) < cc
+        lo, hi = np.where(inside, mid, lo), np.where(inside, hi, mid)
+    return 0.5 * (lo + hi)[:, None] * u
+
