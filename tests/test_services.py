@@ -294,6 +294,26 @@ def test_policy_dwa_commands_only_on_fresh_inputs():
     assert node.status("0", 1.0, "running", {}).state == "protective_stop"
 
 
+def test_the_mover_tracker_gets_the_pose_the_scan_was_taken_from():
+    """Odom comes at the sim's 40 Hz, scans at 10 Hz: the points belong to the odom of their
+    stamp, not to the newest one (the tracker would read the robot's motion as the world's)."""
+    from services.planner.local import to_body
+
+    node = PolicyNode(PolicyServiceConfig(method="dwa"), ROBOT)
+    policy_inputs(node, "0", 0.0)  # scan and points stamped 1.0, odom at START stamped 1.0
+    x, y, th = START
+    for k in range(1, 4):  # three younger odoms, the robot 0.1 m further along x each
+        node.handle(key("0", "odom"), encode(Odom(1.0 + 0.025 * k, x + 0.1 * k, y, th, 0.0, 0.0, 0.0)), 0.01 * k)
+    r = node.robots["0"]
+    assert r.odom_at(1.06).x == pytest.approx(x + 0.2) and r.odom_at(0.5) is None  # nothing that old is held
+    seen = []
+    planner_act = r.planner.act
+    r.planner.act = lambda c: seen.append(c) or planner_act(c)
+    assert node.tick(0.05, 2.0)
+    assert seen[0].pose == pytest.approx([x, y, th])  # the scan's pose, for the tracker
+    assert seen[0].goal == pytest.approx(to_body((x + 0.3, y, th), [(10.5, 18.5)])[0])  # the goal: the newest pose
+
+
 def test_policy_scan_trigger_answers_each_scan_once_with_its_stamp_as_origin():
     node = PolicyNode(PolicyServiceConfig(method="dwa", robots=2), ROBOT)
     policy_inputs(node, "0", 0.0)

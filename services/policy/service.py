@@ -135,6 +135,19 @@ class RobotInputs:
     why: str = "no waypoint yet"
     answered: float = -1.0  # stamp of the last scan a tick looked at
     imu_window: deque = field(default_factory=lambda: deque(maxlen=64))  # the newest Imu samples
+    odom_window: deque = field(default_factory=lambda: deque(maxlen=16))  # the newest Odom (the pose at a scan)
+
+    def odom_at(self, stamp: float) -> Odom | None:
+        """The newest Odom not after ``stamp`` (the pose the scan was taken from), if any is held.
+
+        The sim publishes odom at its step rate (40 Hz) and scans every 4th step, so the
+        newest odom can be up to 75 ms younger than the points: at 0.3 rad/s a point 5 m
+        off moves 0.11 m, which the mover tracker would read as motion.
+        """
+        for msg in reversed(self.odom_window):
+            if msg.stamp <= stamp:
+                return msg
+        return None
 
     def new_scan(self) -> bool:
         hit = self.latest.get("scan")
@@ -229,6 +242,7 @@ class PolicyNode:
                 for r in self.robots.values():
                     r.latest.clear()
                     r.imu_window.clear()
+                    r.odom_window.clear()
             return msg
         r = self.robots.get(robot_id)
         if r is None:
@@ -246,6 +260,8 @@ class PolicyNode:
             r.latest[topic] = (msg, received)
             if isinstance(msg, Imu):
                 r.imu_window.append(msg)
+            elif isinstance(msg, Odom):
+                r.odom_window.append(msg)
         return msg
 
     # ---- one tick --------------------------------------------------------------------
@@ -282,6 +298,10 @@ class PolicyNode:
                     points = r.fresh("points", now, self.deadline)
                     if points is not None:
                         inputs["points"] = points
+                if "points" in inputs:
+                    at_scan = r.odom_at(inputs["points"].stamp)
+                    if at_scan is not None:
+                        inputs["odom_at_scan"] = at_scan
                 ready.append((r, inputs))
         if not ready:
             return []
@@ -386,9 +406,11 @@ class PolicyNode:
         odom: Odom = inputs["odom"]  # type: ignore[assignment]
         wp: Waypoint = inputs["waypoint"]  # type: ignore[assignment]
         pts: ScanPoints = inputs["points"]  # type: ignore[assignment]
+        scan_odom: Odom = inputs.get("odom_at_scan", odom)  # type: ignore[assignment]
         pose = (odom.x, odom.y, odom.yaw)
         return LocalContext(to_body(pose, [(wp.x, wp.y)])[0], np.array([odom.vx, odom.vy, odom.wz]),
-                            np.asarray(pts.points, dtype=float).reshape(-1, 2), None, self.dt, np.array(pose))
+                            np.asarray(pts.points, dtype=float).reshape(-1, 2), None, self.dt,
+                            np.array([scan_odom.x, scan_odom.y, scan_odom.yaw]))  # the tracker's pose: the scan's
 
     # ---- health ----------------------------------------------------------------------
     def status(self, robot_id: str, stamp: float, state: ServiceState,
