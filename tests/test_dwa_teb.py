@@ -214,14 +214,24 @@ def test_dwa_footprint_clearance_matches_the_lidar_model():
 
 
 # ---- TEB internals ---------------------------------------------------------------------
-def test_teb_jacobian_matches_finite_differences():
+@pytest.mark.parametrize("movers", [0, 8])
+def test_teb_jacobian_matches_finite_differences(movers):
+    """With movers, the nearest point of a circle moves with its pose's time, so the rows
+    have derivatives in every earlier dt too."""
     p = teb.TEBParams.load()
     rng = np.random.default_rng(2)
     band = teb.init_band(ROBOT, p, np.array([4.0, 1.0]))
     band.poses[1:] += rng.normal(0, 0.1, band.poses[1:].shape)
     band.dts *= rng.uniform(0.3, 1.5, band.dts.shape)
     pts = rng.uniform([-1, -2], [6, 2], (60, 2))
-    prob = teb._Problem(ROBOT, p, band.n, pts, np.array([0.3, 0.1, -0.1]))
+    moving = rng.uniform([1, -3], [4, -1], (movers, 2))  # south of the band, walking north into it
+    vel = np.tile([0.1, 0.8], (movers, 1))
+    prob = teb._Problem(ROBOT, p, band.n, pts, np.array([0.3, 0.1, -0.1]), moving, vel)
+    if movers:
+        with_movers = prob.residuals(prob.pack(band), want_jac=False)[0]
+        static = teb._Problem(ROBOT, p, band.n, pts, np.array([0.3, 0.1, -0.1])).residuals(prob.pack(band),
+                                                                                          want_jac=False)[0]
+        assert with_movers @ with_movers > static @ static + 1.0  # the movers come near the band
     z = prob.pack(band)
     r, blocks = prob.residuals(z)
     free = prob.free

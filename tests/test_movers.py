@@ -96,3 +96,14 @@ def test_the_shield_that_predicts_the_worker_keeps_a_reckless_planner_off_it(y0)
     blind = SafetyShield(ROBOT, fallback="dwa", predict_movers=False)
     assert crossing(Shielded(Straight(), blind), y0) < 0.0
     assert crossing(Shielded(Straight(), SafetyShield(ROBOT, fallback="dwa", predict_movers=True)), y0) > 0.0
+
+
+def test_teb_that_predicts_the_worker_lets_it_pass_and_the_static_band_runs_into_it():
+    """From y0 = -5 the worker crosses after the robot's front would: TEB with the
+    prediction waits or swerves behind it. (From -4 and -3, where the two would meet at
+    the crossing, it still races ahead and is caught: the band plans holonomic dodges the
+    one-mode-at-a-time low level cannot drive; README, "Moving obstacles".)"""
+    from services.planner.teb import TEBPlanner
+
+    assert crossing(TEBPlanner(ROBOT, predict_movers=False), -5.0) < 0.0
+    assert crossing(TEBPlanner(ROBOT, predict_movers=True), -5.0) > 0.05

@@ -24,6 +24,17 @@ Jacobians, the squared residuals
 - facing:       w_lateral vy_i (TEB's soft non-holonomic term, weight_kinematics_nh):
   a long chassis drives best facing its way, so sideways motion costs a little.
 
+Moving obstacles (``predict_movers``, :mod:`services.planner.movers`): a tracked mover
+point m with body-frame velocity u is where it will be when the band gets there, at
+m + u t_i for pose i at t_i = dt_0 + ... + dt_i-1 (as teb_local_planner's dynamic
+obstacles); the circles of pose i see the static points and those. The residual's Jacobian
+has the mover's time in it, d|c - p*|/d dt_k = -n . u for every k < i (n the unit
+vector from p* to c), so the band can wait for a mover as well as swerve round it; the
+exact checks (the band's first ``check_horizon`` seconds, the
+tracking roll-outs) hold the movers at p + u t too. A robot whose band collides brakes,
+unless the brake's own roll-out meets a mover: then it takes the twist of the dynamic
+window that keeps the most clearance (standing still is no escape from a cart).
+
 Between optimisation rounds the band is resized so that dt_i stays near ``dt_ref``
 (insert a pose where dt_i is too long, merge where it is too short). Each control step
 the previous band is warm-started: moved into the new body frame by the robot's motion,
@@ -55,7 +66,15 @@ from scipy import linalg, ndimage
 from services.common.robot import RobotConfig
 from services.planner.astar import PlanningError, plan
 from services.fuzzy.controller import ModeSelector, target_wheels_batch
-from services.planner.dwa import footprint_clearance, predict_trajectories, thin_points
+from services.planner.dwa import (
+    footprint_clearance,
+    predict_trajectories,
+    rollout_clearance,
+    split_movers,
+    thin_points,
+    track_movers,
+)
+from services.planner.movers import MoverTracker
 from services.planner.local import LocalContext, body_displacement, clip_twist, load_params
 from services.sim.occupancy import Grid
 
@@ -102,6 +121,7 @@ class TEBParams:
     track_time: float = 1.0  # [s] band time whose pose the sent twist is scored against
     track_heading: float = 1.4  # [m/rad] heading error against position error in that score
     n_track: int = 5  # twist samples per axis of the dynamic window that may be sent
+    predict_movers: bool = True  # moving clusters are held where they will be (MoverTracker; needs ctx.pose)
 
     @classmethod
     def load(cls, path: str | Path | None = None, **overrides: Any) -> "TEBParams":
@@ -234,9 +254,12 @@ class _Rows:
 class _Problem:
     """The band's least-squares problem for fixed n, points and start twist."""
 
-    def __init__(self, robot: RobotConfig, p: TEBParams, n: int, points: np.ndarray, twist: np.ndarray):
+    def __init__(self, robot: RobotConfig, p: TEBParams, n: int, points: np.ndarray, twist: np.ndarray,
+                 movers: np.ndarray | None = None, mover_vel: np.ndarray | None = None):
         self.robot, self.p, self.n = robot, p, n
         self.points = points
+        self.movers = np.zeros((0, 2)) if movers is None else movers  # (M, 2) [m] now, body frame
+        self.mover_vel = np.zeros((0, 2)) if mover_vel is None else mover_vel  # (M, 2) [m/s]
         self.twist = np.asarray(twist, dtype=float)
         L = n - 1
         self.v_lim = np.repeat(robot.limits, L)  # (3L,) vx, vy, wz limits per interval
@@ -335,15 +358,26 @@ class _Problem:
                                  p.w_smooth_theta * (TH[2:] - 2 * TH[1:-1] + TH[:-2])])
             b.add(sv, self.s_cols, self.s_vals)
 
-        # obstacles: circles of poses 1..n-1 against their nearest points
-        if len(self.points):
+        # obstacles: circles of poses 1..n-1 against their nearest points (movers where they will be)
+        if len(self.points) or len(self.movers):
             nc = len(self.offsets)
             ct, st = np.repeat(np.cos(TH[1:]), nc), np.repeat(np.sin(TH[1:]), nc)
             oo = self.o_off
             qx, qy = np.repeat(X[1:], nc) + ct * oo, np.repeat(Y[1:], nc) + st * oo
-            d2 = (qx[:, None] - self.points[None, :, 0]) ** 2 + (qy[:, None] - self.points[None, :, 1]) ** 2
+            pts = np.broadcast_to(self.points, (len(qx), *self.points.shape))  # (C, P, 2) per circle
+            moving = len(self.movers) > 0
+            if moving:
+                t = np.repeat(np.cumsum(DT), nc)  # (C,) time of each circle's pose
+                ahead = self.movers[None] + t[:, None, None] * self.mover_vel[None]  # (C, M, 2)
+                pts = np.concatenate([pts, ahead], axis=1)
+            d2 = (qx[:, None] - pts[..., 0]) ** 2 + (qy[:, None] - pts[..., 1]) ** 2
             j = np.argmin(d2, axis=1)
-            d = np.sqrt(d2[np.arange(len(j)), j])
+            rows = np.arange(len(j))
+            d = np.sqrt(d2[rows, j])
+            near = pts[rows, j]  # (C, 2) each circle's nearest point
+            if moving:  # a mover point's velocity (zero for static points) and which dt_k its pose's time sums
+                u = np.where((j >= len(self.points))[:, None], self.mover_vel[np.maximum(j - len(self.points), 0)], 0.0)
+                before = np.arange(L)[None, :] < np.repeat(np.arange(1, n), nc)[:, None]  # (C, L): k < i
             for w, dist in ((p.w_obstacle, p.min_obstacle_dist), (p.w_inflation, p.inflation_dist)):
                 short = self.radius + dist - d
                 k = np.flatnonzero(short > 0)
@@ -353,10 +387,16 @@ class _Problem:
                     b.add(w * short[k])
                     continue
                 dinv = 1.0 / np.maximum(d[k], 1e-9)
-                ux_ = (qx[k] - self.points[j[k], 0]) * dinv
-                uy_ = (qy[k] - self.points[j[k], 1]) * dinv
+                ux_ = (qx[k] - near[k, 0]) * dinv
+                uy_ = (qy[k] - near[k, 1]) * dinv
                 grad = np.stack([ux_, uy_, (-ux_ * st[k] + uy_ * ct[k]) * oo[k]], axis=1)  # d|q - p*|/d(x, y, th)
-                b.add(w * short[k], self.o_cols[k], -w * grad)
+                if not moving:
+                    b.add(w * short[k], self.o_cols[k], -w * grad)
+                    continue
+                # p* = m + u t_i moves with every dt_k, k < i: d|q - p*|/d dt_k = -n . u
+                g_dt = -(ux_ * u[k, 0] + uy_ * u[k, 1])[:, None] * before[k]
+                cols = np.hstack([self.o_cols[k], np.broadcast_to(self.idt, (len(k), L))])
+                b.add(w * short[k], cols, -w * np.hstack([grad, g_dt]))
         return b.result()
 
 
@@ -434,20 +474,29 @@ def near_band(band: Band, points: np.ndarray, dist: float) -> np.ndarray:
 
 
 def band_clearance(band: Band, points: np.ndarray, half: tuple[float, float], until: float | None = None,
-                   step: float = 0.1) -> float:
-    """Least exact footprint clearance [m] along the band (poses interpolated every ``step`` m)."""
-    if len(points) == 0 or band.n < 2:
+                   step: float = 0.1, movers: np.ndarray | None = None, mover_vel: np.ndarray | None = None) -> float:
+    """Least exact footprint clearance [m] along the band (poses interpolated every ``step`` m),
+    against the static ``points`` and the ``movers`` at m + u t when the band passes."""
+    moving = movers is not None and len(movers) > 0
+    if (len(points) == 0 and not moving) or band.n < 2:
         return math.inf
     t = np.concatenate([[0.0], np.cumsum(band.dts)])
     last = band.n - 1 if until is None else int(np.searchsorted(t, until, side="left"))
     last = int(np.clip(last, 1, band.n - 1))
-    samples = []
+    samples, times = [], []
     for i in range(last):
         a, b = band.poses[i], band.poses[i + 1]
         k = max(1, int(math.ceil(math.hypot(b[0] - a[0], b[1] - a[1]) / step)))
         f = (np.arange(1, k + 1) / k)[:, None]
         samples.append(a + f * (b - a))
-    return float(footprint_clearance(np.vstack(samples), points, *half).min())
+        times.append(t[i] + f[:, 0] * (t[i + 1] - t[i]))
+    poses = np.vstack(samples)
+    clear = float(footprint_clearance(poses, points, *half).min()) if len(points) else math.inf
+    if moving:
+        when = np.concatenate(times)
+        ahead = np.stack([footprint_clearance(q, movers + mover_vel * tk, *half) for q, tk in zip(poses, when)])
+        clear = min(clear, float(ahead.min()))
+    return clear
 
 
 # ---- the planner -----------------------------------------------------------------------
@@ -467,6 +516,8 @@ class TEBPlanner:
         self.lam = self.params.lm_lambda  # Levenberg-Marquardt damping, kept between steps
         self.cooldown = 0  # control steps before a blocked band may be re-planned again
         self.selector = ModeSelector(robot)  # what the low level executes of a twist
+        self.tracker = MoverTracker() if p.predict_movers else None
+        self.movers = (np.zeros((0, 2)), np.zeros((0, 2)))  # this step's (points, velocities), body frame
         self.last: dict[str, Any] = {}
 
     def reset(self) -> None:
@@ -474,6 +525,8 @@ class TEBPlanner:
         self.lam = self.params.lm_lambda
         self.cooldown = 0
         self.last = {}
+        if self.tracker is not None:
+            self.tracker.reset()
 
     # ---- one control step ------------------------------------------------------------
     def act(self, ctx: LocalContext) -> np.ndarray:
@@ -483,7 +536,10 @@ class TEBPlanner:
         if math.hypot(*goal) < p.stop_dist:
             self.band = None
             return self._send(np.zeros(3), twist, ctx.dt)
-        points = thin_points(ctx.points, p.voxel, p.point_range)
+        static, mover, vel = split_movers(track_movers(ctx, self.tracker))
+        near = np.einsum("ij,ij->i", mover, mover) <= p.point_range**2
+        self.movers = (mover[near], vel[near])
+        points = thin_points(static, p.voxel, p.point_range)
 
         band = self._warm_start(goal, twist, ctx.dt)
         candidates = []
@@ -499,17 +555,18 @@ class TEBPlanner:
         self.band = best_band
         if explore and not free:  # nothing better found: keep the band a while before re-planning
             self.cooldown = p.explore_cooldown
-        safe = band_clearance(best_band, points, self.half, until=p.check_horizon) > 0.0
-        if not safe:  # the near part of the band collides: brake, re-plan next step
+        safe = band_clearance(best_band, points, self.half, p.check_horizon, movers=self.movers[0],
+                              mover_vel=self.movers[1]) > 0.0
+        if not safe:  # the near part of the band collides: brake (or dodge a mover), re-plan next step
             log.debug("TEB: band collides within %.1f s, braking", p.check_horizon)
             self.band = None
-            cmd = np.zeros(3)
+            cmd = self._brake(points, twist, ctx.dt)
         elif p.realisable:
             cmd = self._track(best_band, points, twist, ctx.dt)
         else:
             cmd = self._first_twist(best_band)
         self.last = {"band": best_band, "cost": best_cost, "free": free, "safe": safe,
-                     "candidates": len(candidates), "points": len(points)}
+                     "candidates": len(candidates), "points": len(points), "moving": len(self.movers[0])}
         return self._send(cmd, twist, ctx.dt)
 
     def _send(self, cmd: np.ndarray, twist: np.ndarray, dt: float) -> np.ndarray:
@@ -539,11 +596,7 @@ class TEBPlanner:
         """
         p, robot = self.params, self.robot
         first = clip_twist(robot, self._first_twist(band), twist, dt)
-        acc = np.array([robot.ax_max, robot.ay_max, robot.awz_max]) * dt
-        lo, hi = np.maximum(twist - acc, -robot.limits), np.minimum(twist + acc, robot.limits)
-        hi = np.maximum(hi, lo)
-        axes = [np.linspace(lo[k], hi[k], p.n_track) for k in range(3)]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        lo, hi, grid = self._window(twist, dt)
         cmds = np.vstack([first, grid, np.clip(np.zeros(3), lo, hi)])
         # Score and send what the low level drives: a clean mode twist. Sending the mixed
         # command instead reached as many tasks (72 of 90) with twice the wheel drag and
@@ -556,14 +609,45 @@ class TEBPlanner:
         ref = np.array([np.interp(T, t_band, band.poses[:, k]) for k in range(3)])
         times = np.linspace(T / 5, T, 5) if T > 0 else np.array([dt])
         poses = predict_trajectories(samples, times)  # (S, 5, 3)
-        clear = footprint_clearance(poses, points, *self.half).min(axis=1) if len(points) else np.full(len(samples), np.inf)
+        clear = self._clearance(poses, times, points)
         end = poses[:, -1]
         dth = (end[:, 2] - ref[2] + np.pi) % (2 * np.pi) - np.pi
         score = np.hypot(*(end[:, :2] - ref[:2]).T) + p.track_heading * np.abs(dth)
         ok = clear > 0.0
         if not ok.any():
-            return np.clip(np.zeros(3), lo, hi)
+            return self._brake(points, twist, dt)
         return samples[int(np.argmin(np.where(ok, score, np.inf)))].copy()
+
+    def _window(self, twist: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(lo, hi, grid): the dynamic window's bounds and its n_track^3 twists."""
+        robot = self.robot
+        acc = np.array([robot.ax_max, robot.ay_max, robot.awz_max]) * dt
+        lo, hi = np.maximum(twist - acc, -robot.limits), np.minimum(twist + acc, robot.limits)
+        hi = np.maximum(hi, lo)
+        axes = [np.linspace(lo[k], hi[k], self.params.n_track) for k in range(3)]
+        return lo, hi, np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+
+    def _clearance(self, poses: np.ndarray, times: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """(S,) least footprint clearance of roll-outs (S, K, 3) at ``times`` (K,), movers at p + u t."""
+        mover, vel = self.movers
+        if len(points) == 0 and len(mover) == 0:
+            return np.full(len(poses), np.inf)
+        return rollout_clearance(poses, times, points, mover, vel, *self.half)
+
+    def _brake(self, points: np.ndarray, twist: np.ndarray, dt: float) -> np.ndarray:
+        """Brake as hard as the window allows; if a mover would reach the braking robot
+        within ``track_time``, the driven twist of the window that keeps the most clearance."""
+        p = self.params
+        lo, hi, grid = self._window(twist, dt)
+        stop = np.clip(np.zeros(3), lo, hi)
+        if len(self.movers[0]) == 0:
+            return stop
+        samples = target_wheels_batch(self.selector, np.vstack([stop, grid]))[4]
+        times = np.linspace(p.track_time / 5, p.track_time, 5)
+        clear = self._clearance(predict_trajectories(samples, times), times, points)
+        if clear[0] >= p.min_obstacle_dist:
+            return stop
+        return samples[int(np.argmax(clear))].copy()
 
     # ---- band management -------------------------------------------------------------
     def _warm_start(self, goal: np.ndarray, twist: np.ndarray, dt: float) -> Band | None:
@@ -585,10 +669,10 @@ class TEBPlanner:
         for _ in range(rounds):
             band = resize_band(band, p)
             near = near_band(band, points, self.cull_dist)
-            problem = _Problem(self.robot, p, band.n, near, twist)
+            problem = _Problem(self.robot, p, band.n, near, twist, *self.movers)
             band, cost, self.lam = optimise(problem, band, p.inner_iterations, self.lam)
             self.lam = min(max(self.lam, 1e-4), 1e3)
-        free = band_clearance(band, points, self.half) > 0.0
+        free = band_clearance(band, points, self.half, movers=self.movers[0], mover_vel=self.movers[1]) > 0.0
         return band, cost, free
 
     def _initial_bands(self, goal: np.ndarray, points: np.ndarray) -> list[Band]:
@@ -601,6 +685,10 @@ class TEBPlanner:
         """
         p, robot = self.params, self.robot
         bands = [init_band(robot, p, goal)]
+        if len(self.movers[0]):  # the same way, slowly: a start from which the band can wait for a mover
+            slow = bands[0].copy()
+            slow.dts *= 3.0
+            bands.append(slow)
         if len(points):
             route = local_route(points, goal, self.half[1] + p.min_obstacle_dist, p.grid_resolution, p.grid_margin)
             if route is not None and len(route) > 2:

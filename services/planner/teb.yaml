@@ -34,3 +34,4 @@ realisable: true             # send the executable twist that best tracks the ba
 track_time: 1.0              # [s] band time whose pose the sent twist is scored against
 track_heading: 1.4           # [m/rad] heading error against position error: a corner's travel per rad (half-diagonal 1.37 m)
 n_track: 5                   # twist samples per axis of the dynamic window that may be sent
+predict_movers: true          # hold tracked moving clusters where they will be when the band passes (services/planner/movers.py)
