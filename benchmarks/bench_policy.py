@@ -13,7 +13,8 @@
   one it replaces (the fall-back set), and one it hands to DWA (``--shield dwa``: the
   check, then a DWA step), beside one DWA step on the same context (the planner whose
   footprint check it borrows); and a DWA step with its mover tracker running (the
-  context given an odometry pose), beside the same step without it.
+  context given an odometry pose), beside the same step without it; the same for a TEB
+  step (warm-started from its previous band, as in the closed loop).
 """
 
 from __future__ import annotations
@@ -104,6 +105,7 @@ def _shield_context():
 def _shield_latency(n: int) -> dict:
     from services.planner.dwa import DWAPlanner
     from services.planner.shield import SafetyShield
+    from services.planner.teb import TEBPlanner
 
     robot, ctx = _shield_context()
     shield, fallback = SafetyShield(robot), SafetyShield(robot, fallback="dwa")
@@ -115,7 +117,12 @@ def _shield_latency(n: int) -> dict:
     dwa_step = time_calls(lambda: dwa.act(ctx), n, warmup=5)
     posed = replace(ctx, pose=np.zeros(3))  # the tracker needs the odometry pose
     dwa_movers = time_calls(lambda: tracked.act(posed), n, warmup=5)
-    return {"shield_pass_us": float(np.median(passed) * 1e6), "shield_replace_us": float(np.median(replaced) * 1e6),
+    teb, teb_tracked = TEBPlanner(robot, predict_movers=False), TEBPlanner(robot, predict_movers=True)
+    m = max(n // 4, 5)  # a TEB step costs ~5 DWA steps
+    teb_step = time_calls(lambda: teb.act(ctx), m, warmup=3)
+    teb_movers = time_calls(lambda: teb_tracked.act(posed), m, warmup=3)
+    return {"teb_step_us": float(np.median(teb_step) * 1e6), "teb_movers_step_us": float(np.median(teb_movers) * 1e6),
+            "shield_pass_us": float(np.median(passed) * 1e6), "shield_replace_us": float(np.median(replaced) * 1e6),
             "shield_dwa_us": float(np.median(handed) * 1e6), "dwa_step_us": float(np.median(dwa_step) * 1e6),
             "dwa_movers_step_us": float(np.median(dwa_movers) * 1e6), "points": len(ctx.points)}
 
@@ -149,5 +156,7 @@ def render(f: dict) -> str:
          f"{f['dwa_step_us'] / f['shield_dwa_us']:.1f}x"),
         ("DWA step with the mover tracker [us]", f"{f['dwa_movers_step_us']:.0f}", f"{f['dwa_step_us']:.0f} (without)",
          f"{f['dwa_step_us'] / f['dwa_movers_step_us']:.1f}x"),
+        ("TEB step with the mover tracker [us]", f"{f['teb_movers_step_us']:.0f}", f"{f['teb_step_us']:.0f} (without)",
+         f"{f['teb_step_us'] / f['teb_movers_step_us']:.1f}x"),
     ]
     return table(rows, "swervenav bench policy")

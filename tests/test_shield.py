@@ -185,4 +185,4 @@ def test_bench_policy_times_the_shield_beside_a_dwa_step():
     f = bench_policy._shield_latency(3)
     assert f["points"] > 61 and 0 < f["shield_pass_us"] < f["shield_replace_us"] and f["dwa_step_us"] > 0
     assert f["shield_dwa_us"] > f["dwa_step_us"] * 0.5 and f["shield_dwa_us"] > f["shield_pass_us"]
-    assert f["dwa_movers_step_us"] > 0
+    assert f["dwa_movers_step_us"] > 0 and f["teb_movers_step_us"] > 0 and f["teb_step_us"] > 0
