@@ -31,7 +31,8 @@ obstacles); the circles of pose i see the static points and those. The residual'
 has the mover's time in it, d|c - p*|/d dt_k = -n . u for every k < i (n the unit
 vector from p* to c), so the band can wait for a mover as well as swerve round it; the
 exact checks (the band's first ``check_horizon`` seconds, the
-tracking roll-outs) hold the movers at p + u t too. A robot whose band collides brakes,
+tracking roll-outs) hold the movers at p + u t too. With movers in view a blocked band
+may also restart from a slow copy of the straight band. A robot whose band collides brakes,
 unless the brake's own roll-out meets a mover: then it takes the twist of the dynamic
 window that keeps the most clearance (standing still is no escape from a cart).
 
