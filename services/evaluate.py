@@ -56,7 +56,7 @@ from services.common.robot import RobotConfig, default_robot
 from services.fuzzy.controller import ControllerSettings
 from services.planner.dock import DockSettings, dock_clear, dock_twist
 from services.planner.follower import LOOKAHEAD, WaypointFollower
-from services.planner.local import LocalContext, make_local_planner, to_body
+from services.planner.local import LocalContext, SectorView, make_local_planner, to_body
 from services.policy import DEFAULT_POLICY
 from services.sim.env import ACTION_DIMS, WheelMapper
 from services.sim.lidar import LidarConfig, beams_body, reduce_scan
@@ -179,17 +179,15 @@ def make_method(method: str, robot: RobotConfig, cfg: EvalConfig):
     if method == "pure":
         return PolicyPlanner(cfg.pure_policy), "pure"
     if method == "dwa":
-        kw = {} if cfg.dwa_margin is None else {"safety_margin": cfg.dwa_margin}
-        if cfg.movers is not None or cfg.dwa_view == "sectors":  # a single state has no motion to track
-            kw["predict_movers"] = bool(cfg.movers) and cfg.dwa_view != "sectors"
-        dwa = make_local_planner("dwa", robot, **kw)
-        if cfg.dwa_view == "sectors":
-            from services.planner.local import SectorView
-
-            return SectorView(dwa, robot), "hierarchical"
-        if cfg.dwa_view != "points":
+        if cfg.dwa_view not in ("points", "sectors"):
             raise ValueError(f"dwa_view must be 'points' or 'sectors', got {cfg.dwa_view!r}")
-        return dwa, "hierarchical"
+        kw = {} if cfg.dwa_margin is None else {"safety_margin": cfg.dwa_margin}
+        if cfg.dwa_view == "sectors":
+            kw["predict_movers"] = False  # a single state has no motion to track
+        elif cfg.movers is not None:
+            kw["predict_movers"] = cfg.movers
+        dwa = make_local_planner("dwa", robot, **kw)
+        return (SectorView(dwa, robot) if cfg.dwa_view == "sectors" else dwa), "hierarchical"
     if method == "teb":
         return make_local_planner(method, robot), "hierarchical"
     raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})")

@@ -365,20 +365,26 @@ class _Problem:
             ct, st = np.repeat(np.cos(TH[1:]), nc), np.repeat(np.sin(TH[1:]), nc)
             oo = self.o_off
             qx, qy = np.repeat(X[1:], nc) + ct * oo, np.repeat(Y[1:], nc) + st * oo
-            pts = np.broadcast_to(self.points, (len(qx), *self.points.shape))  # (C, P, 2) per circle
+            d2 = (qx[:, None] - self.points[None, :, 0]) ** 2 + (qy[:, None] - self.points[None, :, 1]) ** 2
             moving = len(self.movers) > 0
-            if moving:
+            if moving:  # the movers where they will be at each circle's pose time, after the static points
                 t = np.repeat(np.cumsum(DT), nc)  # (C,) time of each circle's pose
                 ahead = self.movers[None] + t[:, None, None] * self.mover_vel[None]  # (C, M, 2)
-                pts = np.concatenate([pts, ahead], axis=1)
-            d2 = (qx[:, None] - pts[..., 0]) ** 2 + (qy[:, None] - pts[..., 1]) ** 2
+                d2 = np.hstack([d2, (qx[:, None] - ahead[..., 0]) ** 2 + (qy[:, None] - ahead[..., 1]) ** 2])
             j = np.argmin(d2, axis=1)
             rows = np.arange(len(j))
             d = np.sqrt(d2[rows, j])
-            near = pts[rows, j]  # (C, 2) each circle's nearest point
-            if moving:  # a mover point's velocity (zero for static points) and which dt_k its pose's time sums
-                u = np.where((j >= len(self.points))[:, None], self.mover_vel[np.maximum(j - len(self.points), 0)], 0.0)
+            if moving:  # each circle's nearest point, its velocity (zero if static), the dt_k its pose's time sums
+                mover = j >= len(self.points)
+                m = j[mover] - len(self.points)
+                near = np.empty((len(j), 2))
+                near[~mover] = self.points[j[~mover]]
+                near[mover] = ahead[rows[mover], m]
+                u = np.zeros((len(j), 2))
+                u[mover] = self.mover_vel[m]
                 before = np.arange(L)[None, :] < np.repeat(np.arange(1, n), nc)[:, None]  # (C, L): k < i
+            else:
+                near = self.points[j]
             for w, dist in ((p.w_obstacle, p.min_obstacle_dist), (p.w_inflation, p.inflation_dist)):
                 short = self.radius + dist - d
                 k = np.flatnonzero(short > 0)
