@@ -116,6 +116,8 @@ def sector_points(robot: RobotConfig, cfg: LidarConfig, clearance: np.ndarray, p
     ``imitate --expert-view sectors``).
     """
     c = np.asarray(clearance, dtype=float).reshape(N_SECTORS)
+    if not np.isfinite(c).all():  # a NaN sector would rebuild as no point: free space that is not known free
+        raise ValueError(f"sector clearances must be finite, got {c[~np.isfinite(c)][:3]}")
     width = 2 * math.pi / N_SECTORS
     offs = (np.arange(per_sector) + 0.5) / per_sector - 0.5  # fractions of a sector around its centre
     ang = (sector_centres()[:, None] + offs[None, :] * width).ravel()
