@@ -90,7 +90,7 @@ class EvalConfig:
     min_dwell: float | None = None  # [s] minimum time in a mode (None: the policy's own, else the default)
     clearance_weight: float | None = None  # A*'s cost near obstacles (None: GlobalPlanner's default; 0: shortest)
     dwa_margin: float | None = None  # [m] DWA's safety margin (None: dwa.yaml's); also DAgger's DWA expert
-    movers: bool | None = None  # DWA and the shield predict moving clusters (None: their yaml's); DAgger: False
+    movers: bool | None = None  # DWA, TEB and the shield predict moving clusters (None: their yaml's); DAgger: False
     dwa_view: str = "points"  # DWA sees the LiDAR points, or only the policy's 36 sectors ("sectors", SectorView)
 
     def label(self, method: str) -> str:
@@ -189,7 +189,8 @@ def make_method(method: str, robot: RobotConfig, cfg: EvalConfig):
         dwa = make_local_planner("dwa", robot, **kw)
         return (SectorView(dwa, robot) if cfg.dwa_view == "sectors" else dwa), "hierarchical"
     if method == "teb":
-        return make_local_planner(method, robot), "hierarchical"
+        return make_local_planner(method, robot, **({} if cfg.movers is None else {"predict_movers": cfg.movers})), \
+            "hierarchical"
     raise ValueError(f"unknown method {method!r} (known: {', '.join(METHODS)})")
 
 
@@ -275,7 +276,7 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
                 action = dock_twist(state.pose, goal, cfg.dock) / robot.limits
             elif driver == "local":
                 ctx = LocalContext(to_body(state.pose, local_goal[None])[0], state.twist, points, obs, task_cfg.dt,
-                                   np.asarray(state.pose, dtype=float))
+                                   np.asarray(state.pose, dtype=float), stamp=steps * task_cfg.dt)
                 out = np.asarray(local.act(ctx), dtype=float)
                 action = out if isinstance(local, PolicyPlanner) else out / robot.limits
                 if record is not None and not arrived:  # the navigation only (routes end at arrival)

@@ -173,7 +173,7 @@ class Stack:
                 str(name), None if builtin else module, strings("args"), bool(s.get("per_robot", False)),
                 bool(s.get("optional", False)), builtin, strings("publishes"), strings("subscribes"),
                 strings("ports"), {str(k): str(v) for k, v in urls.items()})
-        return cls(1, router["listen"], {str(k): str(v) for k, v in defaults.items()}, services, source)
+        return cls(1, router["listen"], {str(k): _default_text(v) for k, v in defaults.items()}, services, source)
 
     # ---- rendering ---------------------------------------------------------------------
     def variables(self, **overrides: Any) -> dict[str, str]:
@@ -523,6 +523,14 @@ def _trained_dwell(policy: str) -> float | None:
         return None  # preflight reports a missing policy; a bad file fails in the policy service
 
 
+def _default_text(value: Any) -> str:
+    """A stack.yaml default as text; YAML 1.1 reads unquoted on / off / yes / no as booleans,
+    which mean the switch words here (``shield: off``), not "True" / "False"."""
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    return str(value)
+
+
 def _parse_goal(text: str) -> tuple[float, float]:
     try:
         x, y = (float(v) for v in text.split(","))
@@ -531,14 +539,6 @@ def _parse_goal(text: str) -> tuple[float, float]:
     if not (math.isfinite(x) and math.isfinite(y)):
         raise argparse.ArgumentTypeError(f"--goal must be finite, got {text!r}")
     return x, y
-
-
-
-
-
-
-
-
 
 
 class Launcher:

@@ -354,9 +354,15 @@ def test_sector_points_reproduce_the_sector_clearances(per_sector):
     np.testing.assert_allclose(footprint_clearance(ROBOT, pts), np.repeat(np.delete(clear, [3, 17]), per_sector),
                                atol=1e-6)
     np.testing.assert_allclose(_sectors_of(pts), clear, atol=1e-6)  # each point in its own sector
+    clear[8] = 0.0  # touching: the point sits on the outline in its own sector, not at the body centre
+    pts = sector_points(ROBOT, lidar, clear, per_sector)
+    np.testing.assert_allclose(_sectors_of(pts), clear, atol=1e-6)
+    assert np.hypot(*pts.T).min() >= ROBOT.footprint_width / 2 - 1e-6
     clear[5] = np.nan  # unknown is not free: refused, not rebuilt as an empty sector
     with pytest.raises(ValueError, match="must be finite"):
         sector_points(ROBOT, lidar, clear, per_sector)
+    with pytest.raises(ValueError, match="per_sector"):  # no points per sector would be free space too
+        sector_points(ROBOT, lidar, np.full(36, 1.0), 0)
 
 
 def test_sector_view_plans_on_the_state_alone():

@@ -139,6 +139,9 @@ def test_dwa_margin_reaches_the_dwa_of_a_trial(capsys):
     assert make_method("dwa", robot, EvalConfig())[0].params.safety_margin == pytest.approx(0.1)  # dwa.yaml
     assert make_method("dwa", robot, EvalConfig(dwa_margin=0.25))[0].params.safety_margin == pytest.approx(0.25)
     assert not hasattr(make_method("teb", robot, EvalConfig(dwa_margin=0.25))[0].params, "safety_margin")
+    for method in ("dwa", "teb"):  # EvalConfig.movers switches either planner's mover tracker
+        assert make_method(method, robot, EvalConfig())[0].tracker is not None  # their yaml's: on
+        assert make_method(method, robot, EvalConfig(movers=False))[0].tracker is None
     for bad in ("-0.1", "nan", "inf"):
         assert main(["eval", "--method", "dwa", "--dwa-margin", bad, "--trials", "1"]) == 2
         assert "--dwa-margin must be a finite value >= 0" in capsys.readouterr().err

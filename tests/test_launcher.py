@@ -61,6 +61,18 @@ def test_an_unknown_shield_value_in_stack_yaml_is_refused_before_anything_starts
         Launcher(args, Stack.load(bad), threading.Event(), Output(io.StringIO(), colour=False))
 
 
+@pytest.mark.parametrize("written, value", [("off", "off"), ("on", "on"), ("dwa", "dwa")])
+def test_an_unquoted_shield_switch_in_stack_yaml_means_the_word(tmp_path, written, value):
+    """YAML reads unquoted on / off as booleans: the launcher takes them as the words."""
+    from services.launcher import STACK_FILE
+
+    edited = tmp_path / "stack.yaml"
+    edited.write_text(Path(STACK_FILE).read_text().replace('shield: "off"', f"shield: {written}"))
+    args = cli.build_parser().parse_args(["up"])
+    one = Launcher(args, Stack.load(edited), threading.Event(), Output(io.StringIO(), colour=False))
+    assert one.values["shield"] == value
+
+
 def test_task_gives_the_start_and_the_goal_and_goal_overrides_it():
     task3_goal = (23.457024183923945, 16.798444599691603)
     assert launcher("--task", "3", "--method", "dwa").preflight() == pytest.approx(task3_goal)

@@ -35,6 +35,7 @@ class LocalContext:
     dt: float = 0.1  # control period [s]
     pose: np.ndarray | None = None  # (3,) odometry pose (x [m], y [m], th [rad]) in the world (DWA's mover tracker)
     movers: tuple[np.ndarray, np.ndarray] | None = None  # (mask (N,), velocities (N, 2)) of moving points, if tracked
+    stamp: float | None = None  # [s] when the points were taken (the mover tracker's clock; None: dt per step)
 
 
 @runtime_checkable
@@ -48,15 +49,23 @@ class SectorView:
     """A local planner that sees only what the policy sees: the 36 sector clearances.
 
     Each step it replaces the LiDAR points with :func:`services.sim.lidar.sector_points`
-    of the state's sectors (``ctx.obs[:36]``, denormalised), so its command is a function
-    of the policy's state alone: the imitation target a policy can fit exactly
-    (``imitate --expert-view sectors``; ``eval --dwa-view sectors`` drives it).
+    of the state's sectors (``ctx.obs[:36]``, denormalised with ``lidar``, the config the
+    state was normalised with), so its obstacles are a function of the policy's state
+    alone. The inner planner still takes the goal and the twist from the context: with a
+    state that holds the measured twist too (the 48-value one, ``velocity_in_state``) its
+    command is a function of that state, the imitation target a policy can fit exactly
+    (``imitate --expert-view sectors``; ``eval --dwa-view sectors`` drives it). The pose
+    is withheld as well, so an inner mover tracker has nothing to track: one state holds
+    no motion.
     """
 
-    def __init__(self, inner: LocalPlanner, robot: RobotConfig, per_sector: int = 1) -> None:
+    def __init__(self, inner: LocalPlanner, robot: RobotConfig, per_sector: int = 1, lidar=None) -> None:
         from services.sim.lidar import LidarConfig
 
-        self.inner, self.robot, self.per_sector, self.lidar = inner, robot, per_sector, LidarConfig()
+        if int(per_sector) != per_sector or per_sector < 1:
+            raise ValueError(f"per_sector must be an integer >= 1, got {per_sector!r}")
+        self.inner, self.robot, self.per_sector = inner, robot, int(per_sector)
+        self.lidar = lidar if lidar is not None else LidarConfig()
 
     def reset(self) -> None:
         self.inner.reset()
@@ -68,7 +77,7 @@ class SectorView:
             raise ValueError("SectorView needs the policy state in ctx.obs")
         clear = denormalise(np.asarray(ctx.obs[:N_SECTORS], dtype=float), self.lidar)
         pts = sector_points(self.robot, self.lidar, clear, self.per_sector)
-        return self.inner.act(replace(ctx, points=pts, movers=None))
+        return self.inner.act(replace(ctx, points=pts, movers=None, pose=None))
 
 
 # ---- frames ----------------------------------------------------------------------------

@@ -111,10 +111,15 @@ def sector_points(robot: RobotConfig, cfg: LidarConfig, clearance: np.ndarray, p
 
         hypot(max(r |cos theta| - a, 0), max(r |sin theta| - b, 0)) = c_k,
 
-    found by bisection (the left side grows with r); sectors at ``max_range`` give none.
+    found by bisection from the ray's exit through the outline, r0 = min(a / |cos theta|,
+    b / |sin theta|), where the left side is 0 and beyond which it grows with r (so a
+    touching sector, c_k = 0, keeps its direction on the outline); sectors at
+    ``max_range`` give none.
     What a planner that sees only the policy's state would see (the DWA expert of
     ``imitate --expert-view sectors``).
     """
+    if int(per_sector) != per_sector or per_sector < 1:  # none would rebuild every sector as free space
+        raise ValueError(f"per_sector must be an integer >= 1, got {per_sector!r}")
     c = np.asarray(clearance, dtype=float).reshape(N_SECTORS)
     if not np.isfinite(c).all():  # a NaN sector would rebuild as no point: free space that is not known free
         raise ValueError(f"sector clearances must be finite, got {c[~np.isfinite(c)][:3]}")
@@ -125,7 +130,8 @@ def sector_points(robot: RobotConfig, cfg: LidarConfig, clearance: np.ndarray, p
     keep = cc < cfg.max_range - 1e-6
     ang, cc = ang[keep], cc[keep]
     u = np.stack([np.cos(ang), np.sin(ang)], axis=1)
-    lo = np.zeros(len(cc))
+    with np.errstate(divide="ignore"):
+        lo = np.minimum(robot.footprint_length / 2 / np.abs(u[:, 0]), robot.footprint_width / 2 / np.abs(u[:, 1]))
     hi = np.full(len(cc), robot.footprint_length + robot.footprint_width + cfg.max_range)
     for _ in range(40):  # 2^-40 of ~20 m: far below a millimetre
         mid = 0.5 * (lo + hi)
