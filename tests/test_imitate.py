@@ -215,3 +215,95 @@ def test_select_steps_and_anneal_need_fresh_fits(capsys):
         assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "K must be >= 2" in err and "--select-steps must be >= 1" in err
+
+
+# ---- the state-only expert's offline labels (services/policy/relabel.py) ----------------
+@pytest.fixture(scope="module")
+def sector_route():
+    """States and labels of one route driven by the state-only DWA (48-value state)."""
+    cfg = ImitateConfig(velocity_in_state=True, steer_in_state=True, expert_view="sectors")
+    obs, act, _ = collect(cfg, 1, np.random.default_rng(5))
+    assert len(obs) > 50
+    return obs, act
+
+
+def test_the_state_only_expert_relabels_its_recorded_states(sector_route):
+    """Its label is a function of the state: offline it gives back what the loop recorded."""
+    from services.policy.relabel import relabel
+
+    obs, act = sector_route
+    hard = relabel(obs[:120]).hard
+    assert np.mean(np.abs(hard - act[:120]).max(axis=1) < 1e-4) >= 0.98
+    with pytest.raises(ValueError, match="velocity_in_state"):  # the method's 41 values hold no twist
+        relabel(obs[:5, :41])
+
+
+def test_soft_labels_are_per_mode_and_sharpen_into_the_hard_label(sector_route):
+    from services.policy.imitate import label_modes
+    from services.policy.networks import MODE_MASKS
+    from services.policy.relabel import relabel
+
+    obs = sector_route[0][:60]
+    warm = relabel(obs, temperature=0.03)
+    assert np.allclose(warm.probs.sum(axis=1), 1.0, atol=1e-5) and (warm.probs >= 0).all()
+    assert np.all(np.abs(warm.means) <= 1.0 + 1e-6)
+    assert np.all(warm.means * (1 - MODE_MASKS)[None] == 0.0)  # each mode's target drives only that mode
+    assert (warm.probs.max(axis=1) < 0.999).any()  # near-ties between modes share the mass
+    cold = relabel(obs, temperature=1e-6)  # T -> 0: all mass on DWA's own choice, its twist exactly
+    k = label_modes(cold.hard)
+    rows = np.arange(len(obs))
+    assert np.mean(cold.probs[rows, k] > 0.999) >= 0.95
+    sharp = cold.probs[rows, k] > 0.999
+    np.testing.assert_allclose(cold.means[rows, k][sharp], (cold.hard * MODE_MASKS[k])[sharp], atol=1e-4)
+    with pytest.raises(ValueError, match="temperature"):
+        relabel(obs, temperature=0.0)
+
+
+def test_perturbed_copies_stay_in_bounds_and_keep_the_imu_and_wheels(sector_route):
+    from services.policy.relabel import perturb
+    from services.sim.observation import TaskConfig, obs_bounds
+
+    obs = sector_route[0]
+    copy = perturb(obs, np.random.default_rng(0))
+    low, high = obs_bounds(TaskConfig(velocity_in_state=True, steer_in_state=True))
+    assert copy.shape == obs.shape and copy.dtype == np.float32
+    assert np.all(copy >= low - 1e-6) and np.all(copy <= high + 1e-6)
+    assert np.array_equal(copy[:, 38:41], obs[:, 38:41]) and np.array_equal(copy[:, 44:], obs[:, 44:])
+    moved = np.abs(copy - obs)
+    assert 0.01 < moved[:, :36].mean() < 0.05 and moved[:, 41:44].mean() > 0.01
+
+
+def test_imitate_relabels_saved_data_for_its_last_fit(sector_route, tmp_path, capsys):
+    """--from-data, --augment and --soft end to end: the last fit learns from the original
+    states and their copies, all labelled offline, and says so in imitate.json."""
+    import json
+
+    from services.policy.imitate import main
+    from services.policy.networks import Policy
+
+    obs, act = sector_route
+    data = tmp_path / "data.npz"
+    np.savez_compressed(data, obs=obs[:80], act=act[:80])
+    common = ["--velocity-in-state", "--steer-in-state", "--expert-view", "sectors", "--dagger", "0"]
+    out = tmp_path / "soft"
+    assert main(["--out", str(out), "--from-data", str(data), *common, "--mode-head", "--augment", "1",
+                 "--soft", "0.03", "--steps", "20", "--final-steps", "30"]) == 0
+    log = json.loads((out / "imitate.json").read_text())
+    assert log["rounds"][0] == {"round": 0, "driver": "data", "data": str(data), "samples": 80}
+    assert log["rounds"][-1]["round"] == "relabel" and log["rounds"][-1]["samples"] == 160
+    policy = Policy.load(out)
+    assert policy.meta["augment"] == 1 and policy.meta["soft"] == 0.03 and policy.meta["samples"] == 160
+    assert np.all(np.abs(policy.act(obs[:5])) <= 1.0)
+    # refused: offline labels without the state-only expert, soft labels without a mode head, bad files
+    for argv, message in ((["--augment", "2"], "need the state-only expert"),
+                          ([*common, "--soft", "0.03"], "needs --mode-head"),
+                          ([*common, "--soft", "-1", "--mode-head"], "finite temperature"),
+                          ([*common, "--final-steps", "10"], "with --augment or --soft"),
+                          ([*common, "--from-data", str(tmp_path / "none.npz")], "no such file")):
+        with pytest.raises(SystemExit) as exc:
+            main(["--out", str(tmp_path / "never"), *argv])
+        assert exc.value.code == 2 and message in capsys.readouterr().err, argv
+    bad = tmp_path / "short.npz"
+    np.savez(bad, obs=obs[:10, :41], act=act[:10])  # recorded without the twist: does not fit the state
+    assert main(["--out", str(tmp_path / "never"), "--from-data", str(bad), *common]) == 2
+    assert "do not fit a 48-value state" in capsys.readouterr().err

@@ -22,12 +22,20 @@ output towards their average.
 DAgger rounds (``--dagger``) then let the cloned policy drive, label the states it
 visits with DWA's action for them, and refit on everything, which fixes the drift of a
 pure clone into states the expert never visits.
+
+With the state-only expert (``--expert-view sectors``, whose label is a function of the
+48-value state) the last fit can also learn from states nobody drove: ``--augment K``
+adds K perturbed copies of every state, labelled exactly offline, and ``--soft T``
+replaces the hard labels by DWA's per-mode cost-weighted twists and soft mode targets
+(:mod:`services.policy.relabel`); ``--final-steps N`` sets that fit's length and
+``--from-data FILE`` starts from a saved ``data.npz`` instead of driving.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -70,6 +78,15 @@ class ImitateConfig:
     select_steps: int | None = None  # gradient steps of each fresh fit (None: ``steps``)
     select_anneal: bool = False  # fresh fits: cosine-decayed learning rate and EMA weights (``fit``)
     ema_decay: float = 0.999  # the EMA's decay per step when annealing
+    augment: int = 0  # perturbed copies of every state, labelled offline by the state-only expert, for the last fit
+    soft: float | None = None  # temperature of the state-only expert's soft labels for the last fit (None: hard)
+    final_steps: int | None = None  # gradient steps of the last fit(s) on the relabelled data (None: ``steps``)
+    data: str | None = None  # a saved data.npz to start from instead of DWA's routes (``--from-data``)
+
+    @property
+    def relabels(self) -> bool:
+        """The last fit learns from the state-only expert's offline labels (``augment`` / ``soft``)."""
+        return self.augment > 0 or self.soft is not None
 
     def state(self):
         from services.sim.observation import TaskConfig
@@ -204,9 +221,26 @@ def bc_loss(actor, o, a, k=None, w_mode: float = 0.1):
     return ((torch.tanh(mean) - a) ** 2).mean() + w_mode * F.cross_entropy(logits, k)
 
 
+def soft_bc_loss(actor, o, p, m, w_mode: float = 0.1):
+    """The soft-label loss of one minibatch (mode head): every mode's mean against its target,
+    weighted by the mode's probability, and the logits against those probabilities,
+
+        sum_k p_k |tanh(M_k m_k(s)) - m*_k|^2 / 3 + w_mode CE(l(s), p).
+    """
+    import torch
+    from torch.nn import functional as F
+
+    means, logits = actor.heads(o)  # masked already: M_k m_k(s)
+    mse = (p * ((torch.tanh(means) - m) ** 2).sum(-1)).sum(-1).mean() / 3
+    return mse - w_mode * (p * F.log_softmax(logits, -1)).sum(-1).mean()
+
+
 def fit(actor, obs: np.ndarray, act: np.ndarray, cfg: ImitateConfig, gen, steps: int | None = None,
-        anneal: bool = False) -> float:
+        anneal: bool = False, soft: tuple[np.ndarray, np.ndarray] | None = None) -> float:
     """``steps`` (default ``cfg.steps``) Adam steps of the BC loss on minibatches; the final loss.
+
+    ``soft`` = (mode probabilities (N, 4), per-mode targets (N, 4, 3)) fits a mode head
+    with :func:`soft_bc_loss` instead of the hard labels ``act``.
 
     ``anneal``: the learning rate decays on a cosine from ``cfg.lr`` to 0,
 
@@ -218,13 +252,21 @@ def fit(actor, obs: np.ndarray, act: np.ndarray, cfg: ImitateConfig, gen, steps:
     fits of one recipe spread from 27 to 43 of the 90 S1-S3 tasks (see the README).
     """
     import copy
-    import math
 
     import torch
 
     steps = cfg.steps if steps is None else steps
     o, a = torch.as_tensor(obs), torch.as_tensor(act)
-    k = torch.as_tensor(label_modes(act)) if actor.modes else None
+    if soft is not None and not actor.modes:
+        raise ValueError("soft labels are per motion mode: they need a mode head (--mode-head)")
+    p_soft, m_soft = (torch.as_tensor(x) for x in soft) if soft is not None else (None, None)
+    k = torch.as_tensor(label_modes(act)) if actor.modes and soft is None else None
+
+    def loss_of(idx):
+        if p_soft is not None:
+            return soft_bc_loss(actor, o[idx], p_soft[idx], m_soft[idx], cfg.w_mode)
+        return bc_loss(actor, o[idx], a[idx], None if k is None else k[idx], cfg.w_mode)
+
     opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
     ema = copy.deepcopy(actor) if anneal else None
     loss = torch.tensor(0.0)
@@ -233,7 +275,7 @@ def fit(actor, obs: np.ndarray, act: np.ndarray, cfg: ImitateConfig, gen, steps:
             for group in opt.param_groups:
                 group["lr"] = cfg.lr * 0.5 * (1.0 + math.cos(math.pi * i / steps))
         idx = torch.randint(0, len(o), (cfg.batch,), generator=gen)
-        loss = bc_loss(actor, o[idx], a[idx], None if k is None else k[idx], cfg.w_mode)
+        loss = loss_of(idx)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -244,7 +286,7 @@ def fit(actor, obs: np.ndarray, act: np.ndarray, cfg: ImitateConfig, gen, steps:
     if ema is not None:
         actor.load_state_dict(ema.state_dict())
         with torch.no_grad():  # the loss the saved (averaged) weights have on the last minibatch
-            loss = bc_loss(actor, o[idx], a[idx], None if k is None else k[idx], cfg.w_mode)
+            loss = loss_of(idx)
     return float(loss.detach())
 
 
@@ -261,18 +303,25 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True, save_data: bool = 
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     log = []
-    obs, act, sr = collect(cfg, cfg.episodes, rng, progress=progress)
-    log.append({"round": 0, "driver": "dwa", "episodes": cfg.episodes, "samples": len(obs), "success": sr})
-    _say(progress, f"DWA: {cfg.episodes} routes, {len(obs)} samples, success {100 * sr:.0f} %")
     n_obs = obs_dim(cfg.state())
+    if cfg.data is not None:
+        obs, act = load_data(cfg.data, n_obs)
+        log.append({"round": 0, "driver": "data", "data": str(cfg.data), "samples": len(obs)})
+        _say(progress, f"data: {len(obs)} samples from {cfg.data}")
+    else:
+        obs, act, sr = collect(cfg, cfg.episodes, rng, progress=progress)
+        log.append({"round": 0, "driver": "dwa", "episodes": cfg.episodes, "samples": len(obs), "success": sr})
+        _say(progress, f"DWA: {cfg.episodes} routes, {len(obs)} samples, success {100 * sr:.0f} %")
     actor = Actor(n_obs, 3, cfg.hidden, modes=4 if cfg.mode_head else 0)
     meta = {"obs_dim": n_obs, "act_dim": 3, "hidden": cfg.hidden, "modes": actor.modes, "action_mode": "hierarchical",
             "velocity_in_state": cfg.velocity_in_state, "steer_in_state": cfg.steer_in_state,
             "shield": cfg.shield, "min_dwell": cfg.min_dwell, "expert_margin": cfg.expert_margin,
             "expert_view": cfg.expert_view,
             "trained_by": "behaviour cloning of DWA + DAgger (services/policy/imitate.py)"}
-    loss = fit(actor, obs, act, cfg, gen)
-    _say(progress, f"fit 0: loss {loss:.4f}")
+    loss = math.nan
+    if cfg.dagger or not cfg.relabels:  # with neither DAgger nor the plain data to fit, the last fit is all
+        loss = fit(actor, obs, act, cfg, gen)
+        _say(progress, f"fit 0: loss {loss:.4f}")
     for k in range(1, cfg.dagger + 1):
         Policy(actor, meta).save(out)
         o2, a2, sr = collect(cfg, cfg.dagger_episodes, rng, policy=out, progress=progress)
@@ -284,21 +333,65 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True, save_data: bool = 
         loss = fit(actor, obs, act, cfg, gen)
         _say(progress, f"fit {k}: loss {loss:.4f}")
     meta = {**meta, "samples": int(len(obs))}
-    selection = None
-    if cfg.select > 1:
-        actor, selection = select_fit(cfg, obs, act, actor, loss, meta, out, progress)
-        loss = selection["loss"]
-    Policy(actor, meta).save(out)
     if save_data:
         np.savez_compressed(out / "data.npz", obs=obs, act=act)
+    fit_obs, fit_act, soft = obs, act, None
+    if cfg.relabels:
+        t1 = time.monotonic()
+        fit_obs, fit_act, soft = expand(cfg, obs, act, rng, progress)
+        log.append({"round": "relabel", "copies": cfg.augment, "soft": cfg.soft, "samples": len(fit_obs),
+                    "wall_s": time.monotonic() - t1})
+        _say(progress, f"relabelled: {len(fit_obs)} states ({cfg.augment} copies each, "
+                       f"{'soft labels, T = %g' % cfg.soft if soft is not None else 'hard labels'})")
+        torch.manual_seed(cfg.seed)
+        actor = Actor(n_obs, 3, cfg.hidden, modes=actor.modes)
+        loss = fit(actor, fit_obs, fit_act, cfg, gen, cfg.final_steps, soft=soft)
+        _say(progress, f"last fit: loss {loss:.4f}")
+        meta = {**meta, "samples": int(len(fit_obs)), "augment": cfg.augment, "soft": cfg.soft}
+    selection = None
+    if cfg.select > 1:
+        actor, selection = select_fit(cfg, fit_obs, fit_act, actor, loss, meta, out, progress, soft)
+        loss = selection["loss"]
+    Policy(actor, meta).save(out)
     summary = {"config": asdict(cfg), "rounds": log, "final_loss": loss, "wall_s": time.monotonic() - t0,
                "train_scenarios": TRAIN_NOTE, **({"selection": selection} if selection else {})}
     (out / "imitate.json").write_text(json.dumps(summary, indent=2))
     return summary
 
 
+def load_data(path: str | Path, n_obs: int) -> tuple[np.ndarray, np.ndarray]:
+    """(states, labels) of a ``--save-data`` file, checked against the state length ``n_obs``."""
+    try:
+        with np.load(path) as d:
+            obs, act = np.asarray(d["obs"], np.float32), np.asarray(d["act"], np.float32)
+    except (OSError, KeyError, ValueError) as exc:
+        raise ValueError(f"{path}: not a data.npz of states and labels ({type(exc).__name__}: {exc})") from exc
+    if obs.ndim != 2 or obs.shape[1] != n_obs or act.shape != (len(obs), 3):
+        raise ValueError(f"{path}: states {obs.shape} and labels {act.shape} do not fit a {n_obs}-value state "
+                         "(pass the --velocity-in-state / --steer-in-state it was recorded with)")
+    if not (np.isfinite(obs).all() and np.isfinite(act).all()):
+        raise ValueError(f"{path}: states or labels are not finite")
+    return obs, act
+
+
+def expand(cfg: ImitateConfig, obs: np.ndarray, act: np.ndarray, rng: np.random.Generator,
+           progress: bool = False) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+    """The last fit's data: the states and ``cfg.augment`` perturbed copies of each, labelled
+    by the state-only expert (the recorded labels for the recorded states when hard), and the
+    soft targets (probabilities, per-mode means) when ``cfg.soft`` is set."""
+    from services.policy.relabel import perturb, relabel
+
+    copies = [perturb(obs, rng) for _ in range(cfg.augment)]
+    if cfg.soft is None:  # only the copies need labels: the recorded ones are the expert's already
+        labels = relabel(np.concatenate(copies), cfg.expert_margin, None, cfg.workers, progress)
+        return np.concatenate([obs, *copies]), np.concatenate([act, labels.hard]), None
+    every = np.concatenate([obs, *copies])
+    labels = relabel(every, cfg.expert_margin, cfg.soft, cfg.workers, progress)
+    return every, labels.hard, (labels.probs, labels.means)
+
+
 def select_fit(cfg: ImitateConfig, obs: np.ndarray, act: np.ndarray, chained, chained_loss: float, meta: dict,
-               out: Path, progress: bool = False):
+               out: Path, progress: bool = False, soft: tuple[np.ndarray, np.ndarray] | None = None):
     """The chained actor or one of ``cfg.select - 1`` fresh fits, whichever reaches most validation routes.
 
     Fits of one recipe on the same data spread widely in closed loop (mode head, three
@@ -313,12 +406,13 @@ def select_fit(cfg: ImitateConfig, obs: np.ndarray, act: np.ndarray, chained, ch
 
     from services.policy.networks import Actor, Policy
 
-    candidates = [("chained", chained, chained_loss)]
+    candidates = [("last fit, seed %d" % cfg.seed if cfg.relabels else "chained", chained, chained_loss)]
+    steps = cfg.select_steps or (cfg.final_steps if cfg.relabels else None)
     for j in range(1, cfg.select):
         torch.manual_seed(cfg.seed + j)
         fresh = Actor(chained.body[0].in_features, 3, cfg.hidden, modes=chained.modes)
-        loss = fit(fresh, obs, act, cfg, torch.Generator().manual_seed(cfg.seed + j), cfg.select_steps,
-                   cfg.select_anneal)
+        loss = fit(fresh, obs, act, cfg, torch.Generator().manual_seed(cfg.seed + j), steps,
+                   cfg.select_anneal, soft)
         candidates.append((f"fresh fit, seed {cfg.seed + j}", fresh, loss))
         _say(progress, f"fresh fit {j}: loss {loss:.4f}")
     where, vcfg = out / "candidate", replace(cfg, shield=False)
@@ -373,7 +467,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--select-anneal", action="store_true",
                    help="fresh fits of --select: cosine-decayed learning rate and EMA weights")
     p.add_argument("--save-data", action="store_true", help="also write the states and labels to DIR/data.npz")
+    p.add_argument("--from-data", default=None, metavar="FILE",
+                   help="start from a --save-data file's states and labels instead of driving DWA's routes")
+    p.add_argument("--augment", type=int, default=d.augment, metavar="K",
+                   help="last fit: K perturbed copies of every state, labelled offline by the state-only expert "
+                        "(needs --expert-view sectors --velocity-in-state)")
+    p.add_argument("--soft", type=float, default=None, metavar="T",
+                   help="last fit: the state-only expert's soft labels at temperature T (per-mode cost-weighted "
+                        "twists, soft mode targets; needs --mode-head too; services/policy/relabel.py)")
+    p.add_argument("--final-steps", type=int, default=None, metavar="N",
+                   help="gradient steps of the last fit on the relabelled data (default: --steps)")
     a = p.parse_args(argv)
+    if a.augment < 0:
+        p.error(f"--augment must be >= 0, got {a.augment}")
+    if a.soft is not None and not (np.isfinite(a.soft) and a.soft > 0):
+        p.error(f"--soft must be a finite temperature > 0, got {a.soft}")
+    if (a.augment or a.soft is not None) and not (a.expert_view == "sectors" and a.velocity_in_state):
+        p.error("--augment and --soft label states offline: they need the state-only expert "
+                "(--expert-view sectors) and the twist in the state (--velocity-in-state)")
+    if a.soft is not None and not a.mode_head:
+        p.error("--soft gives a target per motion mode: it needs --mode-head")
+    if a.final_steps is not None and (a.final_steps < 1 or not (a.augment or a.soft is not None)):
+        p.error("--final-steps sets the length of the relabelled last fit: >= 1, with --augment or --soft")
+    if a.from_data is not None and not Path(a.from_data).is_file():
+        p.error(f"--from-data: no such file {a.from_data}")
     if a.expert_margin is not None and not (a.expert_margin >= 0 and np.isfinite(a.expert_margin)):
         p.error(f"--expert-margin must be a finite value >= 0, got {a.expert_margin}")
     if a.select_steps is not None and a.select_steps < 1:
@@ -393,8 +510,13 @@ def main(argv: list[str] | None = None) -> int:
                         shield=a.shield, min_dwell=a.min_dwell, structure=a.structure,
                         expert_margin=a.expert_margin, expert_view=a.expert_view, workers=a.workers, mode_head=a.mode_head,
                         select=a.select, val_routes=a.val_routes, select_steps=a.select_steps,
-                        select_anneal=a.select_anneal)
-    run(cfg, Path(a.out), save_data=a.save_data)
+                        select_anneal=a.select_anneal, augment=a.augment, soft=a.soft, final_steps=a.final_steps,
+                        data=a.from_data)
+    try:
+        run(cfg, Path(a.out), save_data=a.save_data)
+    except ValueError as exc:  # a bad --from-data file
+        print(f"imitate: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 
