@@ -10,7 +10,7 @@ import pytest
 from services.common.robot import default_robot
 from services.planner.dwa import DWAPlanner, footprint_clearance
 from services.planner.local import LocalContext, integrate_twist, to_body
-from services.planner.movers import MoverTracker, clusters
+from services.planner.movers import MoverParams, MoverTracker, clusters
 from services.planner.shield import SafetyShield
 
 ROBOT = default_robot()
@@ -63,6 +63,35 @@ def test_a_walking_worker_is_tracked_and_walls_and_pillars_are_not():
     assert not moving.any()  # a new track is not trusted yet
 
 
+def test_the_tracker_times_its_speeds_by_the_scans_stamps():
+    """A cart at 1 m/s seen by a robot at rest: a skipped scan does not double its speed,
+    the same scan fed twice (a timer tick) does not halve it, without stamps each call is
+    dt on, and with ``debias`` the speed is right from the first trusted step."""
+    pose = np.zeros(3)
+
+    def scan(t: float) -> np.ndarray:
+        at = (3.0 + 1.0 * t, 1.0)
+        return facing(at, disc(at), pose)
+
+    def speeds(tracker, stamps, stamped=True):
+        out = []
+        for t in stamps:
+            moving, vel = tracker.update(pose, scan(t), DT, stamp=t if stamped else None)
+            out.append(float(np.hypot(*vel[moving].mean(axis=0))) if moving.any() else 0.0)
+        return out
+
+    fair = MoverTracker(MoverParams(debias=True))
+    got = speeds(fair, (0.0, 0.1, 0.2, 0.5, 0.5, 0.6))  # 0.3 and 0.4 never arrive; 0.5 comes twice
+    assert got[:2] == [0.0, 0.0] and got[2] == pytest.approx(1.0, abs=0.02)  # trusted at age 2, at full speed
+    assert got[3] == pytest.approx(1.0, abs=0.02)  # 0.3 m in 0.3 s, not in one 0.1 s period
+    assert got[4] == got[3] and got[5] == pytest.approx(1.0, abs=0.02)
+    assert speeds(MoverTracker(MoverParams(debias=True)), (0.0, 0.1, 0.2), stamped=False)[2] == \
+        pytest.approx(1.0, abs=0.02)  # no stamps: dt per call
+    assert not fair.update(pose, scan(2.0), DT, stamp=2.0)[0].any()  # 1.4 s later: the old tracks are dropped
+    young = speeds(MoverTracker(), (0.0, 0.1, 0.2, 0.3))  # the default: the plain average, slow while young
+    assert young[2] == pytest.approx(0.51, abs=0.02) and young[3] == pytest.approx(0.657, abs=0.02)
+
+
 def crossing(planner, y0: float = -4.0) -> float:
     """Least clearance [m] between the footprint and a worker that crosses the robot's
     straight way to (8, 0) along x = 4 at 0.6 m/s, starting at y0."""
@@ -98,12 +127,22 @@ def test_the_shield_that_predicts_the_worker_keeps_a_reckless_planner_off_it(y0)
     assert crossing(Shielded(Straight(), SafetyShield(ROBOT, fallback="dwa", predict_movers=True)), y0) > 0.0
 
 
-def test_teb_that_predicts_the_worker_lets_it_pass_and_the_static_band_runs_into_it():
-    """From y0 = -5 the worker crosses after the robot's front would: TEB with the
-    prediction waits or swerves behind it. (From -4 and -3, where the two would meet at
-    the crossing, it still races ahead and is caught: the band plans holonomic dodges the
-    one-mode-at-a-time low level cannot drive; README, "Moving obstacles".)"""
+@pytest.mark.parametrize("y0", [-3.0, -5.0])
+def test_teb_that_predicts_the_worker_lets_it_pass_and_the_static_band_runs_into_it(y0):
+    """TEB with the prediction keeps off the crossing worker (the twist it sends keeps the
+    band's hard clearance from the predicted worker); the band that takes the scan as
+    static runs into it. From y0 = -4 it is still caught with the tracker's default (a
+    young track read slow); with ``MoverParams(debias=True)`` it keeps off from all three."""
     from services.planner.teb import TEBPlanner
 
-    assert crossing(TEBPlanner(ROBOT, predict_movers=False), -5.0) < 0.0
-    assert crossing(TEBPlanner(ROBOT, predict_movers=True), -5.0) > 0.05
+    assert crossing(TEBPlanner(ROBOT, predict_movers=False), y0) < 0.0
+    assert crossing(TEBPlanner(ROBOT, predict_movers=True), y0) > 0.05
+
+
+def test_teb_with_the_debiased_tracker_keeps_off_the_worker_that_meets_it_at_the_crossing():
+    from services.planner.teb import TEBPlanner
+
+    teb = TEBPlanner(ROBOT, predict_movers=True)
+    assert crossing(teb, -4.0) < 0.0  # the default tracker: caught
+    teb.tracker = MoverTracker(MoverParams(debias=True))
+    assert crossing(teb, -4.0) > 0.05

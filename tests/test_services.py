@@ -294,9 +294,11 @@ def test_policy_dwa_commands_only_on_fresh_inputs():
     assert node.status("0", 1.0, "running", {}).state == "protective_stop"
 
 
-def test_the_mover_tracker_gets_the_pose_the_scan_was_taken_from():
+def test_the_points_are_moved_from_the_scan_pose_into_the_newest_frame():
     """Odom comes at the sim's 40 Hz, scans at 10 Hz: the points belong to the odom of their
-    stamp, not to the newest one (the tracker would read the robot's motion as the world's)."""
+    stamp, not to the newest one. The planner gets them in the newest body frame (the same
+    world points: the tracker would otherwise read the robot's motion as the world's, and
+    an obstacle ahead would look further off than it is), with the scan's stamp."""
     from services.planner.local import to_body
 
     node = PolicyNode(PolicyServiceConfig(method="dwa"), ROBOT)
@@ -310,8 +312,13 @@ def test_the_mover_tracker_gets_the_pose_the_scan_was_taken_from():
     planner_act = r.planner.act
     r.planner.act = lambda c: seen.append(c) or planner_act(c)
     assert node.tick(0.05, 2.0)
-    assert seen[0].pose == pytest.approx([x, y, th])  # the scan's pose, for the tracker
-    assert seen[0].goal == pytest.approx(to_body((x + 0.3, y, th), [(10.5, 18.5)])[0])  # the goal: the newest pose
+    ctx = seen[0]
+    assert ctx.pose == pytest.approx([x + 0.3, y, th]) and ctx.stamp == 1.0  # the newest pose, the scan's time
+    assert ctx.goal == pytest.approx(to_body((x + 0.3, y, th), [(10.5, 18.5)])[0])
+    scan_world = [(x + c * px - s * py, y + s * px + c * py) for c, s in [(np.cos(th), np.sin(th))]
+                  for px, py in [(2.4, 0.0), (2.4, 0.3)]]  # policy_inputs' points from the scan's pose
+    np.testing.assert_allclose(ctx.points, to_body(ctx.pose, scan_world), atol=1e-9)
+    assert np.abs(ctx.points - [(2.4, 0.0), (2.4, 0.3)]).max() > 0.1  # the robot went on 0.3 m since the scan
 
 
 def test_policy_scan_trigger_answers_each_scan_once_with_its_stamp_as_origin():

@@ -160,7 +160,8 @@ def track_movers(ctx: LocalContext, tracker: MoverTracker | None) -> LocalContex
     upstream tracker filled them already or there is nothing to track with."""
     if ctx.movers is not None or tracker is None or ctx.pose is None:
         return ctx
-    return replace(ctx, movers=tracker.update(ctx.pose, np.asarray(ctx.points, dtype=float).reshape(-1, 2), ctx.dt))
+    points = np.asarray(ctx.points, dtype=float).reshape(-1, 2)
+    return replace(ctx, movers=tracker.update(ctx.pose, points, ctx.dt, stamp=ctx.stamp))
 
 
 def split_movers(ctx: LocalContext) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

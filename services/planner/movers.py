@@ -10,9 +10,13 @@ there. Each control step, with the odometry pose (x, y, th):
 3. clusters whose extent (bounding-box diagonal) is at most ``max_extent`` - a person,
    a cart, a pillar, never a wall or a shelf row - are matched to the tracks of the step
    before, each to the nearest centroid within ``gate``; a track's world velocity is an
-   exponential average of its centroid's displacement,
+   exponential average of its centroid's displacement over the time between the scans,
 
-       v <- (1 - alpha) v + alpha (c - c_prev) / dt;
+       v <- (1 - alpha) v + alpha (c - c_prev) / dt
+
+   (starting from 0, so a young track reads slow: 0.51 of its speed at the trusted age 2;
+   ``debias`` divides by 1 - (1 - alpha)^age as Adam does, Kingma and Ba 2015, which
+   measured TEB 75 -> 77 and DWA 82 -> 80 of the 90 S1-S3 tasks, so it is off);
 
 4. a world grid of ``cell``-sized cells remembers when each was first hit in an unbroken
    run of hits (a gap longer than ``memory`` starts a new run); a point whose cell or a
@@ -30,6 +34,10 @@ about 0.07 m/s at 1.5 m and 0.5 m/s), below ``min_speed``; the static evidence c
 the faster drift of a box corner coming into view. A mover touching a wall joins the
 wall's cluster and is not seen as moving. ``min_speed``, ``min_age`` and
 ``static_share`` were set after trying others on S3 (README, "Moving obstacles").
+
+Time: given the scans' stamps, dt is the time between them, so a skipped scan does not
+double a speed; the same scan again returns the answer it got, not a standstill; after a
+gap longer than ``max_gap`` the tracks start over. Without stamps each call is ``dt`` on.
 """
 
 from __future__ import annotations
@@ -54,6 +62,8 @@ class MoverParams:
     settle: float = 1.0  # [s] a cell hit this long without a break is static
     memory: float = 2.0  # [s] a cell not hit for this long forgets its run
     static_share: float = 0.8  # [-] a cluster with at least this share of static evidence is not a mover
+    max_gap: float = 1.0  # [s] scans further apart than this: the tracks start over
+    debias: bool = False  # divide the young average by 1 - (1 - alpha)^age (full speed from the first match)
 
 
 def clusters(points: np.ndarray, link: float) -> np.ndarray:
@@ -80,9 +90,11 @@ class MoverTracker:
         self.reset()
 
     def reset(self) -> None:
-        self.tracks: list[dict] = []  # centroid c (2,), velocity v (2,), age
+        self.tracks: list[dict] = []  # centroid c (2,), averaged displacement rate m (2,), age
         self.cells: dict[tuple[int, int], list[float]] = {}  # cell -> [first hit of the run, last hit]
         self.time = 0.0
+        self.stamp: float | None = None  # [s] of the last scan, when given
+        self._last: tuple[np.ndarray, np.ndarray] | None = None  # its answer
 
     def _static_evidence(self, world: np.ndarray) -> np.ndarray:
         """(N,) True where a point's cell or one of its 8 neighbours has been hit for ``settle`` s."""
@@ -108,11 +120,24 @@ class MoverTracker:
                     break
         return old
 
-    def update(self, pose, points: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def update(self, pose, points: np.ndarray, dt: float, stamp: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Boolean mask (N,) of the points of moving clusters and their velocities (N, 2) [m/s]
-        in the body frame (zero for the other points)."""
+        in the body frame (zero for the other points). ``stamp`` [s]: when the points were
+        taken; with it, dt is the time since the last scan (``dt`` only without one)."""
         p = self.params
         pts = np.asarray(points, dtype=float).reshape(-1, 2)
+        if stamp is not None:
+            if self.stamp is not None and stamp <= self.stamp:  # this scan again (or an older one)
+                if self._last is not None and len(self._last[0]) == len(pts):
+                    return self._last[0].copy(), self._last[1].copy()
+                return np.zeros(len(pts), dtype=bool), np.zeros((len(pts), 2))
+            if self.stamp is not None:
+                dt = stamp - self.stamp
+                if dt > p.max_gap:  # the tracks' last positions are too old to match
+                    self.tracks = []
+            self.stamp = float(stamp)
+        if not dt > 0.0:
+            raise ValueError(f"MoverTracker.update: dt must be > 0, got {dt!r}")
         x, y, th = (float(v) for v in pose[:3])
         c, s = math.cos(th), math.sin(th)
         world = np.stack([x + c * pts[:, 0] - s * pts[:, 1], y + s * pts[:, 0] + c * pts[:, 1]], axis=1)
@@ -136,15 +161,17 @@ class MoverTracker:
                 if k not in taken and dist < best_d:
                     best, best_d = k, dist
             if best is None:
-                tracks.append({"c": centre, "v": np.zeros(2), "age": 0})
+                tracks.append({"c": centre, "m": np.zeros(2), "age": 0})
                 continue
             taken.add(best)
             old = self.tracks[best]
-            v = (1 - p.alpha) * old["v"] + p.alpha * (centre - old["c"]) / dt
-            track = {"c": centre, "v": v, "age": old["age"] + 1}
+            m = (1 - p.alpha) * old["m"] + p.alpha * (centre - old["c"]) / dt
+            track = {"c": centre, "m": m, "age": old["age"] + 1}
+            v = m / (1.0 - (1.0 - p.alpha) ** track["age"]) if p.debias else m
             tracks.append(track)
             if track["age"] >= p.min_age and np.hypot(*v) >= p.min_speed and static[sel].mean() < p.static_share:
                 moving[idx] = True
                 vel_body[idx] = (c * v[0] + s * v[1], -s * v[0] + c * v[1])
         self.tracks = tracks
+        self._last = (moving.copy(), vel_body.copy())
         return moving, vel_body

@@ -33,8 +33,10 @@ vector from p* to c), so the band can wait for a mover as well as swerve round i
 exact checks (the band's first ``check_horizon`` seconds, the
 tracking roll-outs) hold the movers at p + u t too. With movers in view a blocked band
 may also restart from a slow copy of the straight band. A robot whose band collides brakes,
-unless the brake's own roll-out meets a mover: then it takes the twist of the dynamic
-window that keeps the most clearance (standing still is no escape from a cart).
+unless a mover would reach it while it brakes (the roll-out decelerating at the limits):
+then it takes the driven twist of the dynamic window that keeps furthest from the movers
+without coming closer to the static points than braking would (standing still is no
+escape from a cart).
 
 Between optimisation rounds the band is resized so that dt_i stays near ``dt_ref``
 (insert a pose where dt_i is too long, merge where it is too short). Each control step
@@ -480,11 +482,32 @@ def near_band(band: Band, points: np.ndarray, dist: float) -> np.ndarray:
     return points[d2 <= dist**2]
 
 
+def braking_poses(robot: RobotConfig, twist: np.ndarray, times: np.ndarray, step: float = 0.02) -> np.ndarray:
+    """(K, 3) poses at ``times`` (K,) [s] of a robot that brakes from ``twist`` at the
+    acceleration limits, v_k(t) = sign(v_k) max(|v_k| - a_k t, 0), integrated every
+    ``step`` [s] (midpoint heading) in the body frame of now."""
+    acc = np.array([robot.ax_max, robot.ay_max, robot.awz_max])
+    v0 = np.asarray(twist, dtype=float)[:3]
+    t_end = float(np.max(times)) if len(times) else 0.0
+    grid = np.arange(0.0, t_end + step, step)
+    v = np.sign(v0) * np.maximum(np.abs(v0)[None, :] - acc[None, :] * grid[:, None], 0.0)  # (G, 3)
+    th = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:, 2] + v[:-1, 2]) * step)])
+    mid = 0.5 * (th[1:] + th[:-1])
+    vm = 0.5 * (v[1:] + v[:-1])
+    dx = (vm[:, 0] * np.cos(mid) - vm[:, 1] * np.sin(mid)) * step
+    dy = (vm[:, 0] * np.sin(mid) + vm[:, 1] * np.cos(mid)) * step
+    pose = np.stack([np.concatenate([[0.0], np.cumsum(dx)]), np.concatenate([[0.0], np.cumsum(dy)]), th], axis=1)
+    return np.stack([np.interp(times, grid, pose[:, k]) for k in range(3)], axis=1)
+
+
 def band_clearance(band: Band, points: np.ndarray, half: tuple[float, float], until: float | None = None,
                    step: float = 0.1, movers: np.ndarray | None = None, mover_vel: np.ndarray | None = None) -> float:
     """Least exact footprint clearance [m] along the band (poses interpolated every ``step`` m),
     against the static ``points`` and the ``movers`` at m + u t when the band passes."""
     moving = movers is not None and len(movers) > 0
+    if moving and (mover_vel is None or np.shape(mover_vel) != np.shape(movers)):
+        raise ValueError(f"band_clearance: mover_vel must match movers {np.shape(movers)}, got "
+                         f"{None if mover_vel is None else np.shape(mover_vel)}")
     if (len(points) == 0 and not moving) or band.n < 2:
         return math.inf
     t = np.concatenate([[0.0], np.cumsum(band.dts)])
@@ -540,11 +563,11 @@ class TEBPlanner:
         p, robot = self.params, self.robot
         twist = np.asarray(ctx.twist, dtype=float)[:3]
         goal = np.asarray(ctx.goal, dtype=float)[:2]
+        static, mover, vel = split_movers(track_movers(ctx, self.tracker))  # every scan, so no gap in the tracks
         if math.hypot(*goal) < p.stop_dist:
             self.band = None
             return self._send(np.zeros(3), twist, ctx.dt)
-        static, mover, vel = split_movers(track_movers(ctx, self.tracker))
-        near = np.einsum("ij,ij->i", mover, mover) <= p.point_range**2
+        near = np.einsum("ij,ij->i", mover, mover) <= p.point_range**2  # the static points' range
         self.movers = (mover[near], vel[near])
         points = thin_points(static, p.voxel, p.point_range)
 
@@ -594,12 +617,12 @@ class TEBPlanner:
         fed such twists re-steers its wheels every step instead of moving. So the
         candidates are the band's first twist and a grid over the dynamic window, each
         replaced by the twist the low level drives for it (which is then sent); a
-        candidate's rollout over T = track_time must keep the footprint off the points,
-        and the score is
+        candidate's rollout over T = track_time must keep the footprint off the points
+        (and ``min_obstacle_dist`` off the movers' predicted points), and the score is
 
             |p(T) - p_band(T)| + track_heading |th(T) - th_band(T)|.
 
-        With no collision-free candidate the robot brakes as hard as it may.
+        With no collision-free candidate it brakes (or dodges a mover, :meth:`_brake`).
         """
         p, robot = self.params, self.robot
         first = clip_twist(robot, self._first_twist(band), twist, dt)
@@ -616,11 +639,12 @@ class TEBPlanner:
         ref = np.array([np.interp(T, t_band, band.poses[:, k]) for k in range(3)])
         times = np.linspace(T / 5, T, 5) if T > 0 else np.array([dt])
         poses = predict_trajectories(samples, times)  # (S, 5, 3)
-        clear = self._clearance(poses, times, points)
         end = poses[:, -1]
         dth = (end[:, 2] - ref[2] + np.pi) % (2 * np.pi) - np.pi
         score = np.hypot(*(end[:, :2] - ref[:2]).T) + p.track_heading * np.abs(dth)
-        ok = clear > 0.0
+        ok = self._clearance(poses, times, points, movers=False) > 0.0
+        if len(self.movers[0]):  # a mover's path is a guess: keep the band's hard clearance from it
+            ok &= self._clearance(poses, times, points[:0]) >= p.min_obstacle_dist
         if not ok.any():
             return self._brake(points, twist, dt)
         return samples[int(np.argmin(np.where(ok, score, np.inf)))].copy()
@@ -634,27 +658,37 @@ class TEBPlanner:
         axes = [np.linspace(lo[k], hi[k], self.params.n_track) for k in range(3)]
         return lo, hi, np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
 
-    def _clearance(self, poses: np.ndarray, times: np.ndarray, points: np.ndarray) -> np.ndarray:
-        """(S,) least footprint clearance of roll-outs (S, K, 3) at ``times`` (K,), movers at p + u t."""
-        mover, vel = self.movers
-        if len(points) == 0 and len(mover) == 0:
-            return np.full(len(poses), np.inf)
+    def _clearance(self, poses: np.ndarray, times: np.ndarray, points: np.ndarray,
+                   movers: bool = True) -> np.ndarray:
+        """(S,) least footprint clearance of roll-outs (S, K, 3) at ``times`` (K,) to the static
+        ``points`` and (``movers``) the movers at p + u t."""
+        mover, vel = self.movers if movers else (points[:0], points[:0])
         return rollout_clearance(poses, times, points, mover, vel, *self.half)
 
     def _brake(self, points: np.ndarray, twist: np.ndarray, dt: float) -> np.ndarray:
-        """Brake as hard as the window allows; if a mover would reach the braking robot
-        within ``track_time``, the driven twist of the window that keeps the most clearance."""
+        """Brake as hard as the window allows, unless a mover would come within
+        ``min_obstacle_dist`` of the robot while it brakes (over ``track_time``): then the
+        driven twist of the window that keeps furthest from the movers, among those that
+        come no closer to the static points than braking would (or than that distance)."""
         p = self.params
         lo, hi, grid = self._window(twist, dt)
         stop = np.clip(np.zeros(3), lo, hi)
-        if len(self.movers[0]) == 0:
+        mover = self.movers[0]
+        if len(mover) == 0:
             return stop
-        samples = target_wheels_batch(self.selector, np.vstack([stop, grid]))[4]
+        none = points[:0]
         times = np.linspace(p.track_time / 5, p.track_time, 5)
-        clear = self._clearance(predict_trajectories(samples, times), times, points)
-        if clear[0] >= p.min_obstacle_dist:
+        braking = braking_poses(self.robot, twist, times)[None]  # (1, K, 3)
+        mover_brake = float(self._clearance(braking, times, none)[0])
+        if mover_brake >= p.min_obstacle_dist:
             return stop
-        return samples[int(np.argmax(clear))].copy()
+        samples = target_wheels_batch(self.selector, grid)[4]
+        poses = predict_trajectories(samples, times)
+        static = self._clearance(poses, times, points, movers=False)
+        static_brake = float(self._clearance(braking, times, points, movers=False)[0])
+        away = np.where(static >= min(static_brake, p.min_obstacle_dist), self._clearance(poses, times, none), -np.inf)
+        best = int(np.argmax(away))
+        return samples[best].copy() if away[best] > mover_brake else stop
 
     # ---- band management -------------------------------------------------------------
     def _warm_start(self, goal: np.ndarray, twist: np.ndarray, dt: float) -> Band | None:
@@ -683,7 +717,8 @@ class TEBPlanner:
         return band, cost, free
 
     def _initial_bands(self, goal: np.ndarray, points: np.ndarray) -> list[Band]:
-        """The straight band, and one along a grid path around the LiDAR points.
+        """The straight band (with movers in view, a slow copy of it too), and one along a
+        grid path around the LiDAR points.
 
         TEB starts from the global plan; here the local plan is an A* path on a small
         grid of the LiDAR points inflated by half the footprint width and the hard

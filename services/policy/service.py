@@ -402,15 +402,29 @@ class PolicyNode:
         return np.asarray([np.asarray(r.planner.act(self.context(inputs)), dtype=float)[:3] for r, inputs in ready])
 
     def context(self, inputs: dict[str, Message]) -> LocalContext:
-        """What DWA, TEB and the shield see: waypoint and hit points in the body frame, the twist."""
+        """What DWA, TEB and the shield see: waypoint and hit points in the body frame of the
+        newest odom, the twist, and that pose with the scan's stamp for the mover tracker.
+
+        The points were taken up to 75 ms before the newest odom (odom at 40 Hz, scans at
+        10 Hz), in the frame of the odom of their stamp: they are moved into the newest
+        frame, w = t_s + R(th_s) p, then p' = R(-th_n) (w - t_n), so an obstacle ahead of a
+        robot at 0.75 m/s is not seen 5.6 cm further off than it is.
+        """
         odom: Odom = inputs["odom"]  # type: ignore[assignment]
         wp: Waypoint = inputs["waypoint"]  # type: ignore[assignment]
         pts: ScanPoints = inputs["points"]  # type: ignore[assignment]
-        scan_odom: Odom = inputs.get("odom_at_scan", odom)  # type: ignore[assignment]
-        pose = (odom.x, odom.y, odom.yaw)
+        pose = np.array([odom.x, odom.y, odom.yaw])
+        points = np.asarray(pts.points, dtype=float).reshape(-1, 2)
+        scan_odom: Odom | None = inputs.get("odom_at_scan")  # type: ignore[assignment]
+        if scan_odom is None:
+            self.counters.add("points.no_scan_odom")  # nothing that old held: taken as the newest frame
+        elif scan_odom is not odom and len(points):
+            xs, ys, ths = scan_odom.x, scan_odom.y, scan_odom.yaw
+            c, s = math.cos(ths), math.sin(ths)
+            world = np.stack([xs + c * points[:, 0] - s * points[:, 1], ys + s * points[:, 0] + c * points[:, 1]], axis=1)
+            points = to_body(pose, world)
         return LocalContext(to_body(pose, [(wp.x, wp.y)])[0], np.array([odom.vx, odom.vy, odom.wz]),
-                            np.asarray(pts.points, dtype=float).reshape(-1, 2), None, self.dt,
-                            np.array([scan_odom.x, scan_odom.y, scan_odom.yaw]))  # the tracker's pose: the scan's
+                            points, None, self.dt, pose, stamp=float(pts.stamp))
 
     # ---- health ----------------------------------------------------------------------
     def status(self, robot_id: str, stamp: float, state: ServiceState,
