@@ -388,3 +388,24 @@ def test_sector_view_plans_on_the_state_alone():
     assert raw.act(LocalContext(goal=goal, twist=twist, points=np.zeros((0, 2)), dt=DT))[0] > 0.0
     with pytest.raises(ValueError, match="needs the policy state"):
         view.act(LocalContext(goal=goal, twist=twist, points=np.zeros((0, 2)), dt=DT))
+
+
+def test_teb_brakes_beside_a_wall_unless_a_mover_would_reach_the_braking_robot():
+    """A wall 7 cm off the robot's left side makes TEB brake. A mover far behind and going
+    away is no reason to dodge (before, any mover in view let the wall trigger the dodge);
+    a cart closing in from behind is: the robot moves off, and never towards the wall."""
+    planner = teb.TEBPlanner(ROBOT)
+    left = ROBOT.footprint_width / 2 + 0.07
+    points = wall_points([((-3.0, left), (3.0, left))])
+    twist = np.array([0.3, 0.0, 0.05])
+    stop = planner._brake(points, twist, DT)
+    assert stop == pytest.approx([0.2, 0.0, 0.0])  # the window's hardest brake
+    cart = np.array([[-1.6, 0.0], [-1.6, 0.3], [-1.6, -0.3]])
+    planner.movers = (cart - [3.3, 0.0], np.tile([-1.0, 0.0], (3, 1)))  # 4.9 m behind, going away
+    assert planner._brake(points, twist, DT) == pytest.approx(stop)
+    planner.movers = (cart, np.tile([1.5, 0.0], (3, 1)))  # 0.4 m behind, closing at 1.5 m/s
+    dodge = planner._brake(points, twist, DT)
+    assert not np.allclose(dodge, stop) and dodge[1] <= 0.0  # away from the cart, not into the wall
+    with pytest.raises(ValueError, match="mover_vel must match"):
+        teb.band_clearance(teb.init_band(ROBOT, planner.params, np.array([3.0, 0.0])), points,
+                           planner.half, movers=cart)
