@@ -409,3 +409,19 @@ def test_teb_brakes_beside_a_wall_unless_a_mover_would_reach_the_braking_robot()
     with pytest.raises(ValueError, match="mover_vel must match"):
         teb.band_clearance(teb.init_band(ROBOT, planner.params, np.array([3.0, 0.0])), points,
                            planner.half, movers=cart)
+
+
+def test_sector_view_gives_an_inner_mover_tracker_nothing_to_track():
+    """One state holds no motion: the view withholds the pose, so a DWA inside it with the
+    mover prediction on never runs its tracker on the rebuilt points."""
+    from services.planner.local import SectorView
+    from services.sim.lidar import LidarConfig, normalise
+
+    obs = np.zeros(41, np.float32)
+    obs[:36] = normalise(_sectors_of(wall_points([((2.0, -3.0), (2.0, 3.0))])), LidarConfig())
+    view = SectorView(make_local_planner("dwa", ROBOT, predict_movers=True), ROBOT)
+    ctx = LocalContext(goal=np.array([4.0, 0.0]), twist=np.zeros(3), points=np.zeros((0, 2)), obs=obs, dt=DT,
+                       pose=np.zeros(3))
+    for _ in range(3):
+        view.act(ctx)
+    assert view.inner.tracker.time == 0.0 and view.inner.tracker.tracks == []
