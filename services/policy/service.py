@@ -86,7 +86,7 @@ from services.common.msgs import (
 from services.common.process import FixedRate, service_main, sync_tokens
 from services.common.robot import ConfigError, RobotConfig
 from services.planner.dock import DockSettings, dock_clear, dock_twist
-from services.planner.local import LocalContext, make_local_planner, to_body
+from services.planner.local import LocalContext, make_local_planner, to_body, to_world
 from services.planner.shield import SHIELD_MODES, shield_wanted
 from services.policy import DEFAULT_POLICY
 from services.sim.lidar import LidarConfig, denormalise
@@ -419,10 +419,7 @@ class PolicyNode:
         if scan_odom is None:
             self.counters.add("points.no_scan_odom")  # nothing that old held: taken as the newest frame
         elif scan_odom is not odom and len(points):
-            xs, ys, ths = scan_odom.x, scan_odom.y, scan_odom.yaw
-            c, s = math.cos(ths), math.sin(ths)
-            world = np.stack([xs + c * points[:, 0] - s * points[:, 1], ys + s * points[:, 0] + c * points[:, 1]], axis=1)
-            points = to_body(pose, world)
+            points = to_body(pose, to_world((scan_odom.x, scan_odom.y, scan_odom.yaw), points))
         return LocalContext(to_body(pose, [(wp.x, wp.y)])[0], np.array([odom.vx, odom.vy, odom.wz]),
                             points, None, self.dt, pose, stamp=float(pts.stamp))
 
