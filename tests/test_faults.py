@@ -167,7 +167,11 @@ def test_a_cmd_vel_storm_is_dropped_counted_and_survived(fault_stack):
     s = fault_stack
     s.drive()
     before = s.bus.status("fuzzy").counters
-    pub = s.session.declare_publisher(key("0", "cmd_vel"))
+    import zenoh
+
+    # BLOCK: Zenoh itself must not shed the storm (under a loaded CI run its default, drop,
+    # lost 5-8 % on the way), so that what is counted is what reached the fuzzy service
+    pub = s.session.declare_publisher(key("0", "cmd_vel"), congestion_control=zenoh.CongestionControl.BLOCK)
     bad = msgpack.packb({**CmdVel(1.0, 0.0, 0.0, 0.0).to_wire(), "vx": math.nan})
     good = encode(CmdVel(time.time(), 0.0, 0.0, 0.0))
     sent_bad = sent = 0
