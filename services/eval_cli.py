@@ -14,6 +14,7 @@ from services.common.robot import ConfigError
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from services.evaluate import METHODS
+    from services.policy.diagnose import DRIVERS
 
     p = sub.add_parser("eval", help="evaluate a method on S1/S2/S3 (the method's table)",
                        description="Run every task (or --trials N) of each scenario with A* waypoints + the local "
@@ -44,6 +45,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dock", type=float, default=None, metavar="S",
                    help="[s] after arriving, the final approach onto the goal for up to S s (to 0.05 m), then brake; "
                         "PP is measured at rest (default: EvalConfig's, 3; 0: brake on arrival)")
+    p.add_argument("--driver", choices=DRIVERS, default="policy",
+                   help="proposed: a diagnostic that takes the policy's motion mode or its twist from its "
+                        "state-only DWA expert instead (services/policy/diagnose.py; not the method)")
     p.add_argument("--compare", action="store_true", help="all four methods on all scenarios, Markdown table")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
@@ -75,6 +79,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: --shield applies to --method proposed, not {args.method}", file=sys.stderr)
         return 2
     cfg.shield = args.shield or False
+    if args.driver != "policy" and (args.compare or args.method != "proposed" or args.shield):
+        print("error: --driver applies to --method proposed without --shield or --compare", file=sys.stderr)
+        return 2
+    cfg.driver = args.driver
     if args.min_dwell is not None:
         if not args.min_dwell >= 0:
             print(f"error: --min-dwell must be >= 0, got {args.min_dwell}", file=sys.stderr)

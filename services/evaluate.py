@@ -92,14 +92,18 @@ class EvalConfig:
     dwa_margin: float | None = None  # [m] DWA's safety margin (None: dwa.yaml's); also DAgger's DWA expert
     movers: bool | None = None  # DWA, TEB and the shield predict moving clusters (None: their yaml's); DAgger: False
     dwa_view: str = "points"  # DWA sees the LiDAR points, or only the policy's 36 sectors ("sectors", SectorView)
+    driver: str = "policy"  # proposed: the policy, or a diagnostic split with its expert (services/policy/diagnose.py)
 
     def label(self, method: str) -> str:
         """The method's name in tables and JSON (``proposed+shield``, ``proposed+shield-dwa``)."""
         from services.planner.shield import shield_wanted
 
-        if method != "proposed" or not shield_wanted(self.shield):
+        if method != "proposed":
             return method
-        return "proposed+shield-dwa" if self.shield == "dwa" else "proposed+shield"
+        name = method if self.driver == "policy" else f"proposed[{self.driver}]"
+        if not shield_wanted(self.shield):
+            return name
+        return name + ("+shield-dwa" if self.shield == "dwa" else "+shield")
 
 
 @dataclass
@@ -174,6 +178,13 @@ def make_method(method: str, robot: RobotConfig, cfg: EvalConfig):
     if method == "proposed":
         from services.planner.shield import make_shield
 
+        if cfg.driver != "policy":
+            from services.planner.shield import shield_wanted
+            from services.policy.diagnose import SplitDriver
+
+            if shield_wanted(cfg.shield):
+                raise ValueError("a diagnostic driver runs without the shield")
+            return SplitDriver(cfg.policy, cfg.driver, robot, cfg.dwa_margin), "hierarchical"
         kw = {} if cfg.movers is None else {"predict_movers": cfg.movers}
         return PolicyPlanner(cfg.policy, make_shield(robot, cfg.shield, **kw)), "hierarchical"
     if method == "pure":

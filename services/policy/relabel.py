@@ -112,25 +112,36 @@ def label_chunk(job: tuple) -> Labels:
         if temperature is None:
             continue
         last = view.inner.last
-        samples, cost, ok = last["samples"], last["cost"], last["admissible"]
-        if not ok.any():  # nothing admissible: DWA backs out with its hard label
+        if not last["admissible"].any():  # nothing admissible: DWA backs out with its hard label
             k = int(selector.select_batch((hard[i] * robot.limits)[None])[0][0])
             probs[i, k], means[i, k] = 1.0, hard[i] * MODE_MASKS[k]
             continue
-        modes = selector.select_batch(samples)[0]
-        best = np.full(4, np.inf)
-        for k in range(4):
-            mine = ok & (modes == k)
-            if mine.any():
-                c = cost[mine]
-                best[k] = c.min()
-                w = np.exp(-(c - best[k]) / temperature)
-                # masked to what mode k drives (the head's output there is 0): the selector's mode
-                # of a driven twist is not always its own mode, (0.1, 0, -0.17) selects RM
-                means[i, k] = (w[:, None] * samples[mine]).sum(axis=0) / w.sum() / robot.limits * MODE_MASKS[k]
-        e = np.where(np.isfinite(best), np.exp(-(best - best.min()) / temperature), 0.0)
-        probs[i] = e / e.sum()
+        probs[i], means[i] = mode_targets(last, selector, robot.limits, temperature)[1:]
     return Labels(hard, probs, means)
+
+
+def mode_targets(last: dict, selector, limits: np.ndarray, temperature: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per motion mode, from one DWA step's scored window (``DWA.last``): the best cost J*_k
+    (inf where mode k has no admissible sample), the probabilities p_k and the targets m*_k
+    over the limits (module docstring), masked to what mode k drives. Needs an admissible sample.
+    """
+    from services.policy.networks import MODE_MASKS
+
+    samples, cost, ok = last["samples"], last["cost"], last["admissible"]
+    modes = selector.select_batch(samples)[0]
+    best, means = np.full(4, np.inf), np.zeros((4, 3), np.float32)
+    for k in range(4):
+        mine = ok & (modes == k)
+        if mine.any():
+            c = cost[mine]
+            best[k] = c.min()
+            w = np.exp(-(c - best[k]) / temperature)
+            # masked to what mode k drives (the head's output there is 0): the selector's mode
+            # of a driven twist is not always its own mode, (0.1, 0, -0.17) selects RM
+            means[k] = (w[:, None] * samples[mine]).sum(axis=0) / w.sum() / limits * MODE_MASKS[k]
+    e = np.where(np.isfinite(best), np.exp(-(best - best.min()) / temperature), 0.0)
+    return best, (e / e.sum()).astype(np.float32), means
 
 
 def relabel(obs: np.ndarray, margin: float | None = None, temperature: float | None = None, workers: int = 1,
