@@ -53,9 +53,8 @@ class SplitDriver(PolicyPlanner):
             raise PolicyError(f"{directory}: driver {driver!r} needs a mode-head policy (imitate --mode-head)")
         self.driver, self.temperature = driver, float(temperature)
         self.robot = robot
-        self.expert = expert(0.1 if margin is None else margin)  # dwa.yaml's margin, the sector clone's expert
+        self.expert = expert(margin)  # None: dwa.yaml's margin, the sector clone's expert
         self.selector = ModeSelector(robot)
-        self.steps = self.fallbacks = 0  # steps driven; of them, where DWA's own choice stood in
 
     def reset(self) -> None:
         self.expert.reset()
@@ -71,7 +70,6 @@ class SplitDriver(PolicyPlanner):
     def act(self, ctx: LocalContext) -> np.ndarray:
         from services.policy.relabel import mode_targets
 
-        self.steps += 1
         if self.driver == "policy":
             return self.policy.act(ctx.obs)
         limits = self.robot.limits
@@ -84,17 +82,14 @@ class SplitDriver(PolicyPlanner):
         last = self.expert.inner.last
         ok = last["admissible"]
         if not ok.any():
-            self.fallbacks += 1
             return hard
         if self.driver == "clone-mode-best":
             mine = ok & (self.selector.select_batch(last["samples"])[0] == k_policy)
             if not mine.any():
-                self.fallbacks += 1
                 return hard
             return last["samples"][int(np.argmin(np.where(mine, last["cost"], np.inf)))] / limits
         best, _, targets = mode_targets(last, self.selector, limits, self.temperature)
         k = int(np.argmin(best)) if self.driver == "soft-expert" else k_policy
         if not np.isfinite(best[k]):
-            self.fallbacks += 1
             return hard
         return targets[k].astype(float)
