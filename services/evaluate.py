@@ -176,10 +176,9 @@ class PolicyPlanner:
 
 def make_method(method: str, robot: RobotConfig, cfg: EvalConfig):
     if method == "proposed":
-        from services.planner.shield import make_shield
+        from services.planner.shield import make_shield, shield_wanted
 
         if cfg.driver != "policy":
-            from services.planner.shield import shield_wanted
             from services.policy.diagnose import SplitDriver
 
             if shield_wanted(cfg.shield):
