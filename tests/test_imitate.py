@@ -144,6 +144,43 @@ def test_a_mode_head_policy_round_trips_and_acts_as_its_torch_actor(tmp_path):
         Actor(OBS_DIM, 2, 16, modes=4)  # the mode masks are for (vx, vy, wz)
 
 
+def test_a_residual_actor_starts_from_the_measured_twist_and_round_trips(tmp_path):
+    """m_k(s) = M_k (f_k(s) + atanh(clip(v, -0.99, 0.99))): with f = 0 it sends M_k v, and the
+    numpy policy equals the torch actor, one observation and a batch, plain and mode head."""
+    from services.policy.networks import Policy
+
+    n = OBS_DIM + 3
+    x = np.random.default_rng(3).uniform(-1, 1, (200, n)).astype(np.float32)
+    v = np.clip(x[:, OBS_DIM:], -0.99, 0.99)
+    masks = np.array([[1, 0, 1], [1, 1, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float32)
+    for modes in (0, 4):
+        torch.manual_seed(1)
+        actor = Actor(n, 3, 16, modes=modes, residual=OBS_DIM)
+        with torch.no_grad():
+            actor.mean.weight.zero_()
+            actor.mean.bias.zero_()
+            if modes:
+                actor.mode.weight.mul_(30.0)
+        want = actor.deterministic(torch.as_tensor(x)).numpy()
+        if modes:
+            k = actor.heads(torch.as_tensor(x))[1].argmax(-1).numpy()
+            assert set(k) == {0, 1, 2, 3}
+            np.testing.assert_allclose(want, v * masks[k], atol=1e-5)  # keep what the mode drives of v
+        else:
+            np.testing.assert_allclose(want, v, atol=1e-5)
+        with torch.no_grad():
+            actor.mean.bias.add_(0.3)  # a learned change moves it off the copy, same in numpy
+        meta = {"obs_dim": n, "act_dim": 3, "hidden": 16, "modes": modes, "residual": OBS_DIM}
+        Policy(actor, meta).save(tmp_path / str(modes))
+        pol = Policy.load(tmp_path / str(modes))
+        assert pol.actor.residual == OBS_DIM
+        want = actor.deterministic(torch.as_tensor(x)).numpy()
+        np.testing.assert_allclose(pol.act(x), want, atol=1e-5)
+        np.testing.assert_allclose(np.stack([pol.act(r) for r in x]), want, atol=1e-5)
+    with pytest.raises(ValueError, match="residual"):
+        Actor(n, 3, 16, residual=n - 2)  # the twist would run off the end of the state
+
+
 def test_select_keeps_the_candidate_that_reaches_most_validation_routes(tmp_path, capsys):
     import json
 

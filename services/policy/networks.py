@@ -20,6 +20,15 @@ mode cannot drive,
 
 so SAC's sampling, squashing and losses above stay as they are around m(s).
 
+Residual mean (``residual`` = the state index of the measured body twist v over the
+limits, optional): DWA picks its twist inside a one-period window around v, so most of
+its labels are v plus a small change. The residual actor starts from "keep the measured
+twist" and learns only the change, in pre-tanh space,
+
+    m_k(s) = M_k (f_k(s) + atanh(clip(v, -c, c))),   c = 0.99,
+
+so tanh(m_k(s)) = M_k v where f_k(s) = 0; everything downstream of m(s) is unchanged.
+
 Critic: Q(s, a): (s, a) -> 512 -> 512 (ReLU) -> 1; SAC uses two (twin) and their
 targets.
 """
@@ -37,6 +46,7 @@ from torch.nn import functional as F
 
 SIGMA_MIN = 1e-4
 LOG2 = math.log(2.0)
+RESIDUAL_CLIP = 0.99  # |v| bound before atanh: atanh(0.99) = 2.65 keeps the base finite
 
 
 def mlp(inp: int, hidden: int, layers: int = 2) -> nn.Sequential:
@@ -51,11 +61,16 @@ MODE_MASKS = np.array([[1, 0, 1], [1, 1, 0], [0, 1, 0], [0, 0, 1]], dtype=np.flo
 
 
 class Actor(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512, modes: int = 0):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512, modes: int = 0,
+                 residual: int | None = None):
         super().__init__()
         if modes not in (0, len(MODE_MASKS)) or (modes and act_dim != MODE_MASKS.shape[1]):
             raise ValueError(f"a mode head needs modes={len(MODE_MASKS)} and act_dim=3, got {modes}, {act_dim}")
+        if residual is not None and not 0 <= residual <= obs_dim - act_dim:
+            raise ValueError(f"residual: the measured twist's index must leave {act_dim} values in a "
+                             f"{obs_dim}-value state, got {residual}")
         self.modes = modes
+        self.residual = residual
         self.body = mlp(obs_dim, hidden)
         self.mean = nn.Linear(hidden, act_dim * max(modes, 1))
         self.std = nn.Linear(hidden, act_dim)
@@ -68,20 +83,29 @@ class Actor(nn.Module):
         h = self.body(obs)
         std = F.softplus(self.std(h)) + SIGMA_MIN
         if not self.modes:
-            return self.mean(h), std
-        means, logits = self._heads(h)
+            return self.mean(h) + self._base(obs), std
+        means, logits = self._heads(h, obs)
         k = logits.argmax(-1)
         return means.gather(-2, k[..., None, None].expand(*k.shape, 1, means.shape[-1])).squeeze(-2), std
 
-    def _heads(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        means = self.mean(h).unflatten(-1, (self.modes, -1)) * self.masks
+    def _base(self, obs: torch.Tensor) -> torch.Tensor | float:
+        """Pre-tanh "keep the measured twist", atanh(clip(v, -c, c)), of a residual actor (else 0)."""
+        if self.residual is None:
+            return 0.0
+        v = obs[..., self.residual:self.residual + self.std.out_features]
+        return torch.atanh(v.clamp(-RESIDUAL_CLIP, RESIDUAL_CLIP))
+
+    def _heads(self, h: torch.Tensor, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        base = self._base(obs)
+        base = base[..., None, :] if torch.is_tensor(base) else base
+        means = (self.mean(h).unflatten(-1, (self.modes, -1)) + base) * self.masks
         return means, self.mode(h)
 
     def heads(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mode head: (masked pre-tanh means (..., 4, 3), mode logits (..., 4))."""
         if not self.modes:
             raise ValueError("this actor has no mode head")
-        return self._heads(self.body(obs))
+        return self._heads(self.body(obs), obs)
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised squashed sample a in (-1, 1) and its log-probability (B,)."""
@@ -149,8 +173,9 @@ class Policy:
             raise PolicyError(f"{meta_file}: policy metadata not found")
         try:
             meta = json.loads(meta_file.read_text())
+            residual = meta.get("residual")
             actor = Actor(int(meta["obs_dim"]), int(meta["act_dim"]), int(meta.get("hidden", 512)),
-                          int(meta.get("modes", 0)))
+                          int(meta.get("modes", 0)), None if residual is None else int(residual))
             state = torch.load(pt, map_location="cpu", weights_only=True)
             actor.load_state_dict(state)
         except (json.JSONDecodeError, KeyError, ValueError) as exc:
@@ -178,12 +203,16 @@ class Policy:
             h = np.maximum(h @ w + b, 0.0)
         w, b = layers[n_body]
         mean = h @ w + b
+        r = self.actor.residual
+        base = 0.0 if r is None else np.arctanh(np.clip(x[..., r:r + 3], -RESIDUAL_CLIP, RESIDUAL_CLIP))
         if self.actor.modes:
             logits = h @ layers[-1][0] + layers[-1][1]
             if x.ndim == 1:  # the deployed case: plain indexing, take_along_axis costs ~20 us here
                 k = int(logits.argmax())
-                return np.tanh(mean[3 * k:3 * k + 3] * MODE_MASKS[k])
+                return np.tanh((mean[3 * k:3 * k + 3] + base) * MODE_MASKS[k])
             k = np.argmax(logits, axis=-1)
-            means = mean.reshape(*mean.shape[:-1], self.actor.modes, -1) * MODE_MASKS
+            base = base[..., None, :] if r is not None else base
+            means = (mean.reshape(*mean.shape[:-1], self.actor.modes, -1) + base) * MODE_MASKS
             mean = np.take_along_axis(means, k[..., None, None], axis=-2)[..., 0, :]
-        return np.tanh(mean)
+            return np.tanh(mean)
+        return np.tanh(mean + base)
