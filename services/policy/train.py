@@ -131,8 +131,9 @@ class Trainer:
                               controller=controller_settings(cfg),
                               route_pool=routes, route_frac=cfg.route_frac, route_steps=cfg.route_steps,
                               route_lookahead=cfg.route_lookahead)
-        if cfg.init_actor and not resume:  # the clone's actor shape, mode head included, is the run's
-            self.cfg = cfg = replace(cfg, sac=replace(cfg.sac, modes=_actor_modes(cfg.init_actor)))
+        if cfg.init_actor and not resume:  # the clone's actor shape, mode head and residual included, is the run's
+            modes, residual = _actor_shape(cfg.init_actor)
+            self.cfg = cfg = replace(cfg, sac=replace(cfg.sac, modes=modes, residual=residual))
         self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac)
         if cfg.init_actor and not resume:
             self._init_actor(cfg.init_actor)
@@ -158,6 +159,8 @@ class Trainer:
                 "updates": self.agent.updates, "seed": self.cfg.seed,
                 "velocity_in_state": self.cfg.velocity_in_state, "steer_in_state": self.cfg.steer_in_state,
                 "min_dwell": self.cfg.min_dwell, "init_actor": self.cfg.init_actor, "modes": self.cfg.sac.modes}
+        if self.cfg.sac.residual is not None:
+            meta["residual"] = self.cfg.sac.residual
         return Policy(self.agent.actor, meta)
 
     def _init_actor(self, directory: str) -> None:
@@ -409,11 +412,13 @@ def demo_action(env: FastVecNav, obs: np.ndarray, rng: np.random.Generator, nois
     return np.clip(act, -1.0, 1.0).astype(np.float32)
 
 
-def _actor_modes(directory: str) -> int:
-    """The mode head size of the policy in ``directory`` (0: a plain actor; PolicyError if unreadable)."""
+def _actor_shape(directory: str) -> tuple[int, int | None]:
+    """(mode head size, residual index) of the policy in ``directory`` (0, None: the method's
+    plain actor; PolicyError if unreadable)."""
     from services.policy.networks import Policy
 
-    return int(Policy.load(directory).actor.modes)
+    actor = Policy.load(directory).actor
+    return int(actor.modes), actor.residual
 
 
 def _robot():
