@@ -181,6 +181,31 @@ def test_a_residual_actor_starts_from_the_measured_twist_and_round_trips(tmp_pat
         Actor(n, 3, 16, residual=n - 2)  # the twist would run off the end of the state
 
 
+def test_a_mode_body_actor_picks_its_modes_from_its_own_mlp_and_round_trips(tmp_path):
+    """mode_hidden > 0: the logits depend on the mode body only (the means' body can change
+    without moving them), and the numpy policy equals the torch actor."""
+    from services.policy.networks import Policy
+
+    torch.manual_seed(2)
+    actor = Actor(OBS_DIM, 3, 16, modes=4, mode_hidden=32)
+    x = torch.as_tensor(np.random.default_rng(4).normal(size=(300, OBS_DIM)).astype(np.float32))
+    with torch.no_grad():
+        actor.mode.weight.mul_(30.0)
+        actor.mode.bias.zero_()
+        logits = actor.heads(x)[1].clone()
+        for m in actor.body.parameters():
+            m.add_(1.0)
+        torch.testing.assert_close(actor.heads(x)[1], logits)  # the shared body no longer moves the modes
+    assert set(logits.argmax(-1).numpy()) == {0, 1, 2, 3}
+    Policy(actor, {"obs_dim": OBS_DIM, "act_dim": 3, "hidden": 16, "modes": 4, "mode_hidden": 32}).save(tmp_path)
+    pol = Policy.load(tmp_path)
+    want = actor.deterministic(x).numpy()
+    np.testing.assert_allclose(pol.act(x.numpy()), want, atol=1e-5)
+    np.testing.assert_allclose(np.stack([pol.act(r) for r in x.numpy()]), want, atol=1e-5)
+    with pytest.raises(ValueError, match="mode head"):
+        Actor(OBS_DIM, 3, 16, mode_hidden=8)
+
+
 def test_select_keeps_the_candidate_that_reaches_most_validation_routes(tmp_path, capsys):
     import json
 

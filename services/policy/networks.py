@@ -29,6 +29,10 @@ twist" and learns only the change, in pre-tanh space,
 
 so tanh(m_k(s)) = M_k v where f_k(s) = 0; everything downstream of m(s) is unchanged.
 
+Mode body (``mode_hidden`` > 0, optional): the logits get their own s -> h -> h (ReLU) MLP
+instead of sharing the means' body, so the mode cross-entropy and the twist regression
+no longer trade against each other through shared weights.
+
 Critic: Q(s, a): (s, a) -> 512 -> 512 (ReLU) -> 1; SAC uses two (twin) and their
 targets.
 """
@@ -62,20 +66,25 @@ MODE_MASKS = np.array([[1, 0, 1], [1, 1, 0], [0, 1, 0], [0, 0, 1]], dtype=np.flo
 
 class Actor(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512, modes: int = 0,
-                 residual: int | None = None):
+                 residual: int | None = None, mode_hidden: int = 0):
         super().__init__()
         if modes not in (0, len(MODE_MASKS)) or (modes and act_dim != MODE_MASKS.shape[1]):
             raise ValueError(f"a mode head needs modes={len(MODE_MASKS)} and act_dim=3, got {modes}, {act_dim}")
         if residual is not None and not 0 <= residual <= obs_dim - act_dim:
             raise ValueError(f"residual: the measured twist's index must leave {act_dim} values in a "
                              f"{obs_dim}-value state, got {residual}")
+        if mode_hidden and not modes:
+            raise ValueError("mode_hidden gives the mode logits their own body: it needs a mode head (modes=4)")
         self.modes = modes
         self.residual = residual
+        self.mode_hidden = mode_hidden
         self.body = mlp(obs_dim, hidden)
         self.mean = nn.Linear(hidden, act_dim * max(modes, 1))
         self.std = nn.Linear(hidden, act_dim)
         if modes:
-            self.mode = nn.Linear(hidden, modes)
+            if mode_hidden:
+                self.mode_body = mlp(obs_dim, mode_hidden)
+            self.mode = nn.Linear(mode_hidden or hidden, modes)
             self.register_buffer("masks", torch.from_numpy(MODE_MASKS), persistent=False)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -99,7 +108,7 @@ class Actor(nn.Module):
         base = self._base(obs)
         base = base[..., None, :] if torch.is_tensor(base) else base
         means = (self.mean(h).unflatten(-1, (self.modes, -1)) + base) * self.masks
-        return means, self.mode(h)
+        return means, self.mode(self.mode_body(obs) if self.mode_hidden else h)
 
     def heads(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mode head: (masked pre-tanh means (..., 4, 3), mode logits (..., 4))."""
@@ -158,6 +167,8 @@ class Policy:
         three small matmuls costs tens of microseconds, torch's dispatch alone more."""
         if self._layers is None:
             lin = [m for m in self.actor.body if isinstance(m, nn.Linear)] + [self.actor.mean]
+            if self.actor.mode_hidden:
+                lin += [m for m in self.actor.mode_body if isinstance(m, nn.Linear)]
             lin += [self.actor.mode] if self.actor.modes else []
             self._layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in lin]
         return self._layers
@@ -175,7 +186,8 @@ class Policy:
             meta = json.loads(meta_file.read_text())
             residual = meta.get("residual")
             actor = Actor(int(meta["obs_dim"]), int(meta["act_dim"]), int(meta.get("hidden", 512)),
-                          int(meta.get("modes", 0)), None if residual is None else int(residual))
+                          int(meta.get("modes", 0)), None if residual is None else int(residual),
+                          int(meta.get("mode_hidden", 0)))
             state = torch.load(pt, map_location="cpu", weights_only=True)
             actor.load_state_dict(state)
         except (json.JSONDecodeError, KeyError, ValueError) as exc:
@@ -196,17 +208,16 @@ class Policy:
         x = np.asarray(obs, dtype=np.float32)
         if x.shape[-1] != self.obs_dim or not np.isfinite(x).all():
             raise ValueError(f"observation must be finite with {self.obs_dim} values, got shape {x.shape}")
-        h = x
         layers = self._numpy_layers()
-        n_body = len(layers) - (2 if self.actor.modes else 1)
-        for w, b in layers[:n_body]:
-            h = np.maximum(h @ w + b, 0.0)
+        n_body = len(self.actor.body) // 2  # Linear + ReLU per layer
+        h = _relu_layers(x, layers[:n_body])
         w, b = layers[n_body]
         mean = h @ w + b
         r = self.actor.residual
         base = 0.0 if r is None else np.arctanh(np.clip(x[..., r:r + 3], -RESIDUAL_CLIP, RESIDUAL_CLIP))
         if self.actor.modes:
-            logits = h @ layers[-1][0] + layers[-1][1]
+            g = _relu_layers(x, layers[n_body + 1:-1]) if self.actor.mode_hidden else h
+            logits = g @ layers[-1][0] + layers[-1][1]
             if x.ndim == 1:  # the deployed case: plain indexing, take_along_axis costs ~20 us here
                 k = int(logits.argmax())
                 return np.tanh((mean[3 * k:3 * k + 3] + base) * MODE_MASKS[k])
@@ -216,3 +227,10 @@ class Policy:
             mean = np.take_along_axis(means, k[..., None, None], axis=-2)[..., 0, :]
             return np.tanh(mean)
         return np.tanh(mean + base)
+
+
+def _relu_layers(x: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """x through (W^T, b) layers, each followed by a ReLU."""
+    for w, b in layers:
+        x = np.maximum(x @ w + b, 0.0)
+    return x
