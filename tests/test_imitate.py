@@ -356,9 +356,15 @@ def test_imitate_relabels_saved_data_for_its_last_fit(sector_route, tmp_path, ca
     policy = Policy.load(out)
     assert policy.meta["augment"] == 1 and policy.meta["soft"] == 0.03 and policy.meta["samples"] == 160
     assert np.all(np.abs(policy.act(obs[:5])) <= 1.0)
+    assert main(["--out", str(tmp_path / "shaped"), "--from-data", str(data), *common, "--mode-head", "--soft", "0.03",
+                 "--residual", "--mode-hidden", "16", "--steps", "20", "--final-steps", "30"]) == 0
+    shaped = Policy.load(tmp_path / "shaped")  # the actor's shape options reach the saved policy
+    assert shaped.actor.residual == 41 and shaped.actor.mode_hidden == 16 and shaped.meta["mode_hidden"] == 16
     # refused: offline labels without the state-only expert, soft labels without a mode head, bad files
     for argv, message in ((["--augment", "2"], "need the state-only expert"),
                           ([*common, "--soft", "0.03"], "needs --mode-head"),
+                          ([*common, "--mode-hidden", "16"], "needs --mode-head"),
+                          (["--residual"], "needs --velocity-in-state"),
                           ([*common, "--soft", "-1", "--mode-head"], "finite temperature"),
                           ([*common, "--final-steps", "10"], "with --augment or --soft"),
                           ([*common, "--from-data", str(tmp_path / "none.npz")], "no such file")):

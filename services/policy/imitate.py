@@ -71,6 +71,7 @@ class ImitateConfig:
     expert_margin: float | None = None  # [m] the DWA expert's safety margin (None: dwa.yaml's 0.1)
     expert_view: str = "points"  # the DWA expert plans on the LiDAR points, or on the state's 36 sectors only
     mode_head: bool = False  # the actor commits to one motion mode (networks.Actor's mode head)
+    mode_hidden: int = 0  # width of the mode logits' own 2-layer body (0: they share the means' body)
     residual: bool = False  # the actor learns the change from the measured twist (networks.Actor's residual mean)
     w_mode: float = 0.1  # weight of the mode head's cross-entropy against the twist MSE
     select: int = 1  # candidates after the last round: the chained actor + (select - 1) fresh fits on all the data
@@ -313,9 +314,11 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True, save_data: bool = 
         obs, act, sr = collect(cfg, cfg.episodes, rng, progress=progress)
         log.append({"round": 0, "driver": "dwa", "episodes": cfg.episodes, "samples": len(obs), "success": sr})
         _say(progress, f"DWA: {cfg.episodes} routes, {len(obs)} samples, success {100 * sr:.0f} %")
-    actor = Actor(n_obs, 3, cfg.hidden, modes=4 if cfg.mode_head else 0, residual=OBS_DIM if cfg.residual else None)
+    actor = Actor(n_obs, 3, cfg.hidden, modes=4 if cfg.mode_head else 0, residual=OBS_DIM if cfg.residual else None,
+                  mode_hidden=cfg.mode_hidden)
     meta = {"obs_dim": n_obs, "act_dim": 3, "hidden": cfg.hidden, "modes": actor.modes, "action_mode": "hierarchical",
             **({"residual": actor.residual} if cfg.residual else {}),
+            **({"mode_hidden": cfg.mode_hidden} if cfg.mode_hidden else {}),
             "velocity_in_state": cfg.velocity_in_state, "steer_in_state": cfg.steer_in_state,
             "shield": cfg.shield, "min_dwell": cfg.min_dwell, "expert_margin": cfg.expert_margin,
             "expert_view": cfg.expert_view,
@@ -346,7 +349,7 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True, save_data: bool = 
         _say(progress, f"relabelled: {len(fit_obs)} states ({cfg.augment} copies each, "
                        f"{'soft labels, T = %g' % cfg.soft if soft is not None else 'hard labels'})")
         torch.manual_seed(cfg.seed)
-        actor = Actor(n_obs, 3, cfg.hidden, modes=actor.modes, residual=actor.residual)
+        actor = Actor(n_obs, 3, cfg.hidden, modes=actor.modes, residual=actor.residual, mode_hidden=actor.mode_hidden)
         loss = fit(actor, fit_obs, fit_act, cfg, gen, cfg.final_steps, soft=soft)
         _say(progress, f"last fit: loss {loss:.4f}")
         meta = {**meta, "samples": int(len(fit_obs)), "augment": cfg.augment, "soft": cfg.soft}
@@ -412,7 +415,8 @@ def select_fit(cfg: ImitateConfig, obs: np.ndarray, act: np.ndarray, chained, ch
     steps = cfg.select_steps or (cfg.final_steps if cfg.relabels else None)
     for j in range(1, cfg.select):
         torch.manual_seed(cfg.seed + j)
-        fresh = Actor(chained.body[0].in_features, 3, cfg.hidden, modes=chained.modes, residual=chained.residual)
+        fresh = Actor(chained.body[0].in_features, 3, cfg.hidden, modes=chained.modes, residual=chained.residual,
+                      mode_hidden=chained.mode_hidden)
         loss = fit(fresh, obs, act, cfg, torch.Generator().manual_seed(cfg.seed + j), steps,
                    cfg.select_anneal, soft)
         candidates.append((f"fresh fit, seed {cfg.seed + j}", fresh, loss))
@@ -458,6 +462,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--expert-view", choices=("points", "sectors"), default=d.expert_view,
                    help="the DWA expert plans on the LiDAR points (default) or only on the state's 36 sector "
                         "clearances, so that its labels are a function of the state (services.planner.local.SectorView)")
+    p.add_argument("--mode-hidden", type=int, default=d.mode_hidden, metavar="H",
+                   help="the mode logits get their own 2 x H ReLU body instead of sharing the means' "
+                        "(needs --mode-head; 0: shared)")
     p.add_argument("--residual", action="store_true",
                    help="the actor learns the change from the measured body twist, tanh(f(s) + atanh(v)) "
                         "(needs --velocity-in-state; networks.Actor)")
@@ -490,6 +497,8 @@ def main(argv: list[str] | None = None) -> int:
     if (a.augment or a.soft is not None) and not (a.expert_view == "sectors" and a.velocity_in_state):
         p.error("--augment and --soft label states offline: they need the state-only expert "
                 "(--expert-view sectors) and the twist in the state (--velocity-in-state)")
+    if a.mode_hidden < 0 or (a.mode_hidden and not a.mode_head):
+        p.error("--mode-hidden H (>= 0) gives the mode logits their own body: it needs --mode-head")
     if a.residual and not a.velocity_in_state:
         p.error("--residual starts from the measured twist in the state: it needs --velocity-in-state")
     if a.soft is not None and not a.mode_head:
@@ -516,7 +525,7 @@ def main(argv: list[str] | None = None) -> int:
                         seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state,
                         shield=a.shield, min_dwell=a.min_dwell, structure=a.structure,
                         expert_margin=a.expert_margin, expert_view=a.expert_view, workers=a.workers, mode_head=a.mode_head,
-                        residual=a.residual,
+                        residual=a.residual, mode_hidden=a.mode_hidden,
                         select=a.select, val_routes=a.val_routes, select_steps=a.select_steps,
                         select_anneal=a.select_anneal, augment=a.augment, soft=a.soft, final_steps=a.final_steps,
                         data=a.from_data)

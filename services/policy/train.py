@@ -132,8 +132,8 @@ class Trainer:
                               route_pool=routes, route_frac=cfg.route_frac, route_steps=cfg.route_steps,
                               route_lookahead=cfg.route_lookahead)
         if cfg.init_actor and not resume:  # the clone's actor shape, mode head and residual included, is the run's
-            modes, residual = _actor_shape(cfg.init_actor)
-            self.cfg = cfg = replace(cfg, sac=replace(cfg.sac, modes=modes, residual=residual))
+            modes, residual, mode_hidden = _actor_shape(cfg.init_actor)
+            self.cfg = cfg = replace(cfg, sac=replace(cfg.sac, modes=modes, residual=residual, mode_hidden=mode_hidden))
         self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac)
         if cfg.init_actor and not resume:
             self._init_actor(cfg.init_actor)
@@ -161,6 +161,8 @@ class Trainer:
                 "min_dwell": self.cfg.min_dwell, "init_actor": self.cfg.init_actor, "modes": self.cfg.sac.modes}
         if self.cfg.sac.residual is not None:
             meta["residual"] = self.cfg.sac.residual
+        if self.cfg.sac.mode_hidden:
+            meta["mode_hidden"] = self.cfg.sac.mode_hidden
         return Policy(self.agent.actor, meta)
 
     def _init_actor(self, directory: str) -> None:
@@ -412,13 +414,13 @@ def demo_action(env: FastVecNav, obs: np.ndarray, rng: np.random.Generator, nois
     return np.clip(act, -1.0, 1.0).astype(np.float32)
 
 
-def _actor_shape(directory: str) -> tuple[int, int | None]:
-    """(mode head size, residual index) of the policy in ``directory`` (0, None: the method's
-    plain actor; PolicyError if unreadable)."""
+def _actor_shape(directory: str) -> tuple[int, int | None, int]:
+    """(mode head size, residual index, mode body width) of the policy in ``directory``
+    (0, None, 0: the method's plain actor; PolicyError if unreadable)."""
     from services.policy.networks import Policy
 
     actor = Policy.load(directory).actor
-    return int(actor.modes), actor.residual
+    return int(actor.modes), actor.residual, int(actor.mode_hidden)
 
 
 def _robot():
