@@ -213,8 +213,8 @@ class Policy:
         h = _relu_layers(x, layers[:n_body])
         w, b = layers[n_body]
         mean = h @ w + b
-        r = self.actor.residual
-        base = 0.0 if r is None else np.arctanh(np.clip(x[..., r:r + 3], -RESIDUAL_CLIP, RESIDUAL_CLIP))
+        r, n_act = self.actor.residual, self.actor.std.out_features
+        base = 0.0 if r is None else np.arctanh(np.clip(x[..., r:r + n_act], -RESIDUAL_CLIP, RESIDUAL_CLIP))
         if self.actor.modes:
             g = _relu_layers(x, layers[n_body + 1:-1]) if self.actor.mode_hidden else h
             logits = g @ layers[-1][0] + layers[-1][1]
