@@ -42,6 +42,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -160,18 +161,26 @@ class Policy:
         self.meta = meta
         self.action_mode = meta.get("action_mode", "hierarchical")
         self.obs_dim = int(meta["obs_dim"])
-        self._layers: list[tuple[np.ndarray, np.ndarray]] | None = None
+        self._net: _NumpyActor | None = None
 
-    def _numpy_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(W^T, b) of body, mean (and mode) layers as float32 numpy: one observation through
-        three small matmuls costs tens of microseconds, torch's dispatch alone more."""
-        if self._layers is None:
-            lin = [m for m in self.actor.body if isinstance(m, nn.Linear)] + [self.actor.mean]
-            if self.actor.mode_hidden:
-                lin += [m for m in self.actor.mode_body if isinstance(m, nn.Linear)]
-            lin += [self.actor.mode] if self.actor.modes else []
-            self._layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in lin]
-        return self._layers
+    def _numpy(self) -> "_NumpyActor":
+        """The actor's layers as float32 numpy (W^T, b): one observation through three small
+        matmuls costs tens of microseconds, torch's dispatch alone more. Built once, with the
+        actor's shape read into plain fields (an nn.Module attribute costs about a microsecond)."""
+        if self._net is None:
+            a = self.actor
+
+            def np_layers(mods) -> list[tuple[np.ndarray, np.ndarray]]:
+                return [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
+                        for m in mods if isinstance(m, nn.Linear)]
+
+            n_act = a.std.out_features
+            self._net = _NumpyActor(
+                body=np_layers(a.body), mean=np_layers([a.mean])[0],
+                mode_body=np_layers(a.mode_body) if a.mode_hidden else [],
+                mode=np_layers([a.mode])[0] if a.modes else None,
+                residual=None if a.residual is None else slice(a.residual, a.residual + n_act))
+        return self._net
 
     @classmethod
     def load(cls, path: str | Path) -> "Policy":
@@ -208,25 +217,32 @@ class Policy:
         x = np.asarray(obs, dtype=np.float32)
         if x.shape[-1] != self.obs_dim or not np.isfinite(x).all():
             raise ValueError(f"observation must be finite with {self.obs_dim} values, got shape {x.shape}")
-        layers = self._numpy_layers()
-        n_body = len(self.actor.body) // 2  # Linear + ReLU per layer
-        h = _relu_layers(x, layers[:n_body])
-        w, b = layers[n_body]
-        mean = h @ w + b
-        r, n_act = self.actor.residual, self.actor.std.out_features
-        base = 0.0 if r is None else np.arctanh(np.clip(x[..., r:r + n_act], -RESIDUAL_CLIP, RESIDUAL_CLIP))
-        if self.actor.modes:
-            g = _relu_layers(x, layers[n_body + 1:-1]) if self.actor.mode_hidden else h
-            logits = g @ layers[-1][0] + layers[-1][1]
-            if x.ndim == 1:  # the deployed case: plain indexing, take_along_axis costs ~20 us here
-                k = int(logits.argmax())
-                return np.tanh((mean[3 * k:3 * k + 3] + base) * MODE_MASKS[k])
-            k = np.argmax(logits, axis=-1)
-            base = base[..., None, :] if r is not None else base
-            means = (mean.reshape(*mean.shape[:-1], self.actor.modes, -1) + base) * MODE_MASKS
-            mean = np.take_along_axis(means, k[..., None, None], axis=-2)[..., 0, :]
+        net = self._numpy()
+        h = _relu_layers(x, net.body)
+        mean = h @ net.mean[0] + net.mean[1]
+        if net.residual is not None:  # the pre-tanh "keep the measured twist"
+            mean = mean + np.tile(np.arctanh(np.clip(x[..., net.residual], -RESIDUAL_CLIP, RESIDUAL_CLIP)),
+                                  1 if net.mode is None else len(MODE_MASKS))
+        if net.mode is None:
             return np.tanh(mean)
-        return np.tanh(mean + base)
+        g = _relu_layers(x, net.mode_body) if net.mode_body else h
+        logits = g @ net.mode[0] + net.mode[1]
+        if x.ndim == 1:  # the deployed case: plain indexing, take_along_axis costs ~20 us here
+            k = int(logits.argmax())
+            return np.tanh(mean[3 * k:3 * k + 3] * MODE_MASKS[k])
+        k = np.argmax(logits, axis=-1)
+        means = mean.reshape(*mean.shape[:-1], len(MODE_MASKS), -1) * MODE_MASKS
+        return np.tanh(np.take_along_axis(means, k[..., None, None], axis=-2)[..., 0, :])
+
+
+class _NumpyActor(NamedTuple):
+    """A deployed actor's layers, (W^T, b) each, and its shape."""
+
+    body: list[tuple[np.ndarray, np.ndarray]]
+    mean: tuple[np.ndarray, np.ndarray]
+    mode_body: list[tuple[np.ndarray, np.ndarray]]  # empty: the logits share the body
+    mode: tuple[np.ndarray, np.ndarray] | None  # None: no mode head
+    residual: slice | None  # where the measured twist sits in the state (None: not residual)
 
 
 def _relu_layers(x: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
