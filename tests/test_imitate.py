@@ -184,7 +184,7 @@ def test_a_residual_actor_starts_from_the_measured_twist_and_round_trips(tmp_pat
 def test_a_mode_body_actor_picks_its_modes_from_its_own_mlp_and_round_trips(tmp_path):
     """mode_hidden > 0: the logits depend on the mode body only (the means' body can change
     without moving them), and the numpy policy equals the torch actor."""
-    from services.policy.networks import Policy
+    from services.policy.networks import Policy, PolicyError
 
     torch.manual_seed(2)
     actor = Actor(OBS_DIM, 3, 16, modes=4, mode_hidden=32)
@@ -204,6 +204,10 @@ def test_a_mode_body_actor_picks_its_modes_from_its_own_mlp_and_round_trips(tmp_
     np.testing.assert_allclose(np.stack([pol.act(r) for r in x.numpy()]), want, atol=1e-5)
     with pytest.raises(ValueError, match="mode head"):
         Actor(OBS_DIM, 3, 16, mode_hidden=8)
+    meta = tmp_path / "policy.json"
+    meta.write_text(meta.read_text().replace('"mode_hidden": 32', '"mode_hidden": -1'))
+    with pytest.raises(PolicyError, match="bad policy metadata"):  # a corrupt shape is named, not a crash
+        Policy.load(tmp_path)
 
 
 def test_select_keeps_the_candidate_that_reaches_most_validation_routes(tmp_path, capsys):

@@ -74,8 +74,9 @@ class Actor(nn.Module):
         if residual is not None and not 0 <= residual <= obs_dim - act_dim:
             raise ValueError(f"residual: the measured twist's index must leave {act_dim} values in a "
                              f"{obs_dim}-value state, got {residual}")
-        if mode_hidden and not modes:
-            raise ValueError("mode_hidden gives the mode logits their own body: it needs a mode head (modes=4)")
+        if mode_hidden < 0 or (mode_hidden and not modes):
+            raise ValueError(f"mode_hidden (>= 0, got {mode_hidden}) gives the mode logits their own body: "
+                             "it needs a mode head (modes=4)")
         self.modes = modes
         self.residual = residual
         self.mode_hidden = mode_hidden
