@@ -316,9 +316,7 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True, save_data: bool = 
         _say(progress, f"DWA: {cfg.episodes} routes, {len(obs)} samples, success {100 * sr:.0f} %")
     actor = Actor(n_obs, 3, cfg.hidden, modes=4 if cfg.mode_head else 0, residual=OBS_DIM if cfg.residual else None,
                   mode_hidden=cfg.mode_hidden)
-    meta = {"obs_dim": n_obs, "act_dim": 3, "hidden": cfg.hidden, "modes": actor.modes, "action_mode": "hierarchical",
-            **({"residual": actor.residual} if cfg.residual else {}),
-            **({"mode_hidden": cfg.mode_hidden} if cfg.mode_hidden else {}),
+    meta = {"obs_dim": n_obs, "act_dim": 3, "hidden": cfg.hidden, **actor.shape_meta(), "action_mode": "hierarchical",
             "velocity_in_state": cfg.velocity_in_state, "steer_in_state": cfg.steer_in_state,
             "shield": cfg.shield, "min_dwell": cfg.min_dwell, "expert_margin": cfg.expert_margin,
             "expert_view": cfg.expert_view,

@@ -112,6 +112,16 @@ class Actor(nn.Module):
         means = (self.mean(h).unflatten(-1, (self.modes, -1)) + base) * self.masks
         return means, self.mode(self.mode_body(obs) if self.mode_hidden else h)
 
+    def shape_meta(self) -> dict:
+        """The policy.json keys that give this actor's shape beyond (obs, act, hidden): the
+        mode head, and the residual and mode body where set (what Policy.load reads back)."""
+        meta: dict = {"modes": self.modes}
+        if self.residual is not None:
+            meta["residual"] = self.residual
+        if self.mode_hidden:
+            meta["mode_hidden"] = self.mode_hidden
+        return meta
+
     def heads(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mode head: (masked pre-tanh means (..., 4, 3), mode logits (..., 4))."""
         if not self.modes:

@@ -158,11 +158,7 @@ class Trainer:
                 "action_mode": self.cfg.mode, "episodes": self.episode, "env_steps": self.env_steps,
                 "updates": self.agent.updates, "seed": self.cfg.seed,
                 "velocity_in_state": self.cfg.velocity_in_state, "steer_in_state": self.cfg.steer_in_state,
-                "min_dwell": self.cfg.min_dwell, "init_actor": self.cfg.init_actor, "modes": self.cfg.sac.modes}
-        if self.cfg.sac.residual is not None:
-            meta["residual"] = self.cfg.sac.residual
-        if self.cfg.sac.mode_hidden:
-            meta["mode_hidden"] = self.cfg.sac.mode_hidden
+                "min_dwell": self.cfg.min_dwell, "init_actor": self.cfg.init_actor, **self.agent.actor.shape_meta()}
         return Policy(self.agent.actor, meta)
 
     def _init_actor(self, directory: str) -> None:
