@@ -21,7 +21,7 @@ def _policy(tmp_path, mode: int | None = 1, modes: int = 4):
     if modes and mode is not None:
         with torch.no_grad():
             actor.mode.weight.zero_()
-            actor.mode.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 0.0]).index_fill_(0, torch.tensor(mode), 5.0))
+            actor.mode.bias.copy_(torch.zeros(modes).index_fill_(0, torch.tensor(mode), 5.0))
     meta = {"obs_dim": N_OBS, "act_dim": 3, "hidden": 32, "modes": modes,
             "velocity_in_state": True, "steer_in_state": True}
     Policy(actor, meta).save(tmp_path)
@@ -106,6 +106,37 @@ def test_each_driver_takes_its_half_from_where_it_says(tmp_path):
     j = int(np.argmin(np.where(om, last["cost"], np.inf)))
     np.testing.assert_allclose(got, last["samples"][j] / robot.limits, atol=1e-9)
     assert sel.select_batch((got * robot.limits)[None])[0][0] == 1
+
+
+def test_a_signed_head_policy_takes_its_side_from_its_head(tmp_path):
+    """8 heads: the policy commits to head 2, OM sliding right (vy < 0); the split drivers
+    take the expert's best sample and soft target on that side."""
+    from services.fuzzy.controller import ModeSelector
+    from services.policy.diagnose import SplitDriver
+    from services.policy.networks import head_of
+    from services.policy.relabel import expert, mode_targets
+
+    robot, sel = default_robot(), ModeSelector(default_robot())
+    path = _policy(tmp_path, mode=2, modes=8)
+    obs = _state()
+    ref = expert(0.1)
+    ref.act(_ctx(obs))
+    last = ref.inner.last
+    _, _, targets = mode_targets(last, sel, robot.limits, 0.03, heads=8)
+
+    def drive(name):
+        d = SplitDriver(path, name, robot)
+        d.reset()
+        return np.asarray(d.act(_ctx(obs)))
+
+    np.testing.assert_allclose(drive("clone-mode-soft"), targets[2], atol=1e-6)
+    got = drive("clone-mode-best")
+    heads = head_of(last["samples"], sel.select_batch(last["samples"])[0], 8)
+    right = last["admissible"] & (heads == 2)
+    assert right.any() and (last["admissible"] & (heads == 3)).any()  # both sides open: the head chose
+    j = int(np.argmin(np.where(right, last["cost"], np.inf)))
+    np.testing.assert_allclose(got, last["samples"][j] / robot.limits, atol=1e-9)
+    assert got[1] < 0
 
 
 def test_a_split_needs_a_mode_head_and_a_known_driver(tmp_path):

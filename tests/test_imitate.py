@@ -144,6 +144,57 @@ def test_a_mode_head_policy_round_trips_and_acts_as_its_torch_actor(tmp_path):
         Actor(OBS_DIM, 2, 16, modes=4)  # the mode masks are for (vx, vy, wz)
 
 
+def test_signed_heads_split_each_mode_by_the_sign_it_steers_with():
+    from services.policy.imitate import label_modes
+    from services.policy.networks import head_masks
+
+    act = np.array([[0.9, 0.0, 0.5], [0.9, 0.0, -0.5], [0.5, -0.6, 0.0], [0.5, 0.6, 0.0],
+                    [0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]], np.float32)
+    assert label_modes(act).tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
+    assert label_modes(act, 8).tolist() == [1, 0, 2, 3, 5, 4, 6, 7]  # SM by wz, OM and LM by vy, RM by wz
+    np.testing.assert_array_equal(head_masks(8)[label_modes(act, 8)], head_masks(4)[label_modes(act)])
+    with pytest.raises(ValueError, match="4 or 8 heads"):
+        head_masks(6)
+    with pytest.raises(ValueError, match="modes=4"):
+        Actor(OBS_DIM, 3, 16, modes=6)
+
+
+def test_the_signed_head_picks_a_side_where_a_mode_head_averages_both():
+    """States where DWA slides left or right round an obstacle in OM, at random: the mode
+    head regresses their average (straight on, vy ~ 0), the signed head commits to a side."""
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1, 1, (4000, 4)).astype(np.float32)
+    side = np.where(rng.random(4000) < 0.5, -1.0, 1.0)
+    act = np.stack([np.full(4000, 0.5), 0.6 * side, np.zeros(4000)], axis=1).astype(np.float32)
+    cfg = ImitateConfig(steps=1500, batch=128, lr=3e-3)
+    torch.manual_seed(0)
+    four, eight = Actor(4, 3, 32, modes=4), Actor(4, 3, 32, modes=8)
+    fit(four, obs, act, cfg, torch.Generator().manual_seed(0))
+    fit(eight, obs, act, cfg, torch.Generator().manual_seed(0))
+    x = torch.as_tensor(rng.uniform(-1, 1, (50, 4)).astype(np.float32))
+    assert np.all(np.abs(four.deterministic(x).numpy()[:, 1]) < 0.2)
+    assert np.all(np.abs(np.abs(eight.deterministic(x).numpy()[:, 1]) - 0.6) < 0.1)
+
+
+def test_a_signed_head_policy_round_trips_and_acts_as_its_torch_actor(tmp_path):
+    from services.policy.networks import Policy, head_masks
+
+    torch.manual_seed(5)  # a seed whose logits let every head win somewhere
+    actor = Actor(OBS_DIM, 3, 16, modes=8)
+    with torch.no_grad():
+        actor.mode.weight.mul_(30.0)
+    Policy(actor, {"obs_dim": OBS_DIM, "act_dim": 3, "hidden": 16, **actor.shape_meta()}).save(tmp_path)
+    pol = Policy.load(tmp_path)
+    assert pol.actor.modes == 8
+    x = np.random.default_rng(2).normal(size=(2000, OBS_DIM)).astype(np.float32)
+    want = actor.deterministic(torch.as_tensor(x)).numpy()
+    np.testing.assert_allclose(pol.act(x), want, atol=1e-5)
+    k = actor.heads(torch.as_tensor(x))[1].argmax(-1).numpy()
+    assert set(k) == set(range(8))
+    np.testing.assert_allclose(np.stack([pol.act(r) for r in x]), want, atol=1e-5)
+    assert np.all(want[head_masks(8)[k] == 0] == 0)
+
+
 def test_a_residual_actor_starts_from_the_measured_twist_and_round_trips(tmp_path):
     """m_k(s) = M_k (f_k(s) + atanh(clip(v, -0.99, 0.99))): with f = 0 it sends M_k v, and the
     numpy policy equals the torch actor, one observation and a batch, plain and mode head."""
@@ -325,6 +376,27 @@ def test_soft_labels_are_per_mode_and_sharpen_into_the_hard_label(sector_route):
         relabel(obs, temperature=0.0)
 
 
+def test_signed_soft_labels_split_each_modes_samples_by_side(sector_route):
+    """8 heads: each mode's best cost is the better of its two sides' and its targets lie on
+    their side; T -> 0 puts the mass on the head of DWA's own choice."""
+    from services.policy.imitate import label_modes
+    from services.policy.networks import HEAD_SIGN, head_masks
+    from services.policy.relabel import relabel
+
+    obs = sector_route[0][:60]
+    four, eight = relabel(obs, temperature=0.03), relabel(obs, temperature=0.03, heads=8)
+    assert eight.probs.shape == (60, 8) and eight.means.shape == (60, 8, 3)
+    np.testing.assert_array_equal(eight.hard, four.hard)
+    assert np.allclose(eight.probs.sum(axis=1), 1.0, atol=1e-5)
+    assert np.all(eight.means * (1 - head_masks(8))[None] == 0.0)
+    lateral = eight.means[:, np.arange(8), np.repeat(HEAD_SIGN, 2)]  # (60, 8): each head's steering component
+    live = eight.probs > 1e-6
+    assert np.all(lateral[:, 0::2][live[:, 0::2]] <= 0) and np.all(lateral[:, 1::2][live[:, 1::2]] >= 0)
+    cold = relabel(obs, temperature=1e-6, heads=8)
+    rows = np.arange(len(obs))
+    assert np.mean(cold.probs[rows, label_modes(cold.hard, 8)] > 0.999) >= 0.95
+
+
 def test_perturbed_copies_stay_in_bounds_and_keep_the_imu_and_wheels(sector_route):
     from services.policy.relabel import perturb
     from services.sim.observation import TaskConfig, obs_bounds
@@ -364,6 +436,9 @@ def test_imitate_relabels_saved_data_for_its_last_fit(sector_route, tmp_path, ca
                  "--residual", "--mode-hidden", "16", "--steps", "20", "--final-steps", "30"]) == 0
     shaped = Policy.load(tmp_path / "shaped")  # the actor's shape options reach the saved policy
     assert shaped.actor.residual == 41 and shaped.actor.mode_hidden == 16 and shaped.meta["mode_hidden"] == 16
+    assert main(["--out", str(tmp_path / "signed"), "--from-data", str(data), *common, "--signed-head",
+                 "--soft", "0.03", "--steps", "20", "--final-steps", "30"]) == 0
+    assert Policy.load(tmp_path / "signed").actor.modes == 8 and Policy.load(tmp_path / "signed").meta["modes"] == 8
     # refused: offline labels without the state-only expert, soft labels without a mode head, bad files
     for argv, message in ((["--augment", "2"], "need the state-only expert"),
                           ([*common, "--soft", "0.03"], "needs --mode-head"),

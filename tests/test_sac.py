@@ -321,7 +321,8 @@ def test_structure_reaches_the_pools_and_is_checked(tmp_path, capsys):
     assert all(n & {"row", "door", "grid"} for n in names)
 
 
-def test_sac_fine_tunes_a_mode_head_clone_and_keeps_its_modes(tmp_path):
+@pytest.mark.parametrize("heads", [4, 8])
+def test_sac_fine_tunes_a_mode_head_clone_and_keeps_its_modes(tmp_path, heads):
     """A clone with a mode head (with its own body) and a residual mean: the run's actor gets
     them (config and policy.json say so), acts as the clone, and the prior's cross-entropy
     holds the mode choice."""
@@ -331,26 +332,26 @@ def test_sac_fine_tunes_a_mode_head_clone_and_keeps_its_modes(tmp_path):
     from services.policy.train import Trainer, TrainConfig
 
     torch.manual_seed(0)
-    clone = Policy(Actor(48, 3, 16, modes=4, residual=41, mode_hidden=8),
-                   {"obs_dim": 48, "act_dim": 3, "hidden": 16, "modes": 4, "residual": 41, "mode_hidden": 8,
+    clone = Policy(Actor(48, 3, 16, modes=heads, residual=41, mode_hidden=8),
+                   {"obs_dim": 48, "act_dim": 3, "hidden": 16, "modes": heads, "residual": 41, "mode_hidden": 8,
                     "action_mode": "hierarchical", "velocity_in_state": True, "steer_in_state": True})
     clone.save(tmp_path / "clone")
     cfg = TrainConfig(episodes=1, envs=2, layouts=2, tasks_per_layout=2, velocity_in_state=True, steer_in_state=True,
                       init_actor=str(tmp_path / "clone"), prior_weight=1.0, sac=SACConfig(hidden=16))
     tr = Trainer(cfg, tmp_path / "run", progress=False)
     sac_cfg = json.loads((tmp_path / "run" / "config.json").read_text())["sac"]
-    assert tr.agent.actor.modes == 4 and sac_cfg["modes"] == 4
+    assert tr.agent.actor.modes == heads and sac_cfg["modes"] == heads
     assert tr.agent.actor.residual == 41 and sac_cfg["residual"] == 41
     assert tr.agent.actor.mode_hidden == 8 and sac_cfg["mode_hidden"] == 8
     obs = torch.rand(64, 48)
     torch.testing.assert_close(tr.agent.actor(obs)[0], clone.actor(obs)[0])
     meta = tr.policy().meta
-    assert meta["modes"] == 4 and meta["residual"] == 41 and meta["mode_hidden"] == 8
+    assert meta["modes"] == heads and meta["residual"] == 41 and meta["mode_hidden"] == 8
     with torch.no_grad():
         logits = clone.actor.heads(obs)[1]  # at the start only the CE's own entropy term is left
         want = float(torch.nn.functional.cross_entropy(logits, logits.argmax(-1)))
         assert float(prior_loss(tr.agent.actor, tr.agent.prior, obs)) == pytest.approx(want, rel=1e-5)
-        tr.agent.actor.mode.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 50.0]))  # now it always picks RM
+        tr.agent.actor.mode.bias.copy_(torch.zeros(heads).index_fill_(0, torch.tensor(heads - 1), 50.0))  # always RM
         assert float(prior_loss(tr.agent.actor, tr.agent.prior, obs)) > 5.0  # the prior's modes pull back
 
 

@@ -60,7 +60,7 @@ class SplitDriver(PolicyPlanner):
         self.expert.reset()
 
     def heads(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
-        """The policy's per-mode twists tanh(M_k m_k(s)) (4, 3) and its mode k*."""
+        """The policy's per-head twists tanh(M_k m_k(s)) (heads, 3) and its head k*."""
         import torch
 
         with torch.no_grad():
@@ -76,19 +76,24 @@ class SplitDriver(PolicyPlanner):
         hard = np.asarray(self.expert.act(ctx), dtype=float) / limits  # fills the expert's DWA.last
         if self.driver == "expert":
             return hard
+        from services.policy.networks import head_of
+
+        n_heads = self.policy.actor.modes
         twists, k_policy = self.heads(ctx.obs)
         if self.driver == "expert-mode":
-            return twists[int(self.selector.select_batch((hard * limits)[None])[0][0])]
+            twist = (hard * limits)[None]
+            return twists[int(head_of(twist, self.selector.select_batch(twist)[0], n_heads)[0])]
         last = self.expert.inner.last
         ok = last["admissible"]
         if not ok.any():
             return hard
         if self.driver == "clone-mode-best":
-            mine = ok & (self.selector.select_batch(last["samples"])[0] == k_policy)
+            samples = last["samples"]
+            mine = ok & (head_of(samples, self.selector.select_batch(samples)[0], n_heads) == k_policy)
             if not mine.any():
                 return hard
             return last["samples"][int(np.argmin(np.where(mine, last["cost"], np.inf)))] / limits
-        best, _, targets = mode_targets(last, self.selector, limits, self.temperature)
+        best, _, targets = mode_targets(last, self.selector, limits, self.temperature, n_heads)
         k = int(np.argmin(best)) if self.driver == "soft-expert" else k_policy
         if not np.isfinite(best[k]):
             return hard

@@ -18,7 +18,9 @@ mode's mean is regressed:
     min_theta  E_(s, a) |tanh(M[k] m_k(s)) - a|^2 + w_mode CE(l(s), k),   k = k(a),
 
 so states where DWA turns in SM and states where it slides in OM no longer pull one
-output towards their average.
+output towards their average. ``--signed-head`` splits each mode once more by the sign
+of what it steers with (8 heads, :data:`services.policy.networks.HEAD_SIGN`), so "left
+round the pillar" and "right round it" do not average to "into it" either.
 DAgger rounds (``--dagger``) then let the cloned policy drive, label the states it
 visits with DWA's action for them, and refit on everything, which fixes the drift of a
 pure clone into states the expert never visits.
@@ -71,6 +73,7 @@ class ImitateConfig:
     expert_margin: float | None = None  # [m] the DWA expert's safety margin (None: dwa.yaml's 0.1)
     expert_view: str = "points"  # the DWA expert plans on the LiDAR points, or on the state's 36 sectors only
     mode_head: bool = False  # the actor commits to one motion mode (networks.Actor's mode head)
+    signed_head: bool = False  # ... and to one side of it: 8 heads, mode x sign (implies mode_head)
     mode_hidden: int = 0  # width of the mode logits' own 2-layer body (0: they share the means' body)
     residual: bool = False  # the actor learns the change from the measured twist (networks.Actor's residual mean)
     w_mode: float = 0.1  # weight of the mode head's cross-entropy against the twist MSE
@@ -84,6 +87,11 @@ class ImitateConfig:
     soft: float | None = None  # temperature of the state-only expert's soft labels for the last fit (None: hard)
     final_steps: int | None = None  # gradient steps of the last fit(s) on the relabelled data (None: ``steps``)
     data: str | None = None  # a saved data.npz to start from instead of DWA's routes (``--from-data``)
+
+    @property
+    def heads(self) -> int:
+        """The actor's mode heads: 0 (plain), 4 (per mode) or 8 (per mode and sign)."""
+        return 8 if self.signed_head else 4 if self.mode_head else 0
 
     @property
     def relabels(self) -> bool:
@@ -202,13 +210,16 @@ def _with_policy(ecfg, policy):
     return replace(ecfg, policy=str(policy))
 
 
-def label_modes(act: np.ndarray) -> np.ndarray:
-    """(N,) motion mode the fuzzy selector picks for each action (over the limits)."""
+def label_modes(act: np.ndarray, heads: int = 4) -> np.ndarray:
+    """(N,) head of each action (over the limits): the motion mode the fuzzy selector picks
+    for it, or for a signed (8) head that mode and the sign of its steering component."""
     from services.common.robot import default_robot
     from services.fuzzy.controller import ModeSelector
+    from services.policy.networks import head_of
 
     robot = default_robot()
-    return ModeSelector(robot).select_batch(np.asarray(act, dtype=float) * robot.limits)[0]
+    twist = np.asarray(act, dtype=float) * robot.limits
+    return head_of(twist, ModeSelector(robot).select_batch(twist)[0], heads)
 
 
 def bc_loss(actor, o, a, k=None, w_mode: float = 0.1):
@@ -241,7 +252,7 @@ def fit(actor, obs: np.ndarray, act: np.ndarray, cfg: ImitateConfig, gen, steps:
         anneal: bool = False, soft: tuple[np.ndarray, np.ndarray] | None = None) -> float:
     """``steps`` (default ``cfg.steps``) Adam steps of the BC loss on minibatches; the final loss.
 
-    ``soft`` = (mode probabilities (N, 4), per-mode targets (N, 4, 3)) fits a mode head
+    ``soft`` = (head probabilities (N, H), per-head targets (N, H, 3)) fits a mode head
     with :func:`soft_bc_loss` instead of the hard labels ``act``.
 
     ``anneal``: the learning rate decays on a cosine from ``cfg.lr`` to 0,
@@ -262,7 +273,9 @@ def fit(actor, obs: np.ndarray, act: np.ndarray, cfg: ImitateConfig, gen, steps:
     if soft is not None and not actor.modes:
         raise ValueError("soft labels are per motion mode: they need a mode head (--mode-head)")
     p_soft, m_soft = (torch.as_tensor(x) for x in soft) if soft is not None else (None, None)
-    k = torch.as_tensor(label_modes(act)) if actor.modes and soft is None else None
+    if p_soft is not None and p_soft.shape[-1] != actor.modes:
+        raise ValueError(f"soft labels for {p_soft.shape[-1]} heads do not fit a {actor.modes}-head actor")
+    k = torch.as_tensor(label_modes(act, actor.modes)) if actor.modes and soft is None else None
 
     def loss_of(idx):
         if p_soft is not None:
@@ -314,7 +327,7 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True, save_data: bool = 
         obs, act, sr = collect(cfg, cfg.episodes, rng, progress=progress)
         log.append({"round": 0, "driver": "dwa", "episodes": cfg.episodes, "samples": len(obs), "success": sr})
         _say(progress, f"DWA: {cfg.episodes} routes, {len(obs)} samples, success {100 * sr:.0f} %")
-    actor = Actor(n_obs, 3, cfg.hidden, modes=4 if cfg.mode_head else 0, residual=OBS_DIM if cfg.residual else None,
+    actor = Actor(n_obs, 3, cfg.hidden, modes=cfg.heads, residual=OBS_DIM if cfg.residual else None,
                   mode_hidden=cfg.mode_hidden)
     meta = {"obs_dim": n_obs, "act_dim": 3, "hidden": cfg.hidden, **actor.shape_meta(), "action_mode": "hierarchical",
             "velocity_in_state": cfg.velocity_in_state, "steer_in_state": cfg.steer_in_state,
@@ -386,10 +399,10 @@ def expand(cfg: ImitateConfig, obs: np.ndarray, act: np.ndarray, rng: np.random.
 
     copies = [perturb(obs, rng) for _ in range(cfg.augment)]
     if cfg.soft is None:  # only the copies need labels: the recorded ones are the expert's already
-        labels = relabel(np.concatenate(copies), cfg.expert_margin, None, cfg.workers, progress)
+        labels = relabel(np.concatenate(copies), cfg.expert_margin, None, cfg.workers, progress, cfg.heads or 4)
         return np.concatenate([obs, *copies]), np.concatenate([act, labels.hard]), None
     every = np.concatenate([obs, *copies])
-    labels = relabel(every, cfg.expert_margin, cfg.soft, cfg.workers, progress)
+    labels = relabel(every, cfg.expert_margin, cfg.soft, cfg.workers, progress, cfg.heads or 4)
     return every, labels.hard, (labels.probs, labels.means)
 
 
@@ -468,6 +481,9 @@ def main(argv: list[str] | None = None) -> int:
                         "(needs --velocity-in-state; networks.Actor)")
     p.add_argument("--mode-head", action="store_true",
                    help="the actor commits to one motion mode: a mean per mode and mode logits (networks.Actor)")
+    p.add_argument("--signed-head", action="store_true",
+                   help="a mode head whose heads are split by side as well: 8, mode x sign of its steering "
+                        "component (implies --mode-head; networks.Actor)")
     p.add_argument("--select", type=int, default=d.select, metavar="K",
                    help="after the last round keep the best of the chained actor and K-1 fresh fits on "
                         f"--val-routes held-out procedural routes (default {d.select}: the chained actor)")
@@ -488,6 +504,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--final-steps", type=int, default=None, metavar="N",
                    help="gradient steps of the last fit on the relabelled data (default: --steps)")
     a = p.parse_args(argv)
+    a.mode_head = a.mode_head or a.signed_head
     if a.augment < 0:
         p.error(f"--augment must be >= 0, got {a.augment}")
     if a.soft is not None and not (np.isfinite(a.soft) and a.soft > 0):
@@ -523,6 +540,7 @@ def main(argv: list[str] | None = None) -> int:
                         seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state,
                         shield=a.shield, min_dwell=a.min_dwell, structure=a.structure,
                         expert_margin=a.expert_margin, expert_view=a.expert_view, workers=a.workers, mode_head=a.mode_head,
+                        signed_head=a.signed_head,
                         residual=a.residual, mode_hidden=a.mode_hidden,
                         select=a.select, val_routes=a.val_routes, select_steps=a.select_steps,
                         select_anneal=a.select_anneal, augment=a.augment, soft=a.soft, final_steps=a.final_steps,

@@ -20,6 +20,13 @@ mode cannot drive,
 
 so SAC's sampling, squashing and losses above stay as they are around m(s).
 
+Signed mode head (``modes`` = 8): within one mode the fuzzy layer can still be asked for
+two opposite things in near-identical states, "slide left round the pillar" and "slide
+right", and a regression averages them into "straight on". The signed head splits each
+mode by the sign of what it steers with (``HEAD_SIGN``: wz for SM and RM, vy for OM and
+LM), heads [SM-, SM+, OM-, OM+, LM-, LM+, RM-, RM+], head k driving mode k // 2 with
+M[k // 2]; the commitment k* = argmax l(s) then picks the side as well as the mode.
+
 Residual mean (``residual`` = the state index of the measured body twist v over the
 limits, optional): DWA picks its twist inside a one-period window around v, so most of
 its labels are v plus a small change. The residual actor starts from "keep the measured
@@ -63,20 +70,41 @@ def mlp(inp: int, hidden: int, layers: int = 2) -> nn.Sequential:
 
 # What each motion mode drives of (vx, vy, wz), in Mode order (SM, OM, LM, RM).
 MODE_MASKS = np.array([[1, 0, 1], [1, 1, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float32)
+# The twist component each mode steers with, whose sign splits it in a signed (8) head.
+HEAD_SIGN = np.array([2, 1, 1, 2])
+HEAD_COUNTS = (4, 8)  # a mode head: one head per mode, or per mode and sign
+
+
+def head_masks(heads: int) -> np.ndarray:
+    """(heads, 3): what each head's mode drives, M[k // (heads / 4)]."""
+    if heads not in HEAD_COUNTS:
+        raise ValueError(f"a mode head has {' or '.join(map(str, HEAD_COUNTS))} heads, got {heads}")
+    return np.repeat(MODE_MASKS, heads // len(MODE_MASKS), axis=0)
+
+
+def head_of(twists: np.ndarray, modes: np.ndarray, heads: int) -> np.ndarray:
+    """(N,) head of each twist (N, 3) in its motion mode (N,): the mode, or for 8 heads
+    2 mode + [the mode's steering component >= 0]."""
+    modes = np.asarray(modes, dtype=np.int64)
+    if heads == len(MODE_MASKS):
+        return modes
+    head_masks(heads)  # refuses a count it does not know
+    lateral = np.take_along_axis(np.asarray(twists), HEAD_SIGN[modes][:, None], axis=1)[:, 0]
+    return 2 * modes + (lateral >= 0)
 
 
 class Actor(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512, modes: int = 0,
                  residual: int | None = None, mode_hidden: int = 0):
         super().__init__()
-        if modes not in (0, len(MODE_MASKS)) or (modes and act_dim != MODE_MASKS.shape[1]):
-            raise ValueError(f"a mode head needs modes={len(MODE_MASKS)} and act_dim=3, got {modes}, {act_dim}")
+        if modes not in (0, *HEAD_COUNTS) or (modes and act_dim != MODE_MASKS.shape[1]):
+            raise ValueError(f"a mode head needs modes=4 (or 8, signed) and act_dim=3, got {modes}, {act_dim}")
         if residual is not None and not 0 <= residual <= obs_dim - act_dim:
             raise ValueError(f"residual: the measured twist's index must leave {act_dim} values in a "
                              f"{obs_dim}-value state, got {residual}")
         if mode_hidden < 0 or (mode_hidden and not modes):
             raise ValueError(f"mode_hidden (>= 0, got {mode_hidden}) gives the mode logits their own body: "
-                             "it needs a mode head (modes=4)")
+                             "it needs a mode head (modes=4 or 8)")
         self.modes = modes
         self.residual = residual
         self.mode_hidden = mode_hidden
@@ -87,7 +115,7 @@ class Actor(nn.Module):
             if mode_hidden:
                 self.mode_body = mlp(obs_dim, mode_hidden)
             self.mode = nn.Linear(mode_hidden or hidden, modes)
-            self.register_buffer("masks", torch.from_numpy(MODE_MASKS), persistent=False)
+            self.register_buffer("masks", torch.from_numpy(head_masks(modes)), persistent=False)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(pre-tanh mean, standard deviation); with a mode head, the committed mode's masked mean."""
@@ -123,7 +151,7 @@ class Actor(nn.Module):
         return meta
 
     def heads(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mode head: (masked pre-tanh means (..., 4, 3), mode logits (..., 4))."""
+        """Mode head: (masked pre-tanh means (..., heads, 3), head logits (..., heads))."""
         if not self.modes:
             raise ValueError("this actor has no mode head")
         return self._heads(self.body(obs), obs)
@@ -190,7 +218,8 @@ class Policy:
                 body=np_layers(a.body), mean=np_layers([a.mean])[0],
                 mode_body=np_layers(a.mode_body) if a.mode_hidden else [],
                 mode=np_layers([a.mode])[0] if a.modes else None,
-                residual=None if a.residual is None else slice(a.residual, a.residual + n_act))
+                residual=None if a.residual is None else slice(a.residual, a.residual + n_act),
+                masks=head_masks(a.modes) if a.modes else None)
         return self._net
 
     @classmethod
@@ -233,16 +262,16 @@ class Policy:
         mean = h @ net.mean[0] + net.mean[1]
         if net.residual is not None:  # the pre-tanh "keep the measured twist"
             mean = mean + np.tile(np.arctanh(np.clip(x[..., net.residual], -RESIDUAL_CLIP, RESIDUAL_CLIP)),
-                                  1 if net.mode is None else len(MODE_MASKS))
+                                  1 if net.masks is None else len(net.masks))
         if net.mode is None:
             return np.tanh(mean)
         g = _relu_layers(x, net.mode_body) if net.mode_body else h
         logits = g @ net.mode[0] + net.mode[1]
         if x.ndim == 1:  # the deployed case: plain indexing, take_along_axis costs ~20 us here
             k = int(logits.argmax())
-            return np.tanh(mean[3 * k:3 * k + 3] * MODE_MASKS[k])
+            return np.tanh(mean[3 * k:3 * k + 3] * net.masks[k])
         k = np.argmax(logits, axis=-1)
-        means = mean.reshape(*mean.shape[:-1], len(MODE_MASKS), -1) * MODE_MASKS
+        means = mean.reshape(*mean.shape[:-1], len(net.masks), -1) * net.masks
         return np.tanh(np.take_along_axis(means, k[..., None, None], axis=-2)[..., 0, :])
 
 
@@ -254,6 +283,7 @@ class _NumpyActor(NamedTuple):
     mode_body: list[tuple[np.ndarray, np.ndarray]]  # empty: the logits share the body
     mode: tuple[np.ndarray, np.ndarray] | None  # None: no mode head
     residual: slice | None  # where the measured twist sits in the state (None: not residual)
+    masks: np.ndarray | None  # (heads, 3) what each head drives (None: no mode head)
 
 
 def _relu_layers(x: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:

@@ -25,6 +25,11 @@ labelled offline, as many as wanted (``imitate --augment K --soft T``):
   sum_k p_k |tanh(M_k m_k(s)) - m*_k|^2 / 3 + w_mode CE(l(s), p)
   (:func:`services.policy.imitate.soft_bc_loss`). Where no sample is admissible, the
   hard label and its mode stand in.
+
+With ``heads`` = 8 (a signed mode head, :data:`services.policy.networks.HEAD_SIGN`) each
+mode's samples are split once more by the sign of what the mode steers with (SM and RM
+by wz, OM and LM by vy), so "round the pillar on the left" and "on the right" each get
+their own target and probability instead of one cost-weighted mean between them.
 """
 
 from __future__ import annotations
@@ -45,7 +50,7 @@ class Labels:
     soft targets ``means`` (N, 4, 3) and mode probabilities ``probs`` (N, 4)."""
 
     hard: np.ndarray
-    probs: np.ndarray | None = None
+    probs: np.ndarray | None = None  # (N, heads): 4, or 8 for a signed head
     means: np.ndarray | None = None
 
 
@@ -92,20 +97,20 @@ def state_context(o: np.ndarray, robot, task):
 
 
 def label_chunk(job: tuple) -> Labels:
-    """Labels of one chunk: ``job`` = (states (N, >=44), margin, temperature or None)."""
+    """Labels of one chunk: ``job`` = (states (N, >=44), margin, temperature or None, heads)."""
     from services.fuzzy.controller import ModeSelector
-    from services.policy.networks import MODE_MASKS
+    from services.policy.networks import head_masks, head_of
     from services.sim.observation import TaskConfig
 
-    obs, margin, temperature = job
+    obs, margin, temperature, heads = job
     _layout(obs.shape[1])
     view = expert(margin)
     robot = view.robot
     selector, task = ModeSelector(robot), TaskConfig()
     n = len(obs)
     hard = np.empty((n, 3), np.float32)
-    probs = np.zeros((n, 4), np.float32) if temperature is not None else None
-    means = np.zeros((n, 4, 3), np.float32) if temperature is not None else None
+    probs = np.zeros((n, heads), np.float32) if temperature is not None else None
+    means = np.zeros((n, heads, 3), np.float32) if temperature is not None else None
     for i, o in enumerate(obs):
         view.reset()
         hard[i] = np.asarray(view.act(state_context(o, robot, task))) / robot.limits
@@ -113,40 +118,43 @@ def label_chunk(job: tuple) -> Labels:
             continue
         last = view.inner.last
         if not last["admissible"].any():  # nothing admissible: DWA backs out with its hard label
-            k = int(selector.select_batch((hard[i] * robot.limits)[None])[0][0])
-            probs[i, k], means[i, k] = 1.0, hard[i] * MODE_MASKS[k]
+            twist = (hard[i] * robot.limits)[None]
+            k = int(head_of(twist, selector.select_batch(twist)[0], heads)[0])
+            probs[i, k], means[i, k] = 1.0, hard[i] * head_masks(heads)[k]
             continue
-        probs[i], means[i] = mode_targets(last, selector, robot.limits, temperature)[1:]
+        probs[i], means[i] = mode_targets(last, selector, robot.limits, temperature, heads)[1:]
     return Labels(hard, probs, means)
 
 
-def mode_targets(last: dict, selector, limits: np.ndarray, temperature: float
+def mode_targets(last: dict, selector, limits: np.ndarray, temperature: float, heads: int = 4
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per motion mode, from one DWA step's scored window (``DWA.last``): the best cost J*_k
-    (inf where mode k has no admissible sample), the probabilities p_k and the targets m*_k
-    over the limits (module docstring), masked to what mode k drives. Needs an admissible sample.
+    """Per head (motion mode, or mode and sign for ``heads`` = 8), from one DWA step's scored
+    window (``DWA.last``): the best cost J*_k (inf where head k has no admissible sample), the
+    probabilities p_k and the targets m*_k over the limits (module docstring), masked to what
+    head k's mode drives. Needs an admissible sample.
     """
-    from services.policy.networks import MODE_MASKS
+    from services.policy.networks import head_masks, head_of
 
     samples, cost, ok = last["samples"], last["cost"], last["admissible"]
-    modes = selector.select_batch(samples)[0]
-    best, means = np.full(4, np.inf), np.zeros((4, 3), np.float32)
-    for k in range(4):
-        mine = ok & (modes == k)
+    groups, masks = head_of(samples, selector.select_batch(samples)[0], heads), head_masks(heads)
+    best, means = np.full(heads, np.inf), np.zeros((heads, 3), np.float32)
+    for k in range(heads):
+        mine = ok & (groups == k)
         if mine.any():
             c = cost[mine]
             best[k] = c.min()
             w = np.exp(-(c - best[k]) / temperature)
             # masked to what mode k drives (the head's output there is 0): the selector's mode
             # of a driven twist is not always its own mode, (0.1, 0, -0.17) selects RM
-            means[k] = (w[:, None] * samples[mine]).sum(axis=0) / w.sum() / limits * MODE_MASKS[k]
+            means[k] = (w[:, None] * samples[mine]).sum(axis=0) / w.sum() / limits * masks[k]
     e = np.where(np.isfinite(best), np.exp(-(best - best.min()) / temperature), 0.0)
     return best, (e / e.sum()).astype(np.float32), means
 
 
 def relabel(obs: np.ndarray, margin: float | None = None, temperature: float | None = None, workers: int = 1,
-            progress: bool = False) -> Labels:
-    """Labels of every state (N, >=44) from the state-only expert, in ``workers`` processes."""
+            progress: bool = False, heads: int = 4) -> Labels:
+    """Labels of every state (N, >=44) from the state-only expert, in ``workers`` processes;
+    soft ones for a ``heads``-head actor (4: per mode, 8: per mode and sign)."""
     from tqdm import tqdm
 
     from services.policy.imitate import _pool
@@ -155,7 +163,7 @@ def relabel(obs: np.ndarray, margin: float | None = None, temperature: float | N
         raise ValueError(f"the soft labels' temperature must be finite and > 0, got {temperature}")
     obs = np.asarray(obs, dtype=np.float32)
     _layout(obs.shape[1])
-    jobs = [(obs[i:i + CHUNK], margin, temperature) for i in range(0, len(obs), CHUNK)]
+    jobs = [(obs[i:i + CHUNK], margin, temperature, heads) for i in range(0, len(obs), CHUNK)]
     parts: list[Labels] = []
     bar = tqdm(total=len(obs), desc="labelling", unit="state", disable=not progress, dynamic_ncols=True, leave=False)
     with _pool(workers) as run_map:
@@ -164,7 +172,8 @@ def relabel(obs: np.ndarray, margin: float | None = None, temperature: float | N
             bar.update(len(part.hard))
     bar.close()
     if not parts:
-        return Labels(np.zeros((0, 3), np.float32), *((np.zeros((0, 4), np.float32), np.zeros((0, 4, 3), np.float32))
+        return Labels(np.zeros((0, 3), np.float32), *((np.zeros((0, heads), np.float32),
+                                                       np.zeros((0, heads, 3), np.float32))
                                                      if temperature is not None else (None, None)))
     hard = np.concatenate([p.hard for p in parts])
     if temperature is None:

@@ -41,7 +41,7 @@ class SACConfig:
     buffer_size: int = 500_000  # replay capacity (preallocated)
     init_alpha: float = 0.2  # initial entropy temperature
     autotune: bool = True  # automatic entropy tuning
-    modes: int = 0  # the actor's motion-mode head (networks.Actor): 4, or 0 for the method's plain actor
+    modes: int = 0  # the actor's motion-mode head (networks.Actor): 4, 8 (signed), or 0 for the method's plain actor
     residual: int | None = None  # the actor's residual mean: the state index of the measured twist (networks.Actor)
     mode_hidden: int = 0  # width of the mode logits' own body (networks.Actor; 0: shared with the means)
 
