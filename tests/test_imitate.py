@@ -18,6 +18,29 @@ def test_dwa_routes_give_states_and_actions_in_range():
     assert 0.0 <= success <= 1.0
 
 
+def test_teb_can_be_the_expert_that_drives_and_labels(tmp_path, capsys):
+    """--expert teb: TEB drives the first route and labels the clone's states in DAgger;
+    the DWA-only options are refused with it."""
+    import json
+
+    from services.policy.imitate import main
+    from services.policy.networks import Policy
+
+    obs, act, _ = collect(ImitateConfig(expert="teb", dist_min=3.0, dist_max=4.0), 1, np.random.default_rng(3))
+    assert obs.shape[1] == OBS_DIM and act.shape == (len(obs), 3) and len(obs) > 20
+    assert np.all(np.abs(act) <= 1.0) and np.abs(act).max() > 0.1
+    out = tmp_path / "teb"
+    assert main(["--out", str(out), "--expert", "teb", "--episodes", "1", "--dagger", "1", "--dagger-episodes", "1",
+                 "--steps", "20"]) == 0
+    assert Policy.load(out).meta["expert"] == "teb" and "TEB" in Policy.load(out).meta["trained_by"]
+    rounds = json.loads((out / "imitate.json").read_text())["rounds"]
+    assert [r["driver"] for r in rounds] == ["teb", "clone"]
+    for extra in (["--expert-view", "sectors"], ["--expert-margin", "0.2"]):
+        with pytest.raises(SystemExit) as exc:
+            main(["--out", str(tmp_path / "no"), "--expert", "teb", *extra])
+        assert exc.value.code == 2 and "need --expert dwa" in capsys.readouterr().err
+
+
 def test_the_clone_fits_dwa_far_better_than_an_untrained_actor():
     obs, act, _ = collect(ImitateConfig(), 3, np.random.default_rng(4))
     torch.manual_seed(0)

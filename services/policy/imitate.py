@@ -23,7 +23,9 @@ of what it steers with (8 heads, :data:`services.policy.networks.HEAD_SIGN`), so
 round the pillar" and "right round it" do not average to "into it" either.
 DAgger rounds (``--dagger``) then let the cloned policy drive, label the states it
 visits with DWA's action for them, and refit on everything, which fixes the drift of a
-pure clone into states the expert never visits.
+pure clone into states the expert never visits. ``--expert teb`` learns from TEB instead:
+the twist it sends is the one that best tracks its optimised band, a continuous optimum
+rather than DWA's argmin over a sampled window.
 
 With the state-only expert (``--expert-view sectors``, whose label is a function of the
 48-value state) the last fit can also learn from states nobody drove: ``--augment K``
@@ -48,6 +50,7 @@ import numpy as np
 from services.planner.follower import LOOKAHEAD
 
 TRAIN_NOTE = "random procedural layouts only (S1, S2, S3 are held out for evaluation)"
+EXPERTS = ("dwa", "teb")  # the local planners a clone can learn from
 
 
 @dataclass(frozen=True)
@@ -72,6 +75,7 @@ class ImitateConfig:
     structure: float = 0.0  # share of route floors with an industrial structure (`swervenav train --structure`)
     expert_margin: float | None = None  # [m] the DWA expert's safety margin (None: dwa.yaml's 0.1)
     expert_view: str = "points"  # the DWA expert plans on the LiDAR points, or on the state's 36 sectors only
+    expert: str = "dwa"  # the local planner that drives the first routes and labels every state: dwa or teb
     mode_head: bool = False  # the actor commits to one motion mode (networks.Actor's mode head)
     signed_head: bool = False  # ... and to one side of it: 8 heads, mode x sign (implies mode_head)
     mode_hidden: int = 0  # width of the mode logits' own 2-layer body (0: they share the means' body)
@@ -118,7 +122,7 @@ def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=
 
     obs, act, ok, done = [], [], 0, 0
     policy = None if policy is None else str(policy)
-    bar = tqdm(total=episodes, desc="clone drives" if policy else "DWA drives", unit="route", disable=not progress,
+    bar = tqdm(total=episodes, desc="clone drives" if policy else f"{cfg.expert.upper()} drives", unit="route", disable=not progress,
                dynamic_ncols=True, leave=False)
     with _pool(cfg.workers) as run_map:
         while done < episodes:
@@ -159,12 +163,12 @@ def _route(job: tuple) -> tuple[list, list, bool] | None:
     record: list = []
     try:
         if policy is None:
-            trial = run_trial(scn, 0, "dwa", ecfg, seed=int(rng.integers(2**31)), robot=robot, record=record,
+            trial = run_trial(scn, 0, cfg.expert, ecfg, seed=int(rng.integers(2**31)), robot=robot, record=record,
                               state=cfg.state())
             pairs = record
         else:  # the clone drives; DWA says what it would have done in each visited state
             trial = run_trial(scn, 0, "proposed", _with_policy(ecfg, policy), seed=int(rng.integers(2**31)),
-                              robot=robot, record=record, label=make_method("dwa", robot, ecfg)[0],
+                              robot=robot, record=record, label=make_method(cfg.expert, robot, ecfg)[0],
                               state=cfg.state())
             pairs = [(o, lab) for o, _, lab in record]
     except PlanningError:
@@ -325,15 +329,15 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True, save_data: bool = 
         _say(progress, f"data: {len(obs)} samples from {cfg.data}")
     else:
         obs, act, sr = collect(cfg, cfg.episodes, rng, progress=progress)
-        log.append({"round": 0, "driver": "dwa", "episodes": cfg.episodes, "samples": len(obs), "success": sr})
-        _say(progress, f"DWA: {cfg.episodes} routes, {len(obs)} samples, success {100 * sr:.0f} %")
+        log.append({"round": 0, "driver": cfg.expert, "episodes": cfg.episodes, "samples": len(obs), "success": sr})
+        _say(progress, f"{cfg.expert.upper()}: {cfg.episodes} routes, {len(obs)} samples, success {100 * sr:.0f} %")
     actor = Actor(n_obs, 3, cfg.hidden, modes=cfg.heads, residual=OBS_DIM if cfg.residual else None,
                   mode_hidden=cfg.mode_hidden)
     meta = {"obs_dim": n_obs, "act_dim": 3, "hidden": cfg.hidden, **actor.shape_meta(), "action_mode": "hierarchical",
             "velocity_in_state": cfg.velocity_in_state, "steer_in_state": cfg.steer_in_state,
             "shield": cfg.shield, "min_dwell": cfg.min_dwell, "expert_margin": cfg.expert_margin,
-            "expert_view": cfg.expert_view,
-            "trained_by": "behaviour cloning of DWA + DAgger (services/policy/imitate.py)"}
+            "expert_view": cfg.expert_view, "expert": cfg.expert,
+            "trained_by": f"behaviour cloning of {cfg.expert.upper()} + DAgger (services/policy/imitate.py)"}
     loss = math.nan
     if cfg.dagger or not cfg.relabels:  # with neither DAgger nor the plain data to fit, the last fit is all
         loss = fit(actor, obs, act, cfg, gen)
@@ -470,6 +474,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=d.workers, help="processes that drive routes (1: routes from one random stream; any N > 1: the same data as each other)")
     p.add_argument("--expert-margin", type=float, default=None, metavar="M",
                    help="[m] the DWA expert's least footprint clearance (default: dwa.yaml's, 0.1)")
+    p.add_argument("--expert", choices=EXPERTS, default=d.expert,
+                   help="the local planner that drives the first routes and labels every state (default dwa; "
+                        "teb: its band's tracked twist, a continuous optimum instead of DWA's argmin over samples)")
     p.add_argument("--expert-view", choices=("points", "sectors"), default=d.expert_view,
                    help="the DWA expert plans on the LiDAR points (default) or only on the state's 36 sector "
                         "clearances, so that its labels are a function of the state (services.planner.local.SectorView)")
@@ -505,6 +512,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="gradient steps of the last fit on the relabelled data (default: --steps)")
     a = p.parse_args(argv)
     a.mode_head = a.mode_head or a.signed_head
+    if a.expert != "dwa" and (a.expert_view != "points" or a.expert_margin is not None):
+        p.error("--expert-view and --expert-margin shape the DWA expert: they need --expert dwa")
     if a.augment < 0:
         p.error(f"--augment must be >= 0, got {a.augment}")
     if a.soft is not None and not (np.isfinite(a.soft) and a.soft > 0):
@@ -539,7 +548,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = ImitateConfig(episodes=a.episodes, dagger=a.dagger, dagger_episodes=a.dagger_episodes, steps=a.steps,
                         seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state,
                         shield=a.shield, min_dwell=a.min_dwell, structure=a.structure,
-                        expert_margin=a.expert_margin, expert_view=a.expert_view, workers=a.workers, mode_head=a.mode_head,
+                        expert_margin=a.expert_margin, expert_view=a.expert_view, expert=a.expert, workers=a.workers, mode_head=a.mode_head,
                         signed_head=a.signed_head,
                         residual=a.residual, mode_hidden=a.mode_hidden,
                         select=a.select, val_routes=a.val_routes, select_steps=a.select_steps,
