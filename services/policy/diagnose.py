@@ -68,7 +68,7 @@ class SplitDriver(PolicyPlanner):
         return np.tanh(means[0].numpy()), int(logits[0].argmax())
 
     def act(self, ctx: LocalContext) -> np.ndarray:
-        from services.policy.relabel import mode_targets
+        from services.policy.relabel import mode_targets, twist_heads
 
         if self.driver == "policy":
             return self.policy.act(ctx.obs)
@@ -76,20 +76,16 @@ class SplitDriver(PolicyPlanner):
         hard = np.asarray(self.expert.act(ctx), dtype=float) / limits  # fills the expert's DWA.last
         if self.driver == "expert":
             return hard
-        from services.policy.networks import head_of
-
         n_heads = self.policy.actor.modes
         twists, k_policy = self.heads(ctx.obs)
         if self.driver == "expert-mode":
-            twist = (hard * limits)[None]
-            return twists[int(head_of(twist, self.selector.select_batch(twist)[0], n_heads)[0])]
+            return twists[int(twist_heads(self.selector, (hard * limits)[None], n_heads)[0])]
         last = self.expert.inner.last
         ok = last["admissible"]
         if not ok.any():
             return hard
         if self.driver == "clone-mode-best":
-            samples = last["samples"]
-            mine = ok & (head_of(samples, self.selector.select_batch(samples)[0], n_heads) == k_policy)
+            mine = ok & (twist_heads(self.selector, last["samples"], n_heads) == k_policy)
             if not mine.any():
                 return hard
             return last["samples"][int(np.argmin(np.where(mine, last["cost"], np.inf)))] / limits

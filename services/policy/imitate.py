@@ -122,8 +122,8 @@ def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=
 
     obs, act, ok, done = [], [], 0, 0
     policy = None if policy is None else str(policy)
-    bar = tqdm(total=episodes, desc="clone drives" if policy else f"{cfg.expert.upper()} drives", unit="route", disable=not progress,
-               dynamic_ncols=True, leave=False)
+    bar = tqdm(total=episodes, desc="clone drives" if policy else f"{cfg.expert.upper()} drives", unit="route",
+               disable=not progress, dynamic_ncols=True, leave=False)
     with _pool(cfg.workers) as run_map:
         while done < episodes:
             if cfg.workers <= 1:
@@ -219,11 +219,10 @@ def label_modes(act: np.ndarray, heads: int = 4) -> np.ndarray:
     for it, or for a signed (8) head that mode and the sign of its steering component."""
     from services.common.robot import default_robot
     from services.fuzzy.controller import ModeSelector
-    from services.policy.networks import head_of
+    from services.policy.relabel import twist_heads
 
     robot = default_robot()
-    twist = np.asarray(act, dtype=float) * robot.limits
-    return head_of(twist, ModeSelector(robot).select_batch(twist)[0], heads)
+    return twist_heads(ModeSelector(robot), np.asarray(act, dtype=float) * robot.limits, heads)
 
 
 def bc_loss(actor, o, a, k=None, w_mode: float = 0.1):
@@ -403,10 +402,10 @@ def expand(cfg: ImitateConfig, obs: np.ndarray, act: np.ndarray, rng: np.random.
 
     copies = [perturb(obs, rng) for _ in range(cfg.augment)]
     if cfg.soft is None:  # only the copies need labels: the recorded ones are the expert's already
-        labels = relabel(np.concatenate(copies), cfg.expert_margin, None, cfg.workers, progress, cfg.heads or 4)
+        labels = relabel(np.concatenate(copies), cfg.expert_margin, None, cfg.workers, progress)
         return np.concatenate([obs, *copies]), np.concatenate([act, labels.hard]), None
     every = np.concatenate([obs, *copies])
-    labels = relabel(every, cfg.expert_margin, cfg.soft, cfg.workers, progress, cfg.heads or 4)
+    labels = relabel(every, cfg.expert_margin, cfg.soft, cfg.workers, progress, cfg.heads)  # soft: a mode head
     return every, labels.hard, (labels.probs, labels.means)
 
 
@@ -548,8 +547,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = ImitateConfig(episodes=a.episodes, dagger=a.dagger, dagger_episodes=a.dagger_episodes, steps=a.steps,
                         seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state,
                         shield=a.shield, min_dwell=a.min_dwell, structure=a.structure,
-                        expert_margin=a.expert_margin, expert_view=a.expert_view, expert=a.expert, workers=a.workers, mode_head=a.mode_head,
-                        signed_head=a.signed_head,
+                        expert_margin=a.expert_margin, expert_view=a.expert_view, expert=a.expert,
+                        workers=a.workers, mode_head=a.mode_head, signed_head=a.signed_head,
                         residual=a.residual, mode_hidden=a.mode_hidden,
                         select=a.select, val_routes=a.val_routes, select_steps=a.select_steps,
                         select_anneal=a.select_anneal, augment=a.augment, soft=a.soft, final_steps=a.final_steps,

@@ -96,10 +96,19 @@ def state_context(o: np.ndarray, robot, task):
                         np.zeros((0, 2)), o, task.dt)
 
 
+def twist_heads(selector, twists: np.ndarray, heads: int = 4) -> np.ndarray:
+    """(N,) head of each twist (N, 3) [m/s, rad/s]: the fuzzy selector's mode, split by side
+    for a signed (8) head (:func:`services.policy.networks.head_of`)."""
+    from services.policy.networks import head_of
+
+    twists = np.asarray(twists, dtype=float)
+    return head_of(twists, selector.select_batch(twists)[0], heads)
+
+
 def label_chunk(job: tuple) -> Labels:
     """Labels of one chunk: ``job`` = (states (N, >=44), margin, temperature or None, heads)."""
     from services.fuzzy.controller import ModeSelector
-    from services.policy.networks import head_masks, head_of
+    from services.policy.networks import head_masks
     from services.sim.observation import TaskConfig
 
     obs, margin, temperature, heads = job
@@ -118,8 +127,7 @@ def label_chunk(job: tuple) -> Labels:
             continue
         last = view.inner.last
         if not last["admissible"].any():  # nothing admissible: DWA backs out with its hard label
-            twist = (hard[i] * robot.limits)[None]
-            k = int(head_of(twist, selector.select_batch(twist)[0], heads)[0])
+            k = int(twist_heads(selector, (hard[i] * robot.limits)[None], heads)[0])
             probs[i, k], means[i, k] = 1.0, hard[i] * head_masks(heads)[k]
             continue
         probs[i], means[i] = mode_targets(last, selector, robot.limits, temperature, heads)[1:]
@@ -133,10 +141,10 @@ def mode_targets(last: dict, selector, limits: np.ndarray, temperature: float, h
     probabilities p_k and the targets m*_k over the limits (module docstring), masked to what
     head k's mode drives. Needs an admissible sample.
     """
-    from services.policy.networks import head_masks, head_of
+    from services.policy.networks import head_masks
 
     samples, cost, ok = last["samples"], last["cost"], last["admissible"]
-    groups, masks = head_of(samples, selector.select_batch(samples)[0], heads), head_masks(heads)
+    groups, masks = twist_heads(selector, samples, heads), head_masks(heads)
     best, means = np.full(heads, np.inf), np.zeros((heads, 3), np.float32)
     for k in range(heads):
         mine = ok & (groups == k)
