@@ -166,7 +166,7 @@ def _route(job: tuple) -> tuple[list, list, bool] | None:
             trial = run_trial(scn, 0, cfg.expert, ecfg, seed=int(rng.integers(2**31)), robot=robot, record=record,
                               state=cfg.state())
             pairs = record
-        else:  # the clone drives; DWA says what it would have done in each visited state
+        else:  # the clone drives; the expert says what it would have done in each visited state
             trial = run_trial(scn, 0, "proposed", _with_policy(ecfg, policy), seed=int(rng.integers(2**31)),
                               robot=robot, record=record, label=make_method(cfg.expert, robot, ecfg)[0],
                               state=cfg.state())
