@@ -41,6 +41,27 @@ def test_teb_can_be_the_expert_that_drives_and_labels(tmp_path, capsys):
         assert exc.value.code == 2 and "need --expert dwa" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("bad, message", [
+    ({"expert": "rrt"}, "--expert must be one of dwa, teb"),
+    ({"expert_view": "grid"}, "--expert-view must be points or sectors"),
+    ({"expert": "teb", "expert_margin": 0.2}, "need --expert dwa"),
+    ({"soft": 0.03, "expert_view": "sectors", "velocity_in_state": True}, "needs --mode-head"),
+    ({"soft": 0.03, "mode_head": True}, "need the state-only expert"),
+    ({"workers": 0}, "--workers must be >= 1"),
+    ({"expert_margin": float("nan")}, "--expert-margin must be a finite value"),
+])
+def test_a_config_built_in_code_is_checked_like_the_cli(bad, message):
+    """ImitateConfig refuses what the CLI refuses, so code that builds one directly cannot
+    start a run that fails an hour in (an unknown expert used to fail in make_method)."""
+    from dataclasses import replace
+
+    with pytest.raises(ValueError, match=message):
+        ImitateConfig(**bad)
+    with pytest.raises(ValueError, match=message):  # replace() runs the same checks
+        replace(ImitateConfig(), **bad)
+    assert ImitateConfig(signed_head=True, soft=0.03, expert_view="sectors", velocity_in_state=True).heads == 8
+
+
 def test_the_clone_fits_dwa_far_better_than_an_untrained_actor():
     obs, act, _ = collect(ImitateConfig(), 3, np.random.default_rng(4))
     torch.manual_seed(0)

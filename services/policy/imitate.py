@@ -92,6 +92,44 @@ class ImitateConfig:
     final_steps: int | None = None  # gradient steps of the last fit(s) on the relabelled data (None: ``steps``)
     data: str | None = None  # a saved data.npz to start from instead of DWA's routes (``--from-data``)
 
+    def __post_init__(self) -> None:
+        """Refuse an inconsistent config by name, from the CLI or from code (a ValueError)."""
+        if self.expert not in EXPERTS:
+            raise ValueError(f"--expert must be one of {', '.join(EXPERTS)}, got {self.expert!r}")
+        if self.expert_view not in ("points", "sectors"):
+            raise ValueError(f"--expert-view must be points or sectors, got {self.expert_view!r}")
+        if self.expert != "dwa" and (self.expert_view != "points" or self.expert_margin is not None):
+            raise ValueError("--expert-view and --expert-margin shape the DWA expert: they need --expert dwa")
+        if self.augment < 0:
+            raise ValueError(f"--augment must be >= 0, got {self.augment}")
+        if self.soft is not None and not (np.isfinite(self.soft) and self.soft > 0):
+            raise ValueError(f"--soft must be a finite temperature > 0, got {self.soft}")
+        if self.relabels and not (self.expert_view == "sectors" and self.velocity_in_state):
+            raise ValueError("--augment and --soft label states offline: they need the state-only expert "
+                             "(--expert-view sectors) and the twist in the state (--velocity-in-state)")
+        if self.mode_hidden < 0 or (self.mode_hidden and not self.heads):
+            raise ValueError("--mode-hidden H (>= 0) gives the mode logits their own body: it needs --mode-head")
+        if self.residual and not self.velocity_in_state:
+            raise ValueError("--residual starts from the measured twist in the state: it needs --velocity-in-state")
+        if self.soft is not None and not self.heads:
+            raise ValueError("--soft gives a target per motion mode: it needs --mode-head")
+        if self.final_steps is not None and (self.final_steps < 1 or not self.relabels):
+            raise ValueError("--final-steps sets the length of the relabelled last fit: >= 1, with --augment or --soft")
+        if self.expert_margin is not None and not (self.expert_margin >= 0 and np.isfinite(self.expert_margin)):
+            raise ValueError(f"--expert-margin must be a finite value >= 0, got {self.expert_margin}")
+        if self.select_steps is not None and self.select_steps < 1:
+            raise ValueError(f"--select-steps must be >= 1, got {self.select_steps}")
+        if (self.select_steps is not None or self.select_anneal) and self.select < 2:
+            raise ValueError("--select-steps and --select-anneal shape the fresh fits of --select K: K must be >= 2")
+        if self.select < 1 or self.val_routes < 1:
+            raise ValueError(f"--select and --val-routes must be >= 1, got {self.select} and {self.val_routes}")
+        if self.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
+        if self.min_dwell is not None and not self.min_dwell >= 0:
+            raise ValueError(f"--min-dwell must be >= 0, got {self.min_dwell}")
+        if not 0.0 <= self.structure <= 1.0:
+            raise ValueError(f"--structure must be a share in [0, 1], got {self.structure}")
+
     @property
     def heads(self) -> int:
         """The actor's mode heads: 0 (plain), 4 (per mode) or 8 (per mode and sign)."""
@@ -510,49 +548,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--final-steps", type=int, default=None, metavar="N",
                    help="gradient steps of the last fit on the relabelled data (default: --steps)")
     a = p.parse_args(argv)
-    a.mode_head = a.mode_head or a.signed_head
-    if a.expert != "dwa" and (a.expert_view != "points" or a.expert_margin is not None):
-        p.error("--expert-view and --expert-margin shape the DWA expert: they need --expert dwa")
-    if a.augment < 0:
-        p.error(f"--augment must be >= 0, got {a.augment}")
-    if a.soft is not None and not (np.isfinite(a.soft) and a.soft > 0):
-        p.error(f"--soft must be a finite temperature > 0, got {a.soft}")
-    if (a.augment or a.soft is not None) and not (a.expert_view == "sectors" and a.velocity_in_state):
-        p.error("--augment and --soft label states offline: they need the state-only expert "
-                "(--expert-view sectors) and the twist in the state (--velocity-in-state)")
-    if a.mode_hidden < 0 or (a.mode_hidden and not a.mode_head):
-        p.error("--mode-hidden H (>= 0) gives the mode logits their own body: it needs --mode-head")
-    if a.residual and not a.velocity_in_state:
-        p.error("--residual starts from the measured twist in the state: it needs --velocity-in-state")
-    if a.soft is not None and not a.mode_head:
-        p.error("--soft gives a target per motion mode: it needs --mode-head")
-    if a.final_steps is not None and (a.final_steps < 1 or not (a.augment or a.soft is not None)):
-        p.error("--final-steps sets the length of the relabelled last fit: >= 1, with --augment or --soft")
     if a.from_data is not None and not Path(a.from_data).is_file():
         p.error(f"--from-data: no such file {a.from_data}")
-    if a.expert_margin is not None and not (a.expert_margin >= 0 and np.isfinite(a.expert_margin)):
-        p.error(f"--expert-margin must be a finite value >= 0, got {a.expert_margin}")
-    if a.select_steps is not None and a.select_steps < 1:
-        p.error(f"--select-steps must be >= 1, got {a.select_steps}")
-    if (a.select_steps is not None or a.select_anneal) and a.select < 2:
-        p.error("--select-steps and --select-anneal shape the fresh fits of --select K: K must be >= 2")
-    if a.select < 1 or a.val_routes < 1:
-        p.error(f"--select and --val-routes must be >= 1, got {a.select} and {a.val_routes}")
-    if a.workers < 1:
-        p.error(f"--workers must be >= 1, got {a.workers}")
-    if a.min_dwell is not None and not a.min_dwell >= 0:
-        p.error(f"--min-dwell must be >= 0, got {a.min_dwell}")
-    if not 0.0 <= a.structure <= 1.0:
-        p.error(f"--structure must be a share in [0, 1], got {a.structure}")
-    cfg = ImitateConfig(episodes=a.episodes, dagger=a.dagger, dagger_episodes=a.dagger_episodes, steps=a.steps,
-                        seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state,
-                        shield=a.shield, min_dwell=a.min_dwell, structure=a.structure,
-                        expert_margin=a.expert_margin, expert_view=a.expert_view, expert=a.expert,
-                        workers=a.workers, mode_head=a.mode_head, signed_head=a.signed_head,
-                        residual=a.residual, mode_hidden=a.mode_hidden,
-                        select=a.select, val_routes=a.val_routes, select_steps=a.select_steps,
-                        select_anneal=a.select_anneal, augment=a.augment, soft=a.soft, final_steps=a.final_steps,
-                        data=a.from_data)
+    try:  # the config checks every option together; its messages name the flags
+        cfg = ImitateConfig(episodes=a.episodes, dagger=a.dagger, dagger_episodes=a.dagger_episodes, steps=a.steps,
+                            seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state,
+                            shield=a.shield, min_dwell=a.min_dwell, structure=a.structure,
+                            expert_margin=a.expert_margin, expert_view=a.expert_view, expert=a.expert,
+                            workers=a.workers, mode_head=a.mode_head or a.signed_head, signed_head=a.signed_head,
+                            residual=a.residual, mode_hidden=a.mode_hidden,
+                            select=a.select, val_routes=a.val_routes, select_steps=a.select_steps,
+                            select_anneal=a.select_anneal, augment=a.augment, soft=a.soft, final_steps=a.final_steps,
+                            data=a.from_data)
+    except ValueError as exc:
+        p.error(str(exc))
     try:
         run(cfg, Path(a.out), save_data=a.save_data)
     except ValueError as exc:  # a bad --from-data file
