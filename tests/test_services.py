@@ -247,6 +247,43 @@ def test_planner_cancel_stale_odometry_and_replanning(planner):
     assert prog.state == "idle" and prog.detail == "cancelled"
 
 
+def test_a_service_shell_keeps_one_token_per_robot_through_resets():
+    """FleetService on a real loopback bus: the planner's tokens follow a reset to 3 robots
+    and back to 1, each robot's status answers on its own key, and a stop takes them all."""
+    import threading
+
+    from services.common.bus import open_router, open_session
+    from services.planner.service import PlannerService
+
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    router = open_router(endpoint)
+    stop = threading.Event()
+    try:
+        client = open_session(mode="client", connect=(endpoint,))
+        served = open_session(mode="client", connect=(endpoint,))
+        service = PlannerService(PlannerServiceConfig(), PlannerNode(PlannerServiceConfig(), ROBOT))
+        thread = threading.Thread(target=service.serve, args=(served, stop), daemon=True)
+        thread.start()
+        bus = Bus(client)
+        planners = lambda: {a for a in bus.alive() if a.startswith("planner/")}  # noqa: E731
+        wait_for(lambda: planners() == {"planner/0"}, 10.0, "the planner's one token")
+        bus.put(msgs.WORLD_RESET, Reset(1.0, "S2", 3, 1))
+        wait_for(lambda: planners() == {"planner/0", "planner/1", "planner/2"}, 10.0, "a token per robot")
+        status = bus.status("planner", "2")
+        assert status.params["robots"] == 3 and status.params["scenario"] == "S2" and status.state == "running"
+        bus.put(msgs.WORLD_RESET, Reset(2.0, "S1", 1, 2))
+        wait_for(lambda: planners() == {"planner/0"}, 10.0, "robots 1 and 2's tokens undeclared")
+        stop.set()
+        thread.join(5.0)
+        assert not thread.is_alive() and service.state == "stopping"
+        wait_for(lambda: planners() == set(), 10.0, "no planner token after the stop")
+        client.close()
+        served.close()
+    finally:
+        stop.set()
+        router.close()
+
+
 def test_planner_drops_garbage(planner):
     for topic in ("goal", "cancel", "odom", "collision"):
         for payload in GARBAGE:

@@ -19,7 +19,8 @@ from typing import Any
 import zenoh
 
 from services.common.bus import BusConfigError
-from services.common.msgs import alive_key
+from services.common.inbox import Inbox
+from services.common.msgs import ServiceState, alive_key, encode, status_key
 from services.common.robot import ConfigError
 
 log = logging.getLogger(__name__)
@@ -107,3 +108,60 @@ def sync_tokens(session: zenoh.Session, tokens: dict[str, Any], service: str, ro
             tokens.pop(rid).undeclare()
     for rid in sorted(ids - set(tokens)):
         tokens[rid] = session.liveliness().declare_token(alive_key(service, rid))
+
+
+class FleetService:
+    """The bus shell around a node that serves every robot of a scenario (sim, planner, policy).
+
+    The node is the pure core (``handle``, ``status``, ``robot_ids``, ``reset_id``,
+    ``counters``); this holds its inbox, answers status queries with one reply per robot,
+    and keeps one liveliness token per robot, re-synced when a reset changes the robots.
+    A subclass declares its subscribers and runs its loop in ``serve``.
+    """
+
+    service: str  # the name in key expressions: sim, planner, policy
+
+    def __init__(self, node: Any, inbox_size: int, params: dict[str, bool | int | float | str]):
+        self.node = node
+        self.inbox: Inbox[tuple] = Inbox(inbox_size)
+        self.state: ServiceState = "starting"
+        self.params = params
+        self._tokens: dict[str, Any] = {}
+
+    def live_params(self) -> dict[str, bool | int | float | str]:
+        """The parameters a status reply reports now (the robots served can change on a reset)."""
+        return {**self.params, "robots": len(self.node.robot_ids())}
+
+    def on_query(self, query: zenoh.Query) -> None:
+        stamp, params = time.time(), self.live_params()
+        for rid in self.node.robot_ids():
+            k = status_key(rid, self.service)
+            if zenoh.KeyExpr(k).intersects(query.key_expr):
+                query.reply(k, encode(self.node.status(rid, stamp, self.state, params)))
+
+    def drain(self) -> None:
+        for item in self.inbox.drain():
+            self.node.handle(*item)
+
+    def sync_tokens(self, session: zenoh.Session) -> None:
+        """One liveliness token per robot served."""
+        sync_tokens(session, self._tokens, self.service, self.node.robot_ids())
+
+    def drain_and_sync(self, session: zenoh.Session) -> None:
+        """Hand the inbox to the node; a reset among its messages re-syncs the tokens."""
+        reset_before = self.node.reset_id
+        self.drain()
+        if self.node.reset_id != reset_before:
+            self.sync_tokens(session)
+
+    def start(self, session: zenoh.Session) -> None:
+        self.sync_tokens(session)
+        self.state = "running"
+
+    def stop(self) -> None:
+        """Undeclare the tokens (the launcher sees the robots go) and log the counters."""
+        self.state = "stopping"
+        for token in self._tokens.values():
+            token.undeclare()
+        self._tokens.clear()
+        log.info("%s stopped: %s", self.service, self.node.counters.snapshot())

@@ -57,7 +57,6 @@ import zenoh
 
 from services.common import msgs
 from services.common.args import non_negative, positive, robots
-from services.common.inbox import Inbox
 from services.common.bus import BusConfig, Publishers, add_bus_args, bus_from_args, open_session
 from services.common.msgs import (
     BadMessage,
@@ -76,9 +75,8 @@ from services.common.msgs import (
     Waypoint,
     encode,
     key,
-    status_key,
 )
-from services.common.process import FixedRate, service_main, sync_tokens
+from services.common.process import FixedRate, FleetService, service_main
 from services.common.robot import ConfigError, RobotConfig
 from services.planner.astar import GlobalPlanner, PlanningError
 from services.planner.dock import DockSettings
@@ -441,22 +439,20 @@ def config_from_args(args: argparse.Namespace) -> PlannerServiceConfig:
                                 args.robot, bus_from_args(args), args.dock_time)
 
 
-class PlannerService:
+class PlannerService(FleetService):
     """The node, its inbox and the bus handles of one running planner."""
+
+    service = SERVICE
 
     def __init__(self, config: PlannerServiceConfig, node: PlannerNode):
         self.config = config
-        self.node = node
-        self.inbox: Inbox[tuple[str, bytes, float]] = Inbox(INBOX_SIZE)
-        self.state: ServiceState = "starting"
-        self.params: dict[str, bool | int | float | str] = {
+        super().__init__(node, INBOX_SIZE, {
             "scenario": config.scenario, "robots": config.robots, "rate": float(config.rate),
             "rate_hz": float(config.rate_hz), "lookahead": float(config.lookahead),
             "goal_tol": float(config.goal_tol), "stuck_s": float(config.stuck_s), "dock_time": float(config.dock_time),
             "odom_timeout_ms": float(config.odom_timeout_ms), "resolution": float(config.resolution),
             "inflation": float(node.planner.inflation), "inbox_size": INBOX_SIZE,
-        }
-        self._tokens: dict[str, object] = {}
+        })
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         key_expr = str(sample.key_expr)
@@ -464,21 +460,8 @@ class PlannerService:
         if self.inbox.put(key_expr, (key_expr, sample.payload.to_bytes(), time.monotonic())):
             self.node.drops.drop("queue_full")
 
-    def on_query(self, query: zenoh.Query) -> None:
-        stamp = time.time()
-        params = {**self.params, "scenario": self.node.scenario_name, "robots": len(self.node.robot_ids())}
-        for rid in self.node.robot_ids():
-            k = status_key(rid, SERVICE)
-            if zenoh.KeyExpr(k).intersects(query.key_expr):
-                query.reply(k, encode(self.node.status(rid, stamp, self.state, params)))
-
-    def drain(self) -> None:
-        for key_expr, payload, received in self.inbox.drain():
-            self.node.handle(key_expr, payload, received)
-
-    def _sync_tokens(self, session: zenoh.Session) -> None:
-        """One liveliness token per robot served (after a reset changed them)."""
-        sync_tokens(session, self._tokens, SERVICE, self.node.robot_ids())
+    def live_params(self) -> dict[str, bool | int | float | str]:
+        return {**super().live_params(), "scenario": self.node.scenario_name}
 
     def serve(self, session: zenoh.Session, stop_event: threading.Event) -> None:
         handles: list[object] = [
@@ -488,28 +471,20 @@ class PlannerService:
         handles += [session.declare_subscriber(msgs.WORLD_OBSTACLES, self.on_sample),
                     session.declare_subscriber(msgs.WORLD_RESET, self.on_sample),
                     session.declare_queryable(msgs.any_status_key(SERVICE), self.on_query)]
-        self._sync_tokens(session)
-        self.state = "running"
+        self.start(session)
         log.info("planner: %s, robot(s) %s, %g Hz x%g", self.node.scenario_name,
                  ", ".join(self.node.robot_ids()), self.config.rate_hz, self.config.rate)
         pace = FixedRate(1.0 / (self.config.rate_hz * self.config.rate))  # [s wall]
         publishers = Publishers(session)
         try:
             while not stop_event.is_set():
-                reset_before = self.node.reset_id
-                self.drain()
-                if self.node.reset_id != reset_before:
-                    self._sync_tokens(session)
+                self.drain_and_sync(session)
                 for k, msg in self.node.tick(time.monotonic(), time.time()):
                     publishers.put(k, encode(msg))
                     self.node.counters.add(f"published.{msgs.parse_key(k)[1]}")
                 pace.sleep(stop_event)
         finally:
-            self.state = "stopping"
-            for token in self._tokens.values():
-                token.undeclare()
-            self._tokens.clear()
-            log.info("planner stopped: %s", self.node.counters.snapshot())
+            self.stop()
 
 
 def run(config: PlannerServiceConfig, stop_event: threading.Event) -> None:

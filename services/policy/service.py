@@ -62,7 +62,6 @@ import zenoh
 
 from services.common import msgs
 from services.common.args import positive, robots
-from services.common.inbox import Inbox
 from services.common.bus import BusConfig, Publishers, add_bus_args, bus_from_args, open_session
 from services.common.msgs import (
     BadMessage,
@@ -81,9 +80,8 @@ from services.common.msgs import (
     Waypoint,
     encode,
     key,
-    status_key,
 )
-from services.common.process import FixedRate, service_main, sync_tokens
+from services.common.process import FixedRate, FleetService, service_main
 from services.common.robot import ConfigError, RobotConfig
 from services.planner.dock import DockSettings, dock_clear, dock_twist
 from services.planner.local import LocalContext, make_local_planner, to_body, to_world
@@ -500,26 +498,24 @@ def config_from_args(args: argparse.Namespace) -> PolicyServiceConfig:
                                args.trigger, False if args.shield == "off" else args.shield)
 
 
-class PolicyService:
+class PolicyService(FleetService):
     """The node, its inbox and the bus handles of one running policy service."""
+
+    service = SERVICE
 
     def __init__(self, config: PolicyServiceConfig, node: PolicyNode):
         self.config = config
-        self.node = node
-        self.inbox: Inbox[tuple[str, bytes, float]] = Inbox(INBOX_SIZE)
         self.wake = threading.Event()  # scan trigger: a scan arrived
-        self.state: ServiceState = "starting"
-        self.params: dict[str, bool | int | float | str] = {
+        super().__init__(node, INBOX_SIZE, {
             "method": config.method, "robots": config.robots, "rate": float(config.rate),
             "trigger": config.trigger,
             "control_hz": float(config.control_hz), "deadline_ms": float(config.deadline_ms),
             "waypoint_timeout_ms": float(config.waypoint_timeout_ms), "robot": node.robot.name,
             "inbox_size": INBOX_SIZE,
-        }
+        })
         if config.method == "proposed":
             self.params["policy"] = str(config.policy)[: msgs.MAX_STR]
             self.params["shield"] = {False: "off", True: "on"}.get(config.shield, config.shield)
-        self._tokens: dict[str, object] = {}
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         key_expr = str(sample.key_expr)
@@ -529,22 +525,6 @@ class PolicyService:
         if key_expr.endswith("/scan"):
             self.wake.set()
 
-    def on_query(self, query: zenoh.Query) -> None:
-        stamp = time.time()
-        params = {**self.params, "robots": len(self.node.robot_ids())}
-        for rid in self.node.robot_ids():
-            k = status_key(rid, SERVICE)
-            if zenoh.KeyExpr(k).intersects(query.key_expr):
-                query.reply(k, encode(self.node.status(rid, stamp, self.state, params)))
-
-    def drain(self) -> None:
-        for key_expr, payload, received in self.inbox.drain():
-            self.node.handle(key_expr, payload, received)
-
-    def _sync_tokens(self, session: zenoh.Session) -> None:
-        """One liveliness token per robot served (after a reset changed them)."""
-        sync_tokens(session, self._tokens, SERVICE, self.node.robot_ids())
-
     def serve(self, session: zenoh.Session, stop_event: threading.Event) -> None:
         handles: list[object] = [
             session.declare_subscriber(msgs.any_robot_key(t), self.on_sample)
@@ -552,8 +532,7 @@ class PolicyService:
         ]
         handles += [session.declare_subscriber(msgs.WORLD_RESET, self.on_sample),
                     session.declare_queryable(msgs.any_status_key(SERVICE), self.on_query)]
-        self._sync_tokens(session)
-        self.state = "running"
+        self.start(session)
         log.info("policy: method %s, robot(s) %s, %g Hz x%g", self.config.method,
                  ", ".join(self.node.robot_ids()), self.config.control_hz, self.config.rate)
         period = 1.0 / (self.config.control_hz * self.config.rate)  # [s wall]
@@ -565,10 +544,7 @@ class PolicyService:
                 if by_scan:  # cleared before the drain: a scan arriving during it wakes the next wait
                     self.wake.wait(period)
                     self.wake.clear()
-                reset_before = self.node.reset_id
-                self.drain()
-                if self.node.reset_id != reset_before:
-                    self._sync_tokens(session)
+                self.drain_and_sync(session)
                 only = self.node.pending() if by_scan else None
                 if only == []:
                     continue
@@ -578,11 +554,7 @@ class PolicyService:
                 if not by_scan:
                     pace.sleep(stop_event)
         finally:
-            self.state = "stopping"
-            for token in self._tokens.values():
-                token.undeclare()
-            self._tokens.clear()
-            log.info("policy stopped: %s", self.node.counters.snapshot())
+            self.stop()
 
 
 def run(config: PolicyServiceConfig, stop_event: threading.Event) -> None:

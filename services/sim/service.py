@@ -61,7 +61,6 @@ import zenoh
 
 from services.common import msgs
 from services.common.args import integer, positive
-from services.common.inbox import Inbox
 from services.common.bus import BusConfig, Publishers, add_bus_args, bus_from_args, open_session
 from services.common.latency import LatencyWindow
 from services.common.kinematics import wrap_angle
@@ -84,9 +83,8 @@ from services.common.msgs import (
     WheelState,
     encode,
     key,
-    status_key,
 )
-from services.common.process import FixedRate, service_main, sync_tokens
+from services.common.process import FixedRate, FleetService, service_main
 from services.common.robot import ConfigError, RobotConfig
 from services.sim.lidar import LidarConfig, beams_body, normalise, reduce_scan
 from services.sim.scenario import Scenario, load_scenario
@@ -455,22 +453,20 @@ def config_from_args(args: argparse.Namespace) -> SimServiceConfig:
                             args.robot, bus_from_args(args))
 
 
-class SimService:
+class SimService(FleetService):
     """The node, its inbox and the bus handles of one running sim."""
+
+    service = SERVICE
 
     def __init__(self, config: SimServiceConfig, node: SimNode):
         self.config = config
-        self.node = node
-        self.inbox: Inbox[tuple[str, bytes, float, float]] = Inbox(INBOX_SIZE)
         self.wake = threading.Event()  # lockstep: a command arrived
-        self.state: ServiceState = "starting"
-        self.params: dict[str, bool | int | float | str] = {
+        super().__init__(node, INBOX_SIZE, {
             "scenario": config.scenario, "robots": config.robots, "rate": float(config.rate),
             "lockstep": config.lockstep, "dt": float(config.dt), "scan_every": config.scan_every,
             "deadline_ms": float(config.deadline_ms), "physics_hz": float(config.physics_hz),
             "robot": node.robot.name, "inbox_size": INBOX_SIZE,
-        }
-        self._tokens: dict[str, object] = {}
+        })
         self._publishers: Publishers | None = None  # declared in serve()
 
     # ---- Zenoh callbacks (Zenoh's threads: copy and return) ---------------------------
@@ -481,23 +477,10 @@ class SimService:
             self.node.drops.drop("queue_full")
         self.wake.set()
 
-    def on_query(self, query: zenoh.Query) -> None:
-        stamp = time.time()
-        params = {**self.params, "scenario": self.node.scenario_name, "robots": len(self.node.robot_ids())}
-        for rid in self.node.robot_ids():
-            k = status_key(rid, SERVICE)
-            if zenoh.KeyExpr(k).intersects(query.key_expr):
-                query.reply(k, encode(self.node.status(rid, stamp, self.state, params)))
+    def live_params(self) -> dict[str, bool | int | float | str]:
+        return {**super().live_params(), "scenario": self.node.scenario_name}
 
     # ---- loop ------------------------------------------------------------------------
-    def drain(self) -> None:
-        for key_expr, payload, received, wall in self.inbox.drain():
-            self.node.handle(key_expr, payload, received, wall)
-
-    def _sync_tokens(self, session: zenoh.Session) -> None:
-        """One liveliness token per robot served (after a reset changed them)."""
-        sync_tokens(session, self._tokens, SERVICE, self.node.robot_ids())
-
     def publish(self, session: zenoh.Session, out: list[tuple[str, Message]]) -> None:
         if self._publishers is None:
             self._publishers = Publishers(session)
@@ -511,17 +494,13 @@ class SimService:
             session.declare_subscriber(msgs.WORLD_RESET, self.on_sample),
             session.declare_queryable(msgs.any_status_key(SERVICE), self.on_query),
         ]
-        self._sync_tokens(session)
-        self.state = "running"
+        self.start(session)
         log.info("sim: %s, robot(s) %s, %s", self.node.scenario_name, ", ".join(self.node.robot_ids()),
                  "lockstep" if self.config.lockstep else f"rate x{self.config.rate:g}")
         pace = FixedRate(self.config.dt / self.config.rate)  # [s wall]
         try:
             while not stop_event.is_set():
-                reset_before = self.node.reset_id
-                self.drain()
-                if self.node.reset_id != reset_before:
-                    self._sync_tokens(session)
+                self.drain_and_sync(session)
                 now = time.monotonic()
                 if self.config.lockstep:
                     if self.node.due(now):
@@ -533,11 +512,7 @@ class SimService:
                 if pace.sleep(stop_event):
                     self.node.counters.add("overruns")
         finally:
-            self.state = "stopping"
-            for token in self._tokens.values():
-                token.undeclare()
-            self._tokens.clear()
-            log.info("sim stopped: %s", self.node.counters.snapshot())
+            self.stop()
 
 
 def run(config: SimServiceConfig, stop_event: threading.Event) -> None:
