@@ -375,9 +375,11 @@ def test_openapi_fuzz_without_the_token_changes_nothing(client, stack):
         return ([(r.status_code, r.json().get("operator")) for r in robots],
                 client.get("/health").json()["scenario"])
 
+    from dashboard.control import CONTROL_REPEAT, ESTOP_REPEAT
+
     before = state()
     rec.clear()
-    time.sleep(1.0)
+    time.sleep(2.5 * max(CONTROL_REPEAT, ESTOP_REPEAT))  # a window of one repeat period can miss a late repeat
     baseline = published()  # the repeats of whatever is held now
     rec.clear()
     calls = _schemathesis_calls(stack[0], {}, examples=5)
