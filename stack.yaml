@@ -16,6 +16,9 @@
 #              ^                     ^                   ^                     |
 #              +-- odom, collision --+-- scan, points, --+---- wheel_state ----+
 #                                        imu, odom
+#
+# estop (dashboard) reaches every service that can move a robot: sim (the drive
+# controller), fuzzy and policy each hold the latch and answer swervenav/<robot>/latch/<service>.
 version: 1
 
 router:
@@ -38,7 +41,7 @@ services:
     module: services.sim
     args: [--scenario, "{scenario}", --robots, "{robots}", --task, "{task}", --rate, "{rate}"]
     publishes: [odom, imu, wheel_state, scan, points, collision, obstacles]
-    subscribes: [wheel_cmd, reset]
+    subscribes: [wheel_cmd, estop, reset]
 
   fuzzy:
     module: services.fuzzy
@@ -57,7 +60,7 @@ services:
     module: services.policy
     args: [--method, "{method}", --policy, "{policy}", --robots, "{robots}", --rate, "{rate}", --shield, "{shield}"]
     publishes: [cmd_vel]
-    subscribes: [scan, points, imu, odom, waypoint, wheel_state, cancel, reset]
+    subscribes: [scan, points, imu, odom, waypoint, wheel_state, cancel, estop, reset]
 
   dashboard:
     module: dashboard

@@ -17,7 +17,22 @@ bars, a time plot of vx, vy, wz, speed and mode, teleop sliders (plus keys I/M
 forward/back, J/L left/right, U/O turn, K zero, space e-stop), an auto/teleop switch,
 the e-stop and its release, goal by clicking on the floor, scenario and robot
 selection with reset, and a status panel (services alive, message rates, drops,
-latency). GUI state is shared: every browser sees and drives the same fleet.
+latency). GUI state is shared: every browser sees the same fleet.
+
+SAFETY:
+
+- every browser signs in with a token (its own sign-in box, seen by it alone): the
+  operator token drives, the monitor token only watches (the roles of the bus's TLS
+  certificates; ``swervenav token show`` prints both). Without the operator role every
+  control but the e-stop is refused;
+- the E-STOP works for every browser, signed in or not: stopping is never refused;
+- DEAD-MAN: the sliders and keys set the teleop *target*; the robot drives only while
+  an operator holds the DRIVE button (viser sends the hold at :data:`HOLD_HZ`; each
+  refresh holds the command for :data:`HOLD_REFRESH` s), and what a browser set is
+  zeroed when it goes away;
+- the e-stop banner and label show the latch read on the bus (the sim's, the fuzzy's,
+  the policy's), not what this dashboard last sent;
+- the WebSocket accepts only this dashboard's own pages (``dashboard/origin.py``).
 """
 
 from __future__ import annotations
@@ -52,6 +67,9 @@ DYNAMIC_COLOR = (234, 88, 12)
 PATH_COLOR = (51, 65, 85)  # planned path: slate (the trail carries the mode colours)
 ARROW_SCALE = 1.2  # [m per m/s] wheel arrow length
 TELEOP_KEY_STEPS = 5  # key presses from zero to a limit
+HOLD_HZ = 10.0  # [Hz] the DRIVE button's hold callbacks (viser's client repeats them)
+HOLD_REFRESH = 0.3  # [s] each hold refresh drives this long: released, the robot stops within it
+OPERATOR_ONLY = frozenset({"goal", "cancel", "teleop", "set_control", "release", "reset"})
 
 
 def yaw_wxyz(yaw: float) -> tuple[float, float, float, float]:
@@ -188,7 +206,7 @@ class DashboardApp:
     """The scene and GUI of one viser server over a :class:`Bridge` (see the module docstring)."""
 
     def __init__(self, server: viser.ViserServer, bridge: Bridge, robot: RobotConfig, rate_hz: float = 10.0,
-                 shadows: bool = True):
+                 shadows: bool = True, credentials=None):
         self.server = server
         self.bridge = bridge
         self.robot = robot
@@ -200,6 +218,11 @@ class DashboardApp:
         self._syncing = False
         self._tick = 0
         self._lock = threading.RLock()
+        # ``credentials.role_of(token) -> "operator" | "monitor" | None`` (dashboard/auth.py);
+        # None: nobody can sign in, so nothing but the e-stop works.
+        self.credentials = credentials
+        self.roles: dict[int, str] = {}  # viser client id -> role of its sign-in
+        self.refused = 0  # controls refused for want of the operator role
         server.gui.configure_theme(control_width="large", dark_mode=False, show_logo=False,
                                    brand_color=(37, 99, 235))
         server.scene.set_up_direction("+z")
@@ -223,13 +246,38 @@ class DashboardApp:
         for c in targets:
             c.add_notification(title, body, auto_close_seconds=5.0, color=color)
 
+    def role(self, client: viser.ClientHandle | None) -> str | None:
+        return None if client is None else self.roles.get(client.client_id)
+
     def _run(self, client, name: str, *args, **kwargs) -> bool:
+        """Run a FleetControl command for ``client``: the e-stop for anyone, the rest for operators."""
+        if name in OPERATOR_ONLY and self.role(client) != "operator":
+            self.refused += 1
+            role = self.role(client)
+            self._notify(client, f"{name} refused",
+                         "signed in as a monitor: read-only" if role == "monitor"
+                         else "sign in with the operator token first (Sign in, at the top)")
+            return False
         try:
             self.bridge.command(name, *args, **kwargs)
             return True
         except CommandError as exc:
             self._notify(client, f"{name} refused", exc.message)
             return False
+
+    def _owner(self, client: viser.ClientHandle) -> str:
+        return f"dashboard-client-{client.client_id}"
+
+    def _sign_in(self, client: viser.ClientHandle, text: str, status) -> None:
+        role = self.credentials.role_of(text.strip()) if self.credentials is not None and text.strip() else None
+        if role is None:
+            self.roles.pop(client.client_id, None)
+            status.content = "**not signed in**: wrong token (watch only; the E-STOP always works)"
+            log.warning("dashboard client %d: sign-in refused", client.client_id)
+            return
+        self.roles[client.client_id] = role
+        status.content = f"signed in: **{role}**" + ("" if role == "operator" else " (read-only)")
+        log.info("dashboard client %d signed in as %s", client.client_id, role)
 
     # ---- GUI -----------------------------------------------------------------------
     def _build_gui(self) -> None:
@@ -272,6 +320,9 @@ class DashboardApp:
             self.wz = gui.add_slider("wz [rad/s]", -r.wz_max, r.wz_max, 0.01, 0.0)
             for s in (self.vx, self.vy, self.wz):
                 s.on_update(self._on_slider)
+            self.drive_btn = gui.add_button("DRIVE (hold)", color="green", icon=viser.Icon.STEERING_WHEEL,
+                                            hint="drives at the sliders' twist while held (dead-man)")
+            self.drive_btn.on_hold(self._on_drive_hold, callback_hz=HOLD_HZ)
             self.zero_btn = gui.add_button("Zero (K)", icon=viser.Icon.PLAYER_PAUSE)
             self.zero_btn.on_click(lambda e: self._set_sliders(0.0, 0.0, 0.0, e.client))
             self.estop_btn = gui.add_button("E-STOP (space)", color="red", icon=viser.Icon.HAND_STOP)
@@ -280,7 +331,8 @@ class DashboardApp:
             self.release_btn.on_click(lambda e: self._run(e.client, "release", self.selected()))
             self.estop_all_btn = gui.add_button("E-stop all robots", color="red")
             self.estop_all_btn.on_click(lambda e: self.bridge.estop_all("dashboard"))
-            gui.add_markdown("Keys: **I/M** vx +/-, **J/L** vy +/-, **U/O** wz +/-, **K** zero, **space** e-stop")
+            gui.add_markdown("Sliders and keys set the twist; hold **DRIVE** to move (dead-man). "
+                             "Keys: **I/M** vx +/-, **J/L** vy +/-, **U/O** wz +/-, **K** zero, **space** e-stop")
 
         with tabs.add_tab("Goal", icon=viser.Icon.FLAG):
             self.click_goal = gui.add_checkbox("Click on the floor sets the goal", True)
@@ -307,6 +359,11 @@ class DashboardApp:
         gui.add_command("e-stop", hotkey="space").on_trigger(self._on_estop)
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
+        with client.gui.add_folder("Sign in", order=-100):  # this browser's own: no other sees it
+            token = client.gui.add_text("Token", "", hint="the operator or monitor token: swervenav token show")
+            button = client.gui.add_button("Sign in", icon=viser.Icon.LOGIN)
+            status = client.gui.add_markdown("**not signed in** (watch only; the E-STOP always works)")
+        button.on_click(lambda _: self._sign_in(client, token.value, status))
         sc = self.control.scenario
         x0, y0, x1, y1 = sc.bounds
         span = max(x1 - x0, y1 - y0)
@@ -316,28 +373,46 @@ class DashboardApp:
         client.camera.look_at = (cx, cy, 0.0)
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
-        if not self.server.get_clients():  # the last browser went away: hold every robot still
-            with self.bridge.lock:
-                for rid, op in self.control.operators.items():
-                    if op.control == "teleop" and op.target_until is None:
-                        op.target = (0.0, 0.0, 0.0)
-            self._set_sliders(0.0, 0.0, 0.0, None, publish=False)
+        self.roles.pop(client.client_id, None)
+        with self.bridge.lock:  # what this browser was driving stops now, not at the hold's end
+            dropped = self.control.drop_owner(self._owner(client))
+        if dropped:
+            log.info("dashboard client %d left: teleop of robot(s) %s zeroed", client.client_id, ", ".join(dropped))
+
+    def _on_drive_hold(self, event) -> None:
+        """The DRIVE button is held: refresh the dead-man with the sliders' twist."""
+        client = event.client
+        if client is None:
+            return
+        if self.role(client) != "operator":
+            if self._tick != getattr(self, "_hold_refused_tick", None):  # one notice per redraw, not 10 Hz
+                self._hold_refused_tick = self._tick
+                self._run(client, "teleop", self.selected(), 0.0, 0.0, 0.0)
+            return
+        self._run(client, "teleop", self.selected(), self.vx.value, self.vy.value, self.wz.value,
+                  duration=HOLD_REFRESH, owner=self._owner(client))
 
     def _on_slider(self, event) -> None:
         if self._syncing:
             return
-        self._run(event.client, "teleop", self.selected(), self.vx.value, self.vy.value, self.wz.value)
+        if self.role(event.client) != "operator":  # a watcher's slider goes back to the operator's target
+            self._notify(event.client, "teleop refused", "sign in with the operator token to set the twist")
+            self._refresh_operator()
 
     def _set_sliders(self, vx: float, vy: float, wz: float, client, publish: bool = True) -> None:
+        """Set the teleop target; ``publish``: an operator's zero also stops the robot at once."""
         self._syncing = True
         try:
             self.vx.value, self.vy.value, self.wz.value = vx, vy, wz
         finally:
             self._syncing = False
-        if publish:
-            self._run(client, "teleop", self.selected(), vx, vy, wz)
+        if publish and (vx, vy, wz) == (0.0, 0.0, 0.0) and self.role(client) == "operator":
+            self._run(client, "teleop", self.selected(), 0.0, 0.0, 0.0, owner=self._owner(client))
 
     def _key_step(self, axis: str, sign: int, client) -> None:
+        if self.role(client) != "operator":
+            self._notify(client, "teleop refused", "sign in with the operator token to set the twist")
+            return
         slider = {"vx": self.vx, "vy": self.vy, "wz": self.wz}[axis]
         step = slider.max / TELEOP_KEY_STEPS
         value = max(slider.min, min(slider.max, round(slider.value + sign * step, 3)))
@@ -553,8 +628,9 @@ class DashboardApp:
         return True
 
     def _estopped(self, rid: str) -> bool:
-        op = self.control.operators.get(rid)
-        return bool(op is not None and op.estop)
+        """The latch as read on the bus (the services' replies and the EStop messages)."""
+        r = self.bridge.fleet.robots.get(rid)
+        return bool(r is not None and r.latch(time.monotonic())["engaged"])
 
     def _draw_trail(self, nodes: _RobotNodes, r: RobotState) -> None:
         pts = list(r.trail)
@@ -612,7 +688,7 @@ class DashboardApp:
         r = fleet.robots.get(rid)
         op = self.control.operators.get(rid)
         control = op.control if op is not None else (r.control if r is not None else "auto") or "auto"
-        estop = bool(op is not None and op.estop)
+        estop = self._estopped(rid)
         mode = r.mode.mode if r is not None and r.mode is not None else None
         memberships = dict(r.mode.memberships) if r is not None and r.mode is not None else None
         content = mode_html(rid, mode, memberships, control, estop)

@@ -7,7 +7,9 @@ viser dashboard and the REST API of the same process:
 subscribes      swervenav/*/<topic>                       every robot topic in ``SUBSCRIBED``
                 swervenav/world/obstacles, reset          Obstacles, Reset
 liveliness      swervenav/alive/*/*                       (with history: tokens already up)
-queries         swervenav/*/status/*                      every ``status_period`` seconds
+queries         swervenav/*/status/*, swervenav/*/latch/* every ``status_period`` seconds (and
+                                                          the latches once at the start)
+queryable       swervenav/<robot>/latch/dashboard         EStop: this dashboard's latch
 publishes       swervenav/<robot>/goal, teleop, control,  what :class:`FleetControl`
                 estop, cancel; swervenav/world/reset      returns, and its ``tick``
 ==============  ========================================  ================================
@@ -17,6 +19,12 @@ Zenoh callbacks only copy the sample into a bounded inbox (full: counted as a
 (teleop streams, e-stop repeats) at ``rate_hz`` and polls the status queryables. The
 command methods are thread-safe: they validate, publish at once, and return what they
 sent.
+
+The e-stop latch is read, not guessed: at the start the bridge asks the other holders
+(sim, fuzzy, policy, other dashboards) and adopts every engaged latch before it
+answers its own latch queryable; later, an ``EStop`` read on the bus (engaged or
+released) and an engaged latch in the periodic replies are adopted too. A latch reply
+never releases a robot here: only an ``EStop(engaged=False)`` does.
 """
 
 from __future__ import annotations
@@ -30,7 +38,8 @@ from typing import Callable
 import zenoh
 
 from services.common import msgs
-from services.common.msgs import Message, encode
+from services.common.msgs import EStop, Message, encode
+from services.common.process import read_latches
 
 from dashboard.control import CommandError, FleetControl, Out
 from dashboard.state import SUBSCRIBED, FleetState
@@ -59,6 +68,7 @@ class Bridge:
         self._thread: threading.Thread | None = None
         self._status_thread: threading.Thread | None = None
         self.listeners: list[Callable[[str, Message], None]] = []  # called after each publish
+        self._latch_changed: dict[str, float] = {}  # robot -> monotonic time its latch last changed here
 
     # ---- Zenoh callbacks (Zenoh's threads: copy and return) -----------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -77,12 +87,15 @@ class Bridge:
     # ---- lifecycle -----------------------------------------------------------------
     def start(self) -> "Bridge":
         world = {"reset": msgs.WORLD_RESET}
+        self._handles.append(self.session.declare_queryable(msgs.latch_key("*", "dashboard"), self._on_latch_query))
         for topic in SUBSCRIBED:
             key_expr = world[topic] if topic in world else msgs.any_robot_key(topic)
             self._handles.append(self.session.declare_subscriber(key_expr, self._on_sample))
         self._handles.append(self.session.declare_subscriber(msgs.WORLD_OBSTACLES, self._on_sample))
         self._handles.append(self.session.liveliness().declare_subscriber(
             msgs.alive_key("*"), self._on_alive, history=True))
+        self.adopt_latches(read_latches(self.session, "dashboard"))
+        self._adopted = True
         self._thread = threading.Thread(target=self._loop, name="dashboard-bridge", daemon=True)
         self._thread.start()
         self._status_thread = threading.Thread(target=self._status_loop, name="dashboard-status", daemon=True)
@@ -109,6 +122,35 @@ class Bridge:
                 pass
         self._publishers.clear()
 
+    # ---- the e-stop latch -------------------------------------------------------------
+    _adopted = False  # True once the start-up latch query was answered and adopted
+
+    def _on_latch_query(self, query) -> None:
+        if not self._adopted:
+            return  # see services/common/latch.py: a holder that has not read the latch is silent
+        stamp = time.time()
+        with self.lock:
+            ops = list(self.control.operators.items())
+        for rid, op in ops:
+            k = msgs.latch_key(rid, "dashboard")
+            if zenoh.KeyExpr(k).intersects(query.key_expr):
+                query.reply(k, encode(EStop(stamp, op.estop, op.estop_reason)))
+
+    def adopt_latches(self, replies: list[tuple[str, EStop]], asked: float = -float("inf")) -> list[str]:
+        """Hold every engaged latch of ``replies`` (to a query sent at monotonic ``asked``);
+        the robots that changed. A robot whose latch changed here since ``asked`` keeps
+        it: a reply that crossed a release on the way must not re-engage the robot."""
+        changed = []
+        with self.lock:
+            for rid, latch in replies:
+                if self._latch_changed.get(rid, -float("inf")) >= asked:
+                    continue
+                if latch.engaged and self.control.adopt_estop(rid, True, latch.reason):
+                    changed.append(rid)
+        if changed:
+            log.warning("adopted the e-stop latch of robot(s) %s from the bus", ", ".join(changed))
+        return changed
+
     # ---- the loop ------------------------------------------------------------------
     def drain(self, budget: int = INBOX_SIZE) -> int:
         n = 0
@@ -118,7 +160,11 @@ class Bridge:
             except queue.Empty:
                 return n - 1
             if kind == "sample":
-                self.fleet.ingest(key_expr, payload, mono, wall)
+                msg = self.fleet.ingest(key_expr, payload, mono, wall)
+                if isinstance(msg, EStop):  # another dashboard's e-stop or release: follow it
+                    with self.lock:
+                        self._latch_changed[key_expr.split("/")[1]] = time.monotonic()
+                        self.control.adopt_estop(key_expr.split("/")[1], msg.engaged, msg.reason)
             else:
                 self.fleet.liveliness(key_expr, kind == "alive")
         return n
@@ -147,6 +193,14 @@ class Bridge:
                     ok = getattr(reply, "ok", None)
                     if ok is not None:
                         self.fleet.ingest_status(str(ok.key_expr), ok.payload.to_bytes(), time.monotonic())
+                latches, asked = [], time.monotonic()
+                for reply in self.session.get(msgs.latch_key("*", "*"), timeout=1.0):
+                    ok = getattr(reply, "ok", None)
+                    if ok is not None:
+                        latch = self.fleet.ingest_latch(str(ok.key_expr), ok.payload.to_bytes(), time.monotonic())
+                        if latch is not None:
+                            latches.append((str(ok.key_expr).split("/")[1], latch))
+                self.adopt_latches(latches, asked)
             except zenoh.ZError as exc:  # the session closed under us
                 log.debug("status query failed: %s", exc)
 
@@ -170,6 +224,8 @@ class Bridge:
         method = getattr(self.control, name)
         with self.lock:
             outs = method(*args, time.monotonic(), time.time(), **kwargs)
+            if name in ("estop", "release"):
+                self._latch_changed[args[0]] = time.monotonic()
             return self.publish(outs)
 
     def estop_all(self, reason: str = "operator") -> list[Out]:

@@ -13,12 +13,18 @@ drive, ``Control(teleop)`` the operator's ``teleop`` stream. So:
 
 - a goal switches the robot to ``auto``; a teleop command (or a cancel) to ``teleop``;
 - while a robot is in ``teleop`` its target twist is streamed at ``teleop_hz`` (zero
-  once a timed command expires), so the fuzzy watchdog never trips on a quiet operator;
+  once the command expires), so the fuzzy watchdog never trips on a quiet operator;
+- DEAD-MAN: every teleop command expires after its hold (at most
+  :data:`MAX_TELEOP_DURATION`, :data:`TELEOP_HOLD` by default) unless the client that
+  sent it (its ``owner``: a browser, or ``api``) sends it again; a command is never held
+  until changed, and :meth:`FleetControl.drop_owner` zeroes what a departing client set;
 - the e-stop latches per robot: ``EStop(engaged)`` (repeated at 2 Hz), ``Control(teleop)``
-  and a continuous stream of zero twists, which stops the robot through the fuzzy
-  controller even where a fuzzy service does not know the ``estop`` key yet. Goals,
-  teleop and ``auto`` are refused (409) until :meth:`FleetControl.release`; a release
-  leaves the robot in ``teleop`` at zero.
+  and zero twists. The sim, the fuzzy and the policy services hold the latch too
+  (``services/common/latch.py``); the operator state follows the latch read on the bus
+  (:meth:`FleetControl.adopt_estop`: another dashboard's e-stop, or the latch a restarted
+  dashboard reads from the services). Goals, teleop and ``auto`` are refused (409) until
+  :meth:`FleetControl.release`; a release leaves the robot in ``teleop`` at zero. Who may
+  release (the operator role) is the caller's check: the dashboard's and the API's.
 """
 
 from __future__ import annotations
@@ -40,7 +46,8 @@ Out = tuple[str, Message]  # (key expression, message) to publish
 
 ESTOP_REPEAT = 0.5  # [s] an engaged e-stop is re-published this often
 CONTROL_REPEAT = 1.0  # [s] Control(teleop) is re-published this often while held
-MAX_TELEOP_DURATION = 10.0  # [s] the longest timed teleop command
+TELEOP_HOLD = 0.5  # [s] a teleop command's default hold (the dead-man's release time)
+MAX_TELEOP_DURATION = 1.0  # [s] the longest hold: past it the sender must refresh the command
 
 
 class CommandError(Exception):
@@ -60,16 +67,20 @@ class Operator:
     estop: bool = False
     estop_reason: str = ""
     target: tuple[float, float, float] = (0.0, 0.0, 0.0)  # vx [m/s], vy [m/s], wz [rad/s]
-    target_until: float | None = None  # [s] monotonic expiry of a timed command; None: held
+    target_until: float = -math.inf  # [s] monotonic expiry of the teleop command (dead-man)
+    owner: str = ""  # who sent the teleop command: a dashboard client, or "api"
     goal_id: int = 0  # the last goal id this dashboard sent
     last_teleop: float = -math.inf  # [s] monotonic time of the last teleop sample sent
     last_control: float = -math.inf
     last_estop: float = -math.inf
 
     def active_target(self, now: float) -> tuple[float, float, float]:
-        if self.estop or (self.target_until is not None and now > self.target_until):
+        if self.estop or now > self.target_until:
             return (0.0, 0.0, 0.0)
         return self.target
+
+    def hold_still(self) -> None:
+        self.target, self.target_until, self.owner = (0.0, 0.0, 0.0), -math.inf, ""
 
 
 def _finite(name: str, value: float) -> float:
@@ -184,7 +195,7 @@ class FleetControl:
         seen = self.fleet.robots.get(robot_id)
         seen_id = seen.goal.id if seen is not None and seen.goal is not None else 0
         op.goal_id = max(op.goal_id, seen_id) + 1
-        op.target, op.target_until = (0.0, 0.0, 0.0), None
+        op.hold_still()
         out = self._control(robot_id, op, "auto", now, wall)
         out.append((msgs.key(robot_id, "goal"), Goal(wall, x, y, op.goal_id)))
         return out
@@ -194,24 +205,23 @@ class FleetControl:
         op = self.operator(robot_id)
         seen = self.fleet.robots.get(robot_id)
         goal_id = seen.goal.id if seen is not None and seen.goal is not None else op.goal_id
-        op.target, op.target_until = (0.0, 0.0, 0.0), None
+        op.hold_still()
         out: list[Out] = [(msgs.key(robot_id, "cancel"), Cancel(wall, goal_id))]
         out += self._control(robot_id, op, "teleop", now, wall)
         out.append(self._teleop_sample(robot_id, op, now, wall))
         return out
 
     def teleop(self, robot_id: str, vx: float, vy: float, wz: float, now: float, wall: float,
-               duration: float | None = None) -> list[Out]:
-        """Drive with a body twist: held until changed (``duration`` None) or for ``duration`` s."""
+               duration: float = TELEOP_HOLD, owner: str = "api") -> list[Out]:
+        """Drive with a body twist for ``duration`` s (the dead-man: ``owner`` refreshes it)."""
         op = self.operator(robot_id)
         twist = self.validate_twist(vx, vy, wz)
-        if duration is not None:
-            duration = _finite("duration", duration)
-            if not 0.0 < duration <= MAX_TELEOP_DURATION:
-                raise CommandError(422, f"duration = {duration:g} s must be in (0, {MAX_TELEOP_DURATION:g}] s")
+        duration = _finite("duration", duration)
+        if not 0.0 < duration <= MAX_TELEOP_DURATION:
+            raise CommandError(422, f"duration = {duration:g} s must be in (0, {MAX_TELEOP_DURATION:g}] s "
+                                    "(a teleop command is a dead-man: send it again to keep driving)")
         self._not_stopped(robot_id, op, "teleop")
-        op.target = twist
-        op.target_until = None if duration is None else now + duration
+        op.target, op.target_until, op.owner = twist, now + duration, owner
         out = self._control(robot_id, op, "teleop", now, wall)
         out.append(self._teleop_sample(robot_id, op, now, wall))
         return out
@@ -223,7 +233,7 @@ class FleetControl:
             raise CommandError(422, f"control mode must be 'auto' or 'teleop', got {mode!r}")
         if mode == "auto":
             self._not_stopped(robot_id, op, "switching to auto")
-        op.target, op.target_until = (0.0, 0.0, 0.0), None
+        op.hold_still()
         out = self._control(robot_id, op, mode, now, wall)
         if mode == "teleop":
             out.append(self._teleop_sample(robot_id, op, now, wall))
@@ -232,8 +242,8 @@ class FleetControl:
     def estop(self, robot_id: str, now: float, wall: float, reason: str = "operator") -> list[Out]:
         """Engage the e-stop of one robot (latched until :meth:`release`)."""
         op = self.operator(robot_id)
-        op.estop, op.estop_reason = True, reason[:200]
-        op.target, op.target_until = (0.0, 0.0, 0.0), None
+        op.estop, op.estop_reason = True, str(reason)[:200] or "operator"
+        op.hold_still()
         op.last_estop = now
         out: list[Out] = [(msgs.key(robot_id, "estop"), EStop(wall, True, op.estop_reason))]
         op.control = "teleop"
@@ -242,12 +252,41 @@ class FleetControl:
         out.append(self._teleop_sample(robot_id, op, now, wall))
         return out
 
+    def drop_owner(self, owner: str) -> list[str]:
+        """Zero every teleop command ``owner`` sent (it went away); the robots it drove."""
+        dropped = [rid for rid, op in self.operators.items() if op.owner == owner]
+        for rid in dropped:
+            self.operators[rid].hold_still()
+        return dropped
+
+    def adopt_estop(self, robot_id: str, engaged: bool, reason: str = "") -> bool:
+        """Follow the e-stop latch read on the bus for ``robot_id``; True if it changed here.
+
+        An engaged latch read on the bus (another dashboard's e-stop, or a service's latch
+        read at start) is held here as if this dashboard had engaged it; a release read on
+        the bus is followed too (an operator released it elsewhere).
+        """
+        try:
+            op = self.operator(robot_id)
+        except CommandError:
+            return False
+        if op.estop == engaged:
+            return False
+        if engaged:
+            op.estop, op.estop_reason = True, (reason or "e-stop")[:200]
+            op.hold_still()
+            op.control = "teleop"
+        else:
+            op.estop, op.estop_reason = False, ""
+            op.hold_still()
+        return True
+
     def release(self, robot_id: str, now: float, wall: float) -> list[Out]:
         """Release the e-stop; the robot stays in ``teleop`` at zero until told otherwise."""
         op = self.operator(robot_id)
         was = op.estop
         op.estop, op.estop_reason = False, ""
-        op.target, op.target_until = (0.0, 0.0, 0.0), None
+        op.hold_still()
         out: list[Out] = [(msgs.key(robot_id, "estop"), EStop(wall, False, "released" if was else ""))]
         out.append(self._teleop_sample(robot_id, op, now, wall))
         return out
@@ -311,7 +350,8 @@ class FleetControl:
         op = self.operator(robot_id)
         vx, vy, wz = op.active_target(now)
         return {"control": op.control, "estop": op.estop, "estop_reason": op.estop_reason,
-                "teleop": {"vx": vx, "vy": vy, "wz": wz}, "goal_id": op.goal_id}
+                "teleop": {"vx": vx, "vy": vy, "wz": wz}, "teleop_owner": op.owner if any((vx, vy, wz)) else "",
+                "goal_id": op.goal_id}
 
     def scenarios(self) -> list[dict]:
         out = []

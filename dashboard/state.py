@@ -34,6 +34,7 @@ from services.common.msgs import (
     BadMessage,
     Collision,
     DropCounter,
+    EStop,
     Goal,
     Limits,
     Message,
@@ -80,6 +81,7 @@ HISTORY_LEN = 300  # samples in the time plot (30 s at HISTORY_HZ)
 HISTORY_HZ = 10.0  # [Hz] history sampling
 WALL_CLOCK_SLACK = 60.0  # [s] stamps within this of the wall clock count as wall-clock times
 NEAR_GOAL = 0.5  # [m] a robot this close to its goal has reached it
+LATCH_STALE = 6.0  # [s] a holder's latch reply counts this long (the bridge asks every 2 s)
 
 
 class RateMeter:
@@ -139,6 +141,9 @@ class RobotState:
     waypoint: Waypoint | None = None
     control: str | None = None  # the last Control seen on the bus
     estop: bool = False  # the last EStop seen on the bus
+    estop_reason: str = ""
+    estop_seen: float = -math.inf  # [s] receive time of that EStop
+    latches: dict[str, tuple[bool, str, float]] = field(default_factory=dict)  # holder -> engaged, reason, t
     collisions: int = 0
     last_collision: Collision | None = None
     last_seen: float | None = None  # receive time of the newest valid message [s]
@@ -172,6 +177,20 @@ class RobotState:
         if p is not None and p.goal_id == self.goal.id:
             out.update(state=p.state, replans=p.replans, detail=p.detail, reached=p.state == "reached")
         return out
+
+    def latch(self, now: float) -> dict[str, Any]:
+        """The e-stop latch as read on the bus: per holder the newest word (its latch reply,
+        or an EStop message received after it), engaged if any holder is. Replies older
+        than :data:`LATCH_STALE` (a holder gone) no longer count."""
+        holders = {}
+        for service, (engaged, reason, t) in sorted(self.latches.items()):
+            if now - t > LATCH_STALE:
+                continue
+            holders[service] = self.estop if self.estop_seen > t else engaged
+        engaged = any(holders.values()) if holders else self.estop
+        reason = self.estop_reason if self.estop else next(
+            (self.latches[s][1] for s, e in holders.items() if e), "")
+        return {"engaged": engaged, "reason": reason if engaged else "", "holders": holders}
 
     def pose_at(self, stamp: float) -> Odom | None:
         """The odometry whose stamp is nearest to ``stamp`` (the pose a scan was taken at)."""
@@ -301,7 +320,7 @@ class FleetState:
         elif topic == "control":
             r.control = msg.mode  # type: ignore[attr-defined]
         elif topic == "estop":
-            r.estop = msg.engaged  # type: ignore[attr-defined]
+            r.estop, r.estop_reason, r.estop_seen = msg.engaged, msg.reason, now  # type: ignore[attr-defined]
         elif topic == "collision":
             r.collisions += 1
             r.last_collision = msg  # type: ignore[assignment]
@@ -335,6 +354,18 @@ class FleetState:
         with self.lock:
             self.statuses[(robot, status.service)] = (status, now)
         return status
+
+    def ingest_latch(self, key_expr: str, payload: bytes, now: float) -> EStop | None:
+        """A latch queryable's reply (``swervenav/<robot>/latch/<service>``)."""
+        try:
+            robot, service = msgs.parse_latch_key(key_expr)
+            latch = msgs.decode(EStop, payload)
+        except ValueError as exc:  # BadMessage is a ValueError too
+            self._drop(exc if isinstance(exc, BadMessage) else "key", "latch")
+            return None
+        with self.lock:
+            self.robot(robot).latches[service] = (latch.engaged, latch.reason, now)
+        return latch
 
     def reset_robots(self, robot_ids: tuple[str, ...]) -> None:
         """Forget every robot and the moving obstacles (a world reset); start again with ``robot_ids``."""
@@ -375,7 +406,8 @@ class FleetState:
                 "path_points": 0 if r.path is None else len(r.path.points),
                 "progress": r.progress(),
                 "control": r.control,
-                "estop": r.estop,
+                "estop": r.latch(now)["engaged"],
+                "estop_latch": r.latch(now),
                 "collisions": r.collisions,
                 "age_s": None if r.last_seen is None else max(0.0, now - r.last_seen),
                 "rates_hz": {t: round(m_.rate(now), 2) for t, m_ in sorted(r.rates.items())},

@@ -7,11 +7,15 @@ kinematic sim, planner and policy around it), a real ``python -m dashboard`` pro
 headless chromium (SwiftShader WebGL, no GPU). The test checks, through the page:
 
 - the page loads and the 3-D canvas renders (a screenshot that is not blank);
-- the mode label follows the robot's mode (teleop sideways: LM, spin: RM);
-- the teleop keys and sliders publish teleop commands through the fuzzy (the robot moves);
+- before it signs in, the page's teleop keys do nothing; it signs in with the operator
+  token (its own sign-in box);
+- the teleop keys and sliders set the twist, and holding DRIVE (the dead-man) drives it
+  through the fuzzy (the robot moves; the mode label follows: sideways LM, spin RM);
+  let go, the teleop stream is zero within the hold's refresh;
 - a click on the floor publishes a goal and the robot drives towards it;
 - the e-stop publishes EStop and zero teleop commands, and the robot stops;
-- a second browser, open all along, sees the same fleet (robot 0 and its e-stop).
+- a second browser, open all along, sees the same fleet (robot 0 and its e-stop);
+- the driving browser leaves while holding DRIVE, the second stays: the robot stops.
 
 Screenshots go to ``test-artifacts/``. The browser is /usr/bin/chromium (installed by
 ``scripts/setup-browser.sh``; never ``playwright install``).
@@ -34,7 +38,7 @@ from services.common.bus import open_session
 from services.common.msgs import CmdVel, EStop, Goal
 
 from conftest import Processes
-from dashboard_harness import AUTH, ROOT, FakeStack, Recorder, start_dashboard, stop_process, wait_for
+from dashboard_harness import AUTH, ROOT, TOKEN, FakeStack, Recorder, start_dashboard, stop_process, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -133,6 +137,47 @@ def slider_row(page, label: str):
 
 
 TIMES: list[tuple[str, float]] = []  # (step, seconds since the browser started)
+DEADMAN: list[float] = []  # [s] from letting go of DRIVE to the first zero teleop command
+
+
+def slider_value(page, label: str) -> float:
+    return float(slider_row(page, label).locator("input").last.input_value() or 0.0)
+
+
+def sign_in(page, token: str) -> None:
+    """Type the token into this page's own sign-in box and wait for the role."""
+    box = page.locator("xpath=//label[normalize-space()='Token']/ancestor::div"
+                       "[contains(@class,'mantine-Flex-root')][1]").locator("input").first
+    box.fill(token)
+    page.get_by_role("button", name="Sign in").click(force=True)
+    page.get_by_text("signed in: operator").wait_for(timeout=10_000)
+    page.evaluate("document.activeElement && document.activeElement.blur()")
+
+
+@contextmanager
+def holding(page, name: str):
+    """Hold a button down (the mouse over it, pressed) for the body of the ``with``."""
+    page.get_by_role("button", name=name).hover(force=True)
+    page.mouse.down()
+    try:
+        yield
+    finally:
+        page.mouse.up()
+
+
+def press_keys_until(page, presses: tuple[str, ...], ok, attempts: int = 3) -> None:
+    """Press hotkeys (from zero: "k" first) until ``ok()``; chromium under load has lost a press."""
+    for attempt in range(attempts):
+        page.evaluate("document.activeElement && document.activeElement.blur()")
+        page.keyboard.press("k")
+        for k in presses:
+            page.keyboard.press(k)
+        try:
+            wait_for(ok, timeout=3.0)
+            return
+        except AssertionError:
+            if attempt == attempts - 1:
+                raise
 
 
 def close_notifications(page) -> None:
@@ -142,27 +187,6 @@ def close_notifications(page) -> None:
             button.click(timeout=2_000, force=True)
         except playwright_api.Error:
             pass
-
-
-def press_until(page, rec, key: str, presses: tuple[str, ...], ok, attempts: int = 3):
-    """Press the hotkeys until a teleop command that satisfies ``ok`` is recorded; that command.
-
-    viser's hotkeys act when no input element has the focus, so the focus is released
-    first; under CI load chromium has been seen to lose a key press, so a try that
-    produced nothing is zeroed ("k") and repeated, each try from zero.
-    """
-    for attempt in range(attempts):
-        page.evaluate("document.activeElement && document.activeElement.blur()")
-        rec.clear()
-        for k in presses:
-            page.keyboard.press(k)
-        try:
-            return wait_for(lambda: [m for m in rec.of(key, CmdVel) if ok(m)], timeout=5.0)[-1]
-        except AssertionError:
-            if attempt == attempts - 1:
-                raise
-            page.keyboard.press("k")
-            time.sleep(0.5)
 
 
 def mark(name: str, t0: float) -> None:
@@ -198,28 +222,47 @@ def test_dashboard_in_chromium(world):
             ok, why = canvas_is_rendered(png, scene_box(page))
             assert ok, f"the 3-D canvas looks blank: {why}"
 
-            # Teleop with the keyboard: J J (vy +0.14 m/s) through the fuzzy: lateral mode, the robot moves.
-            pose0 = robot(api)["pose"]
-            cmd = press_until(page, rec, teleop, ("j", "j"), lambda m: m.vy > 0.1)
-            assert cmd.source == "teleop" and cmd.vx == 0.0 and cmd.vy == pytest.approx(0.14, abs=0.01)
-            wait_for(lambda: mode_of(page) == "LM", timeout=10.0)
-            wait_for(lambda: math.dist((pose0["x"], pose0["y"]), (robot(api)["pose"]["x"], robot(api)["pose"]["y"]))
-                     > 0.05, timeout=8.0)
-            shot(page, "2-teleop-lateral", t_start)
-
-            # Teleop with a slider: K (zero), then wz to its limit (End on the slider): rotation mode.
-            page.keyboard.press("k")
+            # Not signed in: the teleop keys set nothing.
+            page.evaluate("document.activeElement && document.activeElement.blur()")
             rec.clear()
+            page.keyboard.press("j")
+            time.sleep(0.5)
+            assert slider_value(page, "vy [m/s]") == 0.0 and not [m for m in rec.of(teleop, CmdVel) if m.vy > 0]
+            sign_in(page, TOKEN)
+            close_notifications(page)
+            mark("signed-in", t_start)
+
+            # Teleop with the keyboard: J J (vy +0.14 m/s), then hold DRIVE: lateral mode, the robot moves.
+            pose0 = robot(api)["pose"]
+            press_keys_until(page, ("j", "j"), lambda: slider_value(page, "vy [m/s]") > 0.1)
+            with holding(page, "DRIVE (hold)"):
+                cmd = wait_for(lambda: [m for m in rec.of(teleop, CmdVel) if m.vy > 0.1], timeout=5.0)[-1]
+                assert cmd.source == "teleop" and cmd.vx == 0.0 and cmd.vy == pytest.approx(0.14, abs=0.01)
+                wait_for(lambda: mode_of(page) == "LM", timeout=10.0)
+                wait_for(lambda: math.dist((pose0["x"], pose0["y"]),
+                                           (robot(api)["pose"]["x"], robot(api)["pose"]["y"])) > 0.05, timeout=8.0)
+                shot(page, "2-teleop-lateral", t_start)
+            let_go = time.monotonic()
+            wait_for(lambda: (m := rec.of(teleop, CmdVel)) and m[-1].vy == 0.0, timeout=2.0)
+            DEADMAN.append(time.monotonic() - let_go)
+
+            # Teleop with a slider: K (zero), then wz to its limit (End on the slider), hold DRIVE: rotation mode.
+            page.keyboard.press("k")
             thumb = slider_row(page, "wz [rad/s]").locator("[role=slider]")
             thumb.focus()
             thumb.press("End")
-            cmd = wait_for(lambda: [m for m in rec.of(teleop, CmdVel) if m.wz > 0.3], timeout=5.0)[-1]
-            assert (cmd.vx, cmd.vy) == (0.0, 0.0) and cmd.wz == pytest.approx(0.32)
-            wait_for(lambda: mode_of(page) == "RM", timeout=10.0)
-            yaw0 = robot(api)["pose"]["yaw"]
-            wait_for(lambda: abs(math.remainder(robot(api)["pose"]["yaw"] - yaw0, math.tau)) > 0.1, timeout=8.0)
-            shot(page, "3-teleop-spin", t_start)
             page.locator("body").click(position={"x": 5, "y": 5}, force=True)  # leave the slider
+            rec.clear()
+            with holding(page, "DRIVE (hold)"):
+                cmd = wait_for(lambda: [m for m in rec.of(teleop, CmdVel) if m.wz > 0.3], timeout=5.0)[-1]
+                assert (cmd.vx, cmd.vy) == (0.0, 0.0) and cmd.wz == pytest.approx(0.32)
+                wait_for(lambda: mode_of(page) == "RM", timeout=10.0)
+                yaw0 = robot(api)["pose"]["yaw"]
+                wait_for(lambda: abs(math.remainder(robot(api)["pose"]["yaw"] - yaw0, math.tau)) > 0.1, timeout=8.0)
+                shot(page, "3-teleop-spin", t_start)
+            let_go = time.monotonic()
+            wait_for(lambda: (m := rec.of(teleop, CmdVel)) and m[-1].wz == 0.0, timeout=2.0)
+            DEADMAN.append(time.monotonic() - let_go)
             page.keyboard.press("k")
 
             # A click on the floor sets a goal and the robot drives to it. The camera follows the
@@ -278,6 +321,23 @@ def test_dashboard_in_chromium(world):
             mark("second-browser", t_start)
             page.get_by_role("button", name="Release e-stop").click(force=True)
             wait_for(lambda: [m for m in rec.of(estop, EStop) if not m.engaged], timeout=5.0)
+
+            # The driving browser leaves while it holds DRIVE; the second stays open: the robot stops.
+            page.get_by_role("tab", name="Drive").click(force=True)
+            press_keys_until(page, ("i", "i"), lambda: slider_value(page, "vx [m/s]") > 0.2)
+            rec.clear()
+            btn = page.get_by_role("button", name="DRIVE (hold)")
+            btn.hover(force=True)
+            page.mouse.down()
+            wait_for(lambda: [m for m in rec.of(teleop, CmdVel) if m.vx > 0.2], timeout=5.0)
+            page.close()
+            left = time.monotonic()
+            wait_for(lambda: (m := rec.of(teleop, CmdVel)) and m[-1].vx == 0.0, timeout=2.0)
+            DEADMAN.append(time.monotonic() - left)
+            wait_for(lambda: sum(map(abs, robot(api)["twist"].values())) < 0.02, timeout=5.0)
+            assert other.locator("#swervenav-mode").get_attribute("data-robot") == "0"  # still watching
         finally:
             browser.close()
     print("browser steps [s since launch]:", " ".join(f"{n}={t}" for n, t in TIMES))
+    print("dead-man: teleop zero after letting go of DRIVE (or leaving) [s]:", " ".join(f"{t:.2f}" for t in DEADMAN))
+    assert max(DEADMAN) < 1.0

@@ -40,12 +40,15 @@ swervenav/<robot>/collision            Collision   sim         dashboard, launch
                                                                planner
 swervenav/<robot>/progress             Progress    planner     launcher, dashboard   10 Hz       stamp, goal_id, state, remaining, distance, replans,
                                                                                                  detail
-swervenav/<robot>/estop                EStop       dashboard   fuzzy, dashboard      on change,  stamp, engaged, reason
-                                                                                     2 Hz
+swervenav/<robot>/estop                EStop       dashboard   sim, fuzzy, policy,   on change,  stamp, engaged, reason
+                                                               dashboard             2 Hz
 swervenav/<robot>/cancel               Cancel      dashboard   planner, policy,      on request  stamp, id (the goal's)
                                                                dashboard
 swervenav/<robot>/status/<service>     Status      <service>   dashboard, launcher,  on query    stamp, service, state, counters, detail, params
                                        (queryable)             cli
+swervenav/<robot>/latch/<service>      EStop       sim, fuzzy, sim, fuzzy, policy,   on query    the service's e-stop latch (services/common/latch.py)
+                                       (queryable) policy,     dashboard
+                                                   dashboard
 swervenav/world/obstacles              Obstacles   sim         planner, dashboard    on change   stamp, circles[[x, y, r]], boxes[[x, y, l, w, yaw]]
 swervenav/world/reset                  Reset       dashboard   sim, planner,         on request  stamp, scenario, robots, id
                                                                policy, launcher,
@@ -58,9 +61,11 @@ to [-pi, pi], linear speeds [m/s], yaw rates [rad/s], accelerations [m/s^2]. Bod
 x forward, y left; wheel order fl, fr, rl, rr. Control: while ``control`` is
 ``teleop`` only fresh ``teleop`` commands drive the robot; while ``auto`` only fresh
 ``cmd_vel`` commands do (see ``services/fuzzy/node.py``). EStop: while the newest
-``estop`` says ``engaged`` the robot must not move whatever the control mode (the
-dashboard also holds it in ``teleop`` with zero commands); it is latched until an
-``EStop(engaged=False)``. Cancel: drop goal ``id`` (or any goal, ``id`` 0) and stop.
+``estop`` says ``engaged`` the robot must not move whatever the control mode: the sim
+refuses its wheel commands, the fuzzy service publishes protective stops, the policy
+no ``cmd_vel``, the dashboard refuses goals and teleop; it is latched until an
+``EStop(engaged=False)``, and a restarted service adopts it from the others' ``latch``
+queryables (``services/common/latch.py``). Cancel: drop goal ``id`` (or any goal, ``id`` 0) and stop.
 Reset: restart the world as scenario ``scenario`` with ``robots`` robots.
 Progress: the planner's view of robot ``<robot>``'s goal ``goal_id``: ``idle`` (no goal,
 or cancelled), ``active`` (driving), ``reached`` (within the goal tolerance) or
@@ -700,10 +705,12 @@ TOPICS: dict[str, Topic] = {
         _robot_topic("mode", ModeMsg, "fuzzy", ("dashboard", "policy", "launcher"), "50 Hz"),
         _robot_topic("collision", Collision, "sim", ("dashboard", "launcher", "planner"), "on event"),
         _robot_topic("progress", Progress, "planner", ("launcher", "dashboard"), "10 Hz"),
-        _robot_topic("estop", EStop, "dashboard", ("fuzzy", "dashboard"), "on change, 2 Hz"),
+        _robot_topic("estop", EStop, "dashboard", ("sim", "fuzzy", "policy", "dashboard"), "on change, 2 Hz"),
         _robot_topic("cancel", Cancel, "dashboard", ("planner", "policy", "dashboard"), "on request"),
         Topic("status", f"{PREFIX}/{{robot}}/status/{{service}}", Status, "<service>",
               ("dashboard", "launcher", "cli"), "on query"),
+        Topic("latch", f"{PREFIX}/{{robot}}/latch/{{service}}", EStop, "sim, fuzzy, policy, dashboard",
+              ("sim", "fuzzy", "policy", "dashboard"), "on query"),
         Topic("obstacles", WORLD_OBSTACLES, Obstacles, "sim", ("planner", "dashboard"), "on change"),
         Topic("reset", WORLD_RESET, Reset, "dashboard", ("sim", "planner", "policy", "launcher", "dashboard"),
               "on request"),
@@ -737,6 +744,22 @@ def key(robot: str, topic: str) -> str:
 def status_key(robot: str, service: str) -> str:
     """Key of a service's status queryable: ``swervenav/<robot>/status/<service>``."""
     return f"{PREFIX}/{check_robot_id(robot)}/status/{_check_service(service)}"
+
+
+def latch_key(robot: str, service: str) -> str:
+    """Key of a service's e-stop latch queryable: ``swervenav/<robot>/latch/<service>``;
+    ``*`` matches every robot or every service."""
+    robot = robot if robot == "*" else check_robot_id(robot)
+    service = service if service == "*" else _check_service(service)
+    return f"{PREFIX}/{robot}/latch/{service}"
+
+
+def parse_latch_key(key_expr: str) -> tuple[str, str]:
+    """(robot, service) of a concrete latch key; raise ValueError otherwise."""
+    parts = str(key_expr).split("/")
+    if len(parts) == 4 and parts[0] == PREFIX and parts[2] == "latch":
+        return check_robot_id(parts[1]), _check_service(parts[3])
+    raise ValueError(f"{key_expr!r} is not a swervenav latch key")
 
 
 def alive_key(service: str, robot: str = "*") -> str:

@@ -20,7 +20,9 @@ import zenoh
 
 from services.common.bus import BusConfigError
 from services.common.inbox import Inbox
-from services.common.msgs import ServiceState, alive_key, encode, status_key
+from services.common.latch import LatchTable
+from services.common.msgs import BadMessage, EStop, ServiceState, alive_key, decode, encode, latch_key, \
+    parse_latch_key, status_key
 from services.common.robot import ConfigError
 
 log = logging.getLogger(__name__)
@@ -110,6 +112,55 @@ def sync_tokens(session: zenoh.Session, tokens: dict[str, Any], service: str, ro
         tokens[rid] = session.liveliness().declare_token(alive_key(service, rid))
 
 
+LATCH_QUERY_TIMEOUT = 1.0  # [s] how long a starting service waits for the other latch holders
+
+
+def read_latches(session: zenoh.Session, service: str, robot: str = "*",
+                 timeout: float = LATCH_QUERY_TIMEOUT) -> list[tuple[str, EStop]]:
+    """The e-stop latches the *other* holders report for ``robot`` (``*``: every robot).
+
+    A reply that is not a valid EStop on a latch key is skipped: only a holder's own
+    word counts, and :meth:`LatchTable.adopt` lets any engaged reply win.
+    """
+    out: list[tuple[str, EStop]] = []
+    for reply in session.get(latch_key(robot, "*"), timeout=timeout):
+        ok = getattr(reply, "ok", None)
+        if ok is None:
+            continue
+        try:
+            rid, holder = parse_latch_key(str(ok.key_expr))
+            msg = decode(EStop, ok.payload.to_bytes())
+        except (ValueError, BadMessage) as exc:
+            log.warning("ignored a latch reply on %s: %s", ok.key_expr, exc)
+            continue
+        if holder != service:
+            out.append((rid, msg))
+    return out
+
+
+def adopt_latches(session: zenoh.Session, latches: LatchTable, service: str,
+                  robot_ids: Callable[[], list[str]]) -> Any:
+    """Answer ``swervenav/<robot>/latch/<service>`` and adopt the others' latches.
+
+    Declared first, then the query: a holder answers only once adopted, so two services
+    starting together each find the other silent and start released. Returns the
+    queryable (hold it while serving).
+    """
+    def on_query(query: zenoh.Query) -> None:
+        stamp = time.time()
+        for rid in robot_ids():
+            k = latch_key(rid, service)
+            msg = latches.reply(rid, stamp)
+            if msg is not None and zenoh.KeyExpr(k).intersects(query.key_expr):
+                query.reply(k, encode(msg))
+
+    queryable = session.declare_queryable(latch_key("*", service), on_query)
+    engaged = latches.adopt(read_latches(session, service))
+    if engaged:
+        log.warning("%s: adopted the e-stop latch of robot(s) %s from the bus", service, ", ".join(engaged))
+    return queryable
+
+
 class FleetService:
     """The bus shell around a node that serves every robot of a scenario (sim, planner, policy).
 
@@ -155,6 +206,10 @@ class FleetService:
             self.sync_tokens(session)
 
     def start(self, session: zenoh.Session) -> None:
+        """Adopt the e-stop latch (if the node holds one), then announce the robots."""
+        latches = getattr(self.node, "latches", None)
+        if latches is not None:
+            self._latch_queryable = adopt_latches(session, latches, self.service, self.node.robot_ids)
         self.sync_tokens(session)
         self.state = "running"
 

@@ -15,6 +15,8 @@
   fresh command, the WATCHDOG's protective stop: every wheel speed 0, the wheel angles
   kept where they are (``FuzzyController.stop``). Fresh measured wheel angles
   (``wheel_state``) feed the transition supervisor.
+- the e-stop latch (:class:`services.common.latch.LatchTable`): while it is engaged (or,
+  in the service, not read from the bus yet) every tick is a protective stop.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from services.common.msgs import (
     WheelState,
     decode,
 )
+from services.common.latch import LatchTable
 from services.common.robot import RobotConfig
 from services.fuzzy.controller import ControllerSettings, FuzzyController
 
@@ -88,7 +91,8 @@ class FuzzyNode:
     """Fuzzy controller + arbiter + watchdog + counters, driven by ``handle`` and ``tick``."""
 
     def __init__(self, robot: RobotConfig, deadline: float, rate_hz: float,
-                 settings: ControllerSettings = ControllerSettings(), time_scale: float = 1.0):
+                 settings: ControllerSettings = ControllerSettings(), time_scale: float = 1.0,
+                 robot_id: str = "0", latches: LatchTable | None = None):
         self.robot = robot
         self.time_scale = time_scale  # sim seconds per wall second (the sim's --rate)
         self.deadline = deadline  # [s]
@@ -99,7 +103,9 @@ class FuzzyNode:
         self.counters = Counters()
         self.drops = DropCounter()
         self.stopped = True  # no command yet: start in protective stop
-        self.estopped = False  # an engaged EStop holds the stop whatever the commands
+        self.robot_id = robot_id
+        # An engaged latch holds the stop whatever the commands; a bare node starts released.
+        self.latches = latches if latches is not None else LatchTable.released()
         self.active_source = "none"
         self._wheel_state: tuple[WheelState, float] | None = None
         self._last_tick: float | None = None
@@ -121,11 +127,10 @@ class FuzzyNode:
         if isinstance(msg, CmdVel):
             self.arbiter.offer(msg, received)
         elif isinstance(msg, EStop):
-            if msg.engaged != self.estopped:
+            if self.latches.apply(self.robot_id, msg):  # latched until an explicit release
                 self.counters.add("estop.engaged" if msg.engaged else "estop.released")
                 (log.warning if msg.engaged else log.info)("e-stop %s: %s", "ENGAGED" if msg.engaged else "released",
                                                           msg.reason)
-            self.estopped = bool(msg.engaged)  # latched until an explicit release
         elif isinstance(msg, Control):
             if msg.mode != self.arbiter.control:
                 log.info("control: %s -> %s", self.arbiter.control, msg.mode)
@@ -138,6 +143,13 @@ class FuzzyNode:
         first = self.drops.get(exc.reason) == 0
         self.drops.drop(exc)
         (log.warning if first else log.debug)("dropped a %s message: %s", topic, exc)
+
+    @property
+    def estopped(self) -> bool:
+        return self.latches.engaged(self.robot_id)
+
+    def robot_ids(self) -> list[str]:
+        return [self.robot_id]
 
     # ---- control step ------------------------------------------------------------
     def tick(self, now: float, stamp: float) -> TickOutput:

@@ -8,9 +8,11 @@ subscribes      swervenav/<robot>/cmd_vel            CmdVel (source policy)
                 swervenav/<robot>/teleop             CmdVel (source teleop)
                 swervenav/<robot>/control            Control: auto | teleop
                 swervenav/<robot>/wheel_state        WheelState (measured angles, optional)
+                swervenav/<robot>/estop              EStop: the latch (protective stops only)
 publishes       swervenav/<robot>/wheel_cmd          WheelCmd, every tick (``--rate-hz``)
                 swervenav/<robot>/mode               ModeMsg, every tick
 queryable       swervenav/<robot>/status/fuzzy       Status: counters and parameters
+                swervenav/<robot>/latch/fuzzy        EStop: this service's latch
 liveliness      swervenav/alive/fuzzy/<robot>        while the service runs
 ==============  ===================================  ==========================================
 
@@ -21,7 +23,9 @@ never the newest command, counted as ``dropped.queue_full``); the loop drains it
 (so a new cmd_vel reaches the wheels without waiting for the next tick; the ramps use
 the real time between ticks). With no
 fresh command for ``--deadline-ms`` the watchdog publishes zero wheel speeds with the
-wheel angles kept; on exit the service publishes one last protective stop.
+wheel angles kept; on exit the service publishes one last protective stop. It starts
+stopped: before its first tick it reads the e-stop latch from the other holders on the
+bus (``services/common/latch.py``), so a restarted fuzzy service keeps an e-stop.
 """
 
 from __future__ import annotations
@@ -39,9 +43,10 @@ import zenoh
 from services.common import msgs
 from services.common.args import non_negative, positive
 from services.common.inbox import Inbox
+from services.common.latch import LatchTable
 from services.common.bus import BusConfig, add_bus_args, bus_from_args, open_session
 from services.common.msgs import ServiceState, alive_key, encode, key, status_key
-from services.common.process import FixedRate, service_main
+from services.common.process import FixedRate, adopt_latches, service_main
 from services.common.robot import RobotConfig
 from services.fuzzy.controller import ControllerSettings
 from services.fuzzy.node import INPUTS, FuzzyNode, TickOutput
@@ -113,7 +118,8 @@ class FuzzyService:
         self.config = config
         self.robot = robot
         self.node = FuzzyNode(robot, config.deadline_ms / 1e3, config.rate_hz,
-                              ControllerSettings.with_dwell(config.min_dwell), time_scale=config.time_scale)
+                              ControllerSettings.with_dwell(config.min_dwell), time_scale=config.time_scale,
+                              robot_id=config.robot_id, latches=LatchTable())  # stopped until read
         self.inbox: Inbox[tuple[str, bytes, float]] = Inbox(INBOX_SIZE)
         self.wake = threading.Event()  # a command arrived: tick now
         self.state: ServiceState = "starting"
@@ -152,6 +158,8 @@ class FuzzyService:
             for topic in INPUTS
         ]
         handles.append(session.declare_queryable(status_key(robot_id, SERVICE), self.on_query))
+        publishers["wheel_cmd"].put(encode(self.node.stop_output(time.time()).wheel))  # stopped while it reads
+        handles.append(adopt_latches(session, self.node.latches, SERVICE, self.node.robot_ids))
         handles.append(session.liveliness().declare_token(alive_key(SERVICE, robot_id)))
         log.info("fuzzy service for robot %s: %s", robot_id, self.params)
 

@@ -10,9 +10,11 @@ subscribes      swervenav/<robot>/scan               Scan: the 36 sectors of the
                 swervenav/<robot>/odom               Odom: pose (goal polar) and twist
                 swervenav/<robot>/waypoint           Waypoint: the local goal (planner)
                 swervenav/<robot>/cancel             Cancel: forget the waypoint at once
+                swervenav/<robot>/estop              EStop: the latch (no command while engaged)
                 swervenav/world/reset                Reset: the robots served
 publishes       swervenav/<robot>/cmd_vel            CmdVel (source policy), every tick
 queryable       swervenav/<robot>/status/policy      Status: counters, parameters
+                swervenav/<robot>/latch/policy       EStop: this service's latch
 liveliness      swervenav/alive/policy/<robot>       for every robot served
 ==============  ===================================  ==========================================
 
@@ -42,7 +44,9 @@ waypoint gets:
 SAFETY: no command at all (so the fuzzy watchdog stops the robot) while an input the
 method needs is stale - older than ``--deadline-ms`` (local receive time) - counted as
 ``stale.<topic>``; nor without an active waypoint (none yet, older than
-``--waypoint-timeout-ms``, or cancelled), counted as ``idle``.
+``--waypoint-timeout-ms``, or cancelled), counted as ``idle``; nor while the robot's
+e-stop is engaged (or not read from the bus yet at the start), counted as ``held.estop``
+(``services/common/latch.py``).
 """
 
 from __future__ import annotations
@@ -69,6 +73,7 @@ from services.common.msgs import (
     CmdVel,
     Counters,
     DropCounter,
+    EStop,
     Imu,
     Message,
     Odom,
@@ -81,6 +86,7 @@ from services.common.msgs import (
     encode,
     key,
 )
+from services.common.latch import LatchTable
 from services.common.process import FixedRate, FleetService, service_main
 from services.common.robot import ConfigError, RobotConfig
 from services.planner.dock import DockSettings, dock_clear, dock_twist
@@ -95,7 +101,7 @@ log = logging.getLogger(__name__)
 SERVICE = "policy"
 METHODS = ("proposed", "dwa", "teb")
 TRIGGERS = ("scan", "timer")
-SUBSCRIBES = ("scan", "points", "imu", "odom", "waypoint", "wheel_state", "cancel", "reset")
+SUBSCRIBES = ("scan", "points", "imu", "odom", "waypoint", "wheel_state", "cancel", "estop", "reset")
 PUBLISHES = ("cmd_vel",)
 INPUTS = ("scan", "points", "imu", "odom", "waypoint", "wheel_state")  # per-robot data kept with its receive time
 NEEDS = {"proposed": ("scan", "imu", "odom"), "dwa": ("scan", "points", "odom"), "teb": ("scan", "points", "odom")}
@@ -162,7 +168,8 @@ class PolicyNode:
     """Inputs -> body twist commands for every robot, by the chosen method (no Zenoh here)."""
 
     def __init__(self, config: PolicyServiceConfig, robot: RobotConfig, policy=None,
-                 lidar: LidarConfig = LidarConfig(), task: TaskConfig = TaskConfig()):
+                 lidar: LidarConfig = LidarConfig(), task: TaskConfig = TaskConfig(),
+                 latches: LatchTable | None = None):
         if config.method not in METHODS:
             raise ConfigError(f"unknown method {config.method!r}; one of {', '.join(METHODS)}")
         if config.trigger not in TRIGGERS:
@@ -177,6 +184,7 @@ class PolicyNode:
         self.dt = 1.0 / config.control_hz  # [s sim] control period
         self.counters = Counters()
         self.drops = DropCounter()
+        self.latches = latches if latches is not None else LatchTable.released()  # the service: stopped
         self._lock = threading.Lock()
         self.policy = policy
         if config.method == "proposed" and policy is None:
@@ -246,7 +254,9 @@ class PolicyNode:
         if r is None:
             self.drops.drop("robot")
             return None
-        if isinstance(msg, Cancel):
+        if isinstance(msg, EStop):
+            self.latches.apply(robot_id, msg)
+        elif isinstance(msg, Cancel):
             r.latest.pop("waypoint", None)
         else:
             if topic == "waypoint" and r.fresh("waypoint", received, self.waypoint_timeout) is None:
@@ -276,6 +286,10 @@ class PolicyNode:
         for r in robots:
             if "scan" in r.latest:
                 r.answered = r.latest["scan"][0].stamp
+            if self.latches.engaged(r.id):
+                self._set(r, False, "e-stop engaged")
+                self.counters.add("held.estop")
+                continue
             wp = r.fresh("waypoint", now, self.waypoint_timeout)
             if wp is None:
                 self._set(r, False, "no active waypoint")
@@ -560,7 +574,7 @@ class PolicyService(FleetService):
 def run(config: PolicyServiceConfig, stop_event: threading.Event) -> None:
     """Load the method, open the session and serve until ``stop_event`` is set."""
     robot = RobotConfig.load(config.robot)
-    node = PolicyNode(config, robot)
+    node = PolicyNode(config, robot, latches=LatchTable())  # stopped until the latch is read
     with open_session(config.bus) as session:
         PolicyService(config, node).serve(session, stop_event)
 

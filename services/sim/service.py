@@ -5,6 +5,7 @@ which runs :class:`services.sim.world.PybulletWorld` for a scenario:
 
 ==============  ===================================  ==========================================
 subscribes      swervenav/<robot>/wheel_cmd          WheelCmd, applied at the next step
+                swervenav/<robot>/estop              EStop: the latch (refuses wheel commands)
                 swervenav/world/reset                Reset: rebuild / restart the world
 publishes       swervenav/<robot>/odom               Odom, every step (``--dt``, 40 Hz sim)
                 swervenav/<robot>/imu                Imu, every step
@@ -15,6 +16,7 @@ publishes       swervenav/<robot>/odom               Odom, every step (``--dt``,
                 swervenav/world/obstacles            Obstacles (static + movers), 1 Hz sim,
                                                      or with every scan when movers exist
 queryable       swervenav/<robot>/status/sim         Status: counters, sim time, parameters
+                swervenav/<robot>/latch/sim          EStop: this drive controller's latch
 liveliness      swervenav/alive/sim/<robot>          while the robot is in the world
 ==============  ===================================  ==========================================
 
@@ -36,6 +38,11 @@ the time from the scan's stamp to its arrival here is recorded per robot
 (:class:`services.common.latency.LatencyWindow`, deadline one scan period of wall time)
 and reported in the status as ``loop.p50_us``, ``loop.p99_us``, ``loop.max_us``,
 ``loop.answers``, ``loop.late`` beside ``scans``.
+
+E-STOP: the sim stands in for the drive controller, so the latch is enforced here too
+(``services/common/latch.py``): while a robot's e-stop is engaged, or before the sim
+has read the latch from the bus at its start, every wheel command of that robot is
+refused (counted as ``refused.estop``) and its wheel speeds are 0, the steering kept.
 
 WATCHDOG: a wheel command is applied while it is fresh (received within
 ``--deadline-ms``, local monotonic time); after that every wheel speed is 0 (the
@@ -62,6 +69,7 @@ import zenoh
 from services.common import msgs
 from services.common.args import integer, positive
 from services.common.bus import BusConfig, Publishers, add_bus_args, bus_from_args, open_session
+from services.common.latch import LatchTable
 from services.common.latency import LatencyWindow
 from services.common.kinematics import wrap_angle
 from services.common.msgs import (
@@ -69,6 +77,7 @@ from services.common.msgs import (
     Collision,
     Counters,
     DropCounter,
+    EStop,
     Imu,
     Limits,
     Message,
@@ -92,7 +101,7 @@ from services.sim.scenario import Scenario, load_scenario
 log = logging.getLogger(__name__)
 
 SERVICE = "sim"
-SUBSCRIBES = ("wheel_cmd", "reset")
+SUBSCRIBES = ("wheel_cmd", "estop", "reset")
 PUBLISHES = ("odom", "imu", "wheel_state", "scan", "points", "collision", "obstacles")
 INBOX_SIZE = 1024  # queued input samples between two steps
 OBSTACLES_PERIOD = 1.0  # [s sim] static-only worlds re-announce their obstacles this often
@@ -179,7 +188,8 @@ class SimNode:
     needs it: :meth:`status` and :meth:`robot_ids` may be called from Zenoh's threads.
     """
 
-    def __init__(self, config: SimServiceConfig, robot: RobotConfig, lidar: LidarConfig = LidarConfig()):
+    def __init__(self, config: SimServiceConfig, robot: RobotConfig, lidar: LidarConfig = LidarConfig(),
+                 latches: LatchTable | None = None):
         if not 1 <= config.robots <= msgs.MAX_ROBOTS:
             raise ConfigError(f"--robots must be in [1, {msgs.MAX_ROBOTS}], got {config.robots}")
         self.config = config
@@ -191,6 +201,8 @@ class SimNode:
         self.scan_period = config.scan_every * config.dt / config.rate  # [s wall] the loop's deadline
         self.counters = Counters()
         self.drops = DropCounter()
+        # The e-stop latch; a bare node (tests, tools) starts released, the service stopped.
+        self.latches = latches if latches is not None else LatchTable.released()
         self._lock = threading.Lock()
         self._origins, self._dirs = beams_body(robot, lidar)
         self.steps = 0
@@ -279,6 +291,8 @@ class SimNode:
                 return None
             self.counters.add("received.reset")
             return reset
+        if topic == "estop":
+            return self._estop(robot_id, payload)
         if topic != "wheel_cmd":
             self.drops.drop("key")
             return None
@@ -291,12 +305,32 @@ class SimNode:
         if slot is None:
             self.drops.drop("robot")
             return None
+        if self.latches.engaged(robot_id):  # the drive controller's own latch: never applied
+            slot.cmd, slot.new_cmd = None, True
+            self.counters.add("refused.estop")
+            return None
         slot.cmd, slot.cmd_received, slot.new_cmd = cmd, received, True
         self.counters.add("received.wheel_cmd")
         if cmd.origin > slot.answered and received_wall is not None:  # the first answer to a scan
             slot.answered = cmd.origin
             slot.loop.add(received_wall - cmd.origin)
         return cmd
+
+    def _estop(self, robot_id: str, payload: bytes) -> EStop | None:
+        try:
+            msg = msgs.decode(EStop, payload)
+        except BadMessage as exc:
+            self._drop("estop", exc)
+            return None
+        self.counters.add("received.estop")
+        if self.latches.apply(robot_id, msg):
+            self.counters.add("estop.engaged" if msg.engaged else "estop.released")
+            (log.warning if msg.engaged else log.info)("robot %s: e-stop %s (%s)", robot_id,
+                                                      "ENGAGED" if msg.engaged else "released", msg.reason)
+        slot = self.slots.get(robot_id)
+        if msg.engaged and slot is not None:
+            slot.cmd = None  # a command taken before the stop is not applied after it
+        return msg
 
     def _drop(self, topic: str, exc: BadMessage) -> None:
         first = self.drops.get(exc.reason) == 0
@@ -320,11 +354,12 @@ class SimNode:
         slots = list(self.slots.values())
         steer, speed = np.zeros((len(slots), 4)), np.zeros((len(slots), 4))
         for i, slot in enumerate(slots):
-            fresh = slot.cmd is not None and now - slot.cmd_received <= self.deadline
+            engaged = self.latches.engaged(slot.id)
+            fresh = not engaged and slot.cmd is not None and now - slot.cmd_received <= self.deadline
             if fresh:
                 slot.steer = np.asarray(slot.cmd.steer, dtype=float)
                 speed[i] = slot.cmd.speed
-            elif slot.fresh:
+            elif slot.fresh and not engaged:
                 self.counters.add("watchdog_stops")
                 log.warning("robot %s: no fresh wheel command for %.0f ms, wheels stopped",
                             slot.id, self.deadline * 1e3)
@@ -399,7 +434,8 @@ class SimNode:
         s = self.world.bodies[slot.index].state
         commands = "fresh" if slot.fresh else "stale: wheels stopped"
         detail = (f"scenario={self.scenario_name} task={slot.task} t={self.world.time:.2f}s "
-                  f"pose=({s.x:.2f}, {s.y:.2f}, {s.yaw:.2f}) wheel_cmd={commands}")
+                  f"pose=({s.x:.2f}, {s.y:.2f}, {s.yaw:.2f}) wheel_cmd={commands} "
+                  f"estop={self.latches.engaged(robot_id)}")
         return Status(stamp, SERVICE, state, counters, detail, {**params, "task": slot.task})
 
 
@@ -491,6 +527,7 @@ class SimService(FleetService):
     def serve(self, session: zenoh.Session, stop_event: threading.Event) -> None:
         handles: list[object] = [
             session.declare_subscriber(msgs.any_robot_key("wheel_cmd"), self.on_sample),
+            session.declare_subscriber(msgs.any_robot_key("estop"), self.on_sample),
             session.declare_subscriber(msgs.WORLD_RESET, self.on_sample),
             session.declare_queryable(msgs.any_status_key(SERVICE), self.on_query),
         ]
@@ -518,7 +555,7 @@ class SimService(FleetService):
 def run(config: SimServiceConfig, stop_event: threading.Event) -> None:
     """Build the worlds, open the session and serve until ``stop_event`` is set."""
     robot = RobotConfig.load(config.robot)
-    node = SimNode(config, robot)
+    node = SimNode(config, robot, latches=LatchTable())  # stopped until the latch is read
     try:
         with open_session(config.bus) as session:
             SimService(config, node).serve(session, stop_event)
