@@ -12,6 +12,7 @@ PARTS = {
     "policy": "benchmarks.bench_policy",
     "loop": "benchmarks.bench_loop",
     "load": "benchmarks.bench_load",
+    "estop": "benchmarks.bench_estop",
 }
 
 
