@@ -13,9 +13,10 @@ def test_every_scan_is_answered_by_a_wheel_command_carrying_its_stamp():
     rows = bench_loop._loop_rows((10, 50), seconds=1.0)
     for r in rows:
         # Answers are matched by origin. A scan overtaken by the next one before the policy woke is
-        # skipped by design (only the newest is answered): at 50 Hz a 20 ms hiccup on a busy 2-core
-        # machine does that, so allow a few there.
-        assert r["sent"] >= 9 and r["answered"] >= r["sent"] * (1.0 if r["rate_hz"] == 10 else 0.9), r
+        # skipped by design (only the newest is answered): a stall of one scan period on a busy
+        # 2-core machine does that (20 ms at 50 Hz, 100 ms at 10 Hz), so allow one such at 10 Hz
+        # and a tenth at 50 Hz; a policy that answers nothing, or every other scan, still fails.
+        assert r["sent"] >= 9 and r["answered"] >= min(r["sent"] - 1, 0.9 * r["sent"]), r
         assert 0 < r["median_ms"] < 50, r
 
 

@@ -68,8 +68,8 @@ def test_collision_terminates_with_penalty():
         _, r, term, trunc, info = env.step(np.array([1.0, 0.0, 0.0], dtype=np.float32))
         if term or trunc:
             break
-    if info["collision"] is None:
-        pytest.skip("drove straight without hitting anything")
+    # Task 0's start heading meets the north wall: full speed straight on must hit it.
+    assert info["collision"] is not None, "drove 400 steps straight on without hitting anything"
     assert term and info["terminal"] == cfg.r_collision and not info["is_success"]
 
 

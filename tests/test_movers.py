@@ -89,7 +89,9 @@ def test_the_tracker_times_its_speeds_by_the_scans_stamps():
         pytest.approx(1.0, abs=0.02)  # no stamps: dt per call
     assert not fair.update(pose, scan(2.0), DT, stamp=2.0)[0].any()  # 1.4 s later: the old tracks are dropped
     young = speeds(MoverTracker(), (0.0, 0.1, 0.2, 0.3))  # the default: the plain average, slow while young
-    assert young[2] == pytest.approx(0.51, abs=0.02) and young[3] == pytest.approx(0.657, abs=0.02)
+    alpha = MoverParams().alpha  # v = (1 - (1 - alpha)^age) x speed from v_0 = 0 at ages 2 and 3
+    assert young[2] == pytest.approx(1.0 - (1.0 - alpha) ** 2, abs=0.02)
+    assert young[3] == pytest.approx(1.0 - (1.0 - alpha) ** 3, abs=0.02)
 
 
 def crossing(planner, y0: float = -4.0) -> float:

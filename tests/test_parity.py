@@ -41,7 +41,10 @@ def test_trajectories_agree(cmd):
     with PybulletWorld(ROBOT, scn, LIDAR, seed=0, imu_noise=0.0) as pb, FastSingle(ROBOT, scn, LIDAR, seed=0, imu_noise=0.0) as fa:
         p = _drive(pb, commands, start)
         f = _drive(fa, commands, start)
-    assert np.linalg.norm(p[-1, :2] - np.asarray(start[:2])) > 0.5 or cmd[2] != 0.0  # it moved
+    moved = np.linalg.norm(p[-1, :2] - np.asarray(start[:2]))
+    turned = abs(kin.wrap_angle(p[-1, 2] - start[2]))
+    assert moved > 0.5 or cmd[0] == cmd[1] == 0.0  # it drove (RM turns on the spot)
+    assert turned > 0.5 or cmd[2] == 0.0  # it turned, where it was told to
     assert np.max(np.hypot(*(p[:, :2] - f[:, :2]).T)) < 0.08
     assert np.max(np.abs(kin.wrap_angle(p[:, 2] - f[:, 2]))) < 0.03
 

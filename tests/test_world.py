@@ -102,7 +102,11 @@ def test_urdf_follows_another_robot_and_options(robot, tmp_path):
     assert root.find("link[@name='wheel_fl_link']/collision/geometry/cylinder") is not None
     assert root.find("link[@name='wheel_fl_link']/visual/geometry/cylinder") is not None
     assert ET.fromstring(robot_urdf(small)).find("link[@name='wheel_fl_link']/collision/geometry/sphere") is not None
-    assert urdf_file(small, tmp_path) == urdf_file(small, tmp_path)  # cached by content
+    first = urdf_file(small, tmp_path)
+    written = first.stat().st_mtime_ns
+    again = urdf_file(small, tmp_path)  # the same robot: the same file, not written again
+    assert again == first and again.stat().st_mtime_ns == written and again.read_text() == robot_urdf(small)
+    assert urdf_file(robot, tmp_path) != first  # another robot: another file (named by its content)
     assert wheel_torque(small) == pytest.approx(2.0 * small.mass * small.ax_max * 0.1 / 4)
     with pytest.raises(ValueError):
         robot_urdf(robot, "box")
