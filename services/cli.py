@@ -17,6 +17,7 @@ SUBCOMMANDS = (
     "services.planner.cli",
     "services.eval_cli",
     "services.launcher",
+    "dashboard.auth",  # `swervenav token show|rotate`: the dashboard API's tokens
 )
 
 

@@ -45,8 +45,10 @@ from conftest import free_loopback_port
 
 RANGE_MAX = 8.0  # [m]
 ROOT = Path(__file__).resolve().parents[1]
-TOKEN = "test-token-0123456789"
+TOKEN = "test-operator-token-0123456789"  # the operator's (dashboard/auth.py: >= 24 characters)
+MONITOR_TOKEN = "test-monitor-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
+MONITOR_AUTH = {"Authorization": f"Bearer {MONITOR_TOKEN}"}
 
 
 class Recorder:
@@ -88,13 +90,18 @@ def wait_for(pred: Callable[[], object], timeout: float = 5.0, step: float = 0.0
 
 
 def start_dashboard(endpoint: str, tmp: Path, robots: int = 3, extra: tuple[str, ...] = ()) -> tuple[subprocess.Popen, str, str]:
-    """``python -m dashboard`` on free ports; returns (process, api url, ui url) once ready."""
+    """``python -m dashboard`` on free ports; returns (process, api url, ui url) once ready.
+
+    Its tokens (TOKEN, MONITOR_TOKEN) are in ``tmp/api-token`` (0600), as a user's would be."""
+    from dashboard.auth import Credentials
+
     port, api_port = free_loopback_port(), free_loopback_port()
+    Credentials(TOKEN, MONITOR_TOKEN).save(tmp / "api-token")
     log = open(tmp / "dashboard.log", "w")
     proc = subprocess.Popen(
         [sys.executable, "-m", "dashboard", "--connect", endpoint, "--scenario", "S1", "--robots", str(robots),
-         "--host", "127.0.0.1", "--port", str(port), "--api-port", str(api_port), "--token", TOKEN,
-         "--token-file", str(tmp / "token"), "--log-level", "WARNING", *extra],
+         "--host", "127.0.0.1", "--port", str(port), "--api-port", str(api_port),
+         "--token-file", str(tmp / "api-token"), "--log-level", "WARNING", *extra],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=log, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     deadline = time.monotonic() + 30.0
     ui = api = None

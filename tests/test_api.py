@@ -2,15 +2,29 @@
 (uvicorn on a free port) on a real Zenoh router on a free loopback port, with a test
 session that publishes valid sim-side messages and listens to what the API publishes.
 
-Ends with schemathesis runs against the served OpenAPI spec: no 5xx for any input with
-the token, and without it no request changes any state.
+Then the holes of issue 28, each on the real process: strict body types, the e-stop that
+engages whatever is wrong with its request, the monitor role, the client address taken
+from the socket (never X-Forwarded-For, never a Host that is not loopback), /stream's
+Origin and token check and its connection cap; a second dashboard bound to 0.0.0.0 with
+--allow-remote and TLS (a self-signed CA from the openssl CLI), reached from this host's
+own non-loopback address as a remote client: HTTPS only, tokens needed, rate limits, and
+no token in its output. Ends with schemathesis runs against the served OpenAPI spec: no
+5xx for any input with the token, and without it no request changes any state.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import math
+import os
+import socket
+import ssl
+import subprocess
+import sys
 import time
+from pathlib import Path
+from typing import NamedTuple
 
 import httpx
 import msgpack
@@ -21,8 +35,9 @@ from services.common import msgs
 from services.common.bus import open_session
 from services.common.msgs import Goal, ModeMsg, Odom, Path as PathMsg, Status, WheelState, encode
 
-from dashboard.control import CommandError
-from dashboard_harness import AUTH, TOKEN, Recorder, start_dashboard, stop_process, wait_for
+from dashboard.control import MAX_TELEOP_DURATION, CommandError
+from dashboard_harness import (AUTH, MONITOR_AUTH, MONITOR_TOKEN, ROOT, TOKEN, Recorder, start_dashboard,
+                               stop_process, wait_for)
 
 MEMBERSHIPS = {"SM": 0.1, "OM": 0.8, "LM": 0.05, "RM": 0.0}
 
@@ -111,15 +126,24 @@ def test_control_reset_switches_the_world_and_follows_foreign_resets():
         control.reset("nowhere", 1, 0.0, 1.0)
 
 
+class Stack(NamedTuple):
+    api: str  # http://127.0.0.1:<port>/api/v1
+    session: object  # a test session on the router
+    rec: Recorder  # everything the dashboard publishes
+    ui: str  # the viser dashboard's url
+    log: Path  # the dashboard's stderr
+
+
 @pytest.fixture(scope="module")
 def stack(zenoh_router, tmp_path_factory):
-    """(api url, test session, recorder of everything the dashboard publishes)."""
     tmp = tmp_path_factory.mktemp("api")
-    proc, api, _ = start_dashboard(zenoh_router, tmp)
+    # A high rate limit: the schemathesis runs below send far more than 20 calls/s from one
+    # address; the limit itself is tested on the remote dashboard, at its default.
+    proc, api, ui = start_dashboard(zenoh_router, tmp, extra=("--api-rate", "1000"))
     session = open_session(mode="client", connect=(zenoh_router,))
     rec = Recorder(session, "swervenav/**")
     try:
-        yield api, session, rec
+        yield Stack(api, session, rec, ui, tmp / "dashboard.log")
     finally:
         rec.close()
         session.close()
@@ -128,7 +152,7 @@ def stack(zenoh_router, tmp_path_factory):
 
 @pytest.fixture
 def client(stack):
-    with httpx.Client(base_url=stack[0], timeout=5.0) as c:
+    with httpx.Client(base_url=stack.api, timeout=5.0) as c:
         yield c
 
 
@@ -143,7 +167,7 @@ def test_health_openapi_and_scenarios(client, stack):
 
 
 def test_api_reflects_bus_messages(client, stack):
-    _, session, _ = stack
+    session = stack.session
     now = time.time()
     path = [(2.0, 1.8), (6.0, 1.8), (10.0, 1.8)]
     pubs = [
@@ -179,7 +203,7 @@ def test_api_reflects_bus_messages(client, stack):
 
 
 def test_health_shows_alive_services_and_their_status(client, stack):
-    _, session, _ = stack
+    session = stack.session
     token = session.liveliness().declare_token(msgs.alive_key("fuzzy", "2"))
     status = Status(time.time(), "fuzzy", "running", {"dropped": 3, "dropped.range": 3, "ticks": 10}, "ok")
     queryable = session.declare_queryable(msgs.status_key("2", "fuzzy"),
@@ -197,7 +221,7 @@ def test_health_shows_alive_services_and_their_status(client, stack):
 
 # ---- commands --------------------------------------------------------------------------
 def test_goal_is_published_on_the_bus(client, stack):
-    _, _, rec = stack
+    rec = stack.rec
     rec.clear()
     r = client.post("/robots/0/goal", json={"x": 3.0, "y": 1.8}, headers=AUTH)
     assert r.status_code == 202, r.text
@@ -209,19 +233,24 @@ def test_goal_is_published_on_the_bus(client, stack):
     assert client.get("/robots/0").json()["operator"]["control"] == "auto"
 
 
-@pytest.mark.parametrize("headers,status", [({}, 401), ({"Authorization": "Bearer wrong"}, 403),
-                                            ({"Authorization": TOKEN}, 401)])
-def test_mutating_endpoints_need_the_token(client, stack, headers, status):
-    _, _, rec = stack
+MUTATING = [("/robots/0/goal", {"x": 5.0, "y": 1.8}), ("/robots/0/teleop", {"vx": 0.2}), ("/robots/0/cancel", None),
+            ("/robots/0/control", {"mode": "teleop"}), ("/reset", {"scenario": "S2"}), ("/robots/0/release", None)]
+
+
+@pytest.mark.parametrize("headers,status,words", [
+    ({}, 401, "missing bearer token"), ({"Authorization": "Bearer wrong"}, 403, "wrong bearer token"),
+    ({"Authorization": TOKEN}, 401, "missing bearer token"),
+    (MONITOR_AUTH, 403, "monitor role is read-only"),  # the monitor's token reads, never drives
+])
+def test_mutating_endpoints_need_the_operator_token(client, stack, headers, status, words):
+    """Every mutating call but the e-stop (which always engages, see below)."""
+    rec = stack.rec
     before = client.get("/robots/0").json()["operator"]
     rec.clear()
-    calls = [("/robots/0/goal", {"x": 5.0, "y": 1.8}), ("/robots/0/teleop", {"vx": 0.2}), ("/robots/0/estop", None),
-             ("/robots/0/cancel", None), ("/robots/0/control", {"mode": "teleop"}), ("/estop", None),
-             ("/reset", {"scenario": "S2"}), ("/robots/0/release", None)]
-    for path, body in calls:
+    for path, body in MUTATING:
         r = client.post(path, json=body, headers=headers)
         assert r.status_code == status, (path, r.text)
-        assert "token" in r.json()["detail"]
+        assert words in r.json()["detail"]
     time.sleep(0.3)
     assert rec.of(msgs.key("0", "goal")) == [] and rec.of(msgs.key("0", "estop")) == []
     assert rec.of(msgs.WORLD_RESET) == []
@@ -239,14 +268,15 @@ def test_mutating_endpoints_need_the_token(client, stack, headers, status):
     ("/robots/0/goal", {"x": "three", "y": 1.8}, 422, "x: Input should be a valid number"),
     ("/robots/0/teleop", {"vx": 2.0}, 422, "vx = 2 m/s is beyond the robot limit +-0.75 m/s"),
     ("/robots/0/teleop", {"wz": -0.5}, 422, "wz = -0.5 rad/s is beyond the robot limit"),
-    ("/robots/0/teleop", {"vx": 0.1, "duration_s": 0}, 422, "duration = 0 s must be in (0, 10] s"),
+    ("/robots/0/teleop", {"vx": 0.1, "duration_s": 0}, 422,
+     f"duration = 0 s must be in (0, {MAX_TELEOP_DURATION:g}] s"),
     ("/robots/0/teleop", {"vx": 0.1, "bogus": 1}, 422, "bogus: Extra inputs are not permitted"),
     ("/robots/0/control", {"mode": "fast"}, 422, "mode: Input should be 'auto' or 'teleop'"),
     ("/reset", {"scenario": "S9"}, 422, "unknown scenario 'S9'"),
     ("/reset", {"robots": 0}, 422, "robots = 0 must be an integer in [1, 64]"),
 ])
 def test_invalid_commands_get_a_4xx_that_says_why(client, stack, path, body, status, words):
-    _, _, rec = stack
+    rec = stack.rec
     rec.clear()
     r = client.post(path, json=body, headers=AUTH)
     assert r.status_code == status and words in r.json()["detail"], r.text
@@ -261,7 +291,7 @@ def test_non_finite_numbers_are_refused(client, stack, raw):
 
 
 def test_teleop_streams_through_the_fuzzy_keys_and_estop_holds_zero(client, stack):
-    _, _, rec = stack
+    rec = stack.rec
     teleop, control, estop = msgs.key("2", "teleop"), msgs.key("2", "control"), msgs.key("2", "estop")
     rec.clear()
     r = client.post("/robots/2/teleop", json={"vx": 0.3, "wz": 0.1, "duration_s": 0.6}, headers=AUTH)
@@ -294,7 +324,7 @@ def test_teleop_streams_through_the_fuzzy_keys_and_estop_holds_zero(client, stac
 def test_websocket_streams_status_at_10_hz(client, stack):
     from websockets.sync.client import connect
 
-    url = stack[0].replace("http://", "ws://") + "/stream?robot=1"
+    url = stack.api.replace("http://", "ws://") + "/stream?robot=1"
     with connect(url, open_timeout=5) as ws:
         t0 = time.monotonic()
         frames = [json.loads(ws.recv(timeout=2)) for _ in range(6)]
@@ -306,7 +336,7 @@ def test_websocket_streams_status_at_10_hz(client, stack):
 
 
 def test_reset_publishes_and_switches_the_scenario(client, stack):
-    _, _, rec = stack
+    rec = stack.rec
     rec.clear()
     r = client.post("/reset", json={"scenario": "S2", "robots": 3}, headers=AUTH)
     assert r.status_code == 202
@@ -318,9 +348,365 @@ def test_reset_publishes_and_switches_the_scenario(client, stack):
     assert client.post("/reset", json={"scenario": "S1"}, headers=AUTH).status_code == 202
 
 
+# ---- issue 28: the API's holes, on the real process -----------------------------------------
+@pytest.mark.parametrize("path,body,words", [
+    ("/robots/0/goal", {"x": True, "y": 1.8}, "x: Input should be a valid number"),
+    ("/robots/0/goal", {"x": "3", "y": 1.8}, "x: Input should be a valid number"),
+    ("/robots/0/goal", {"x": 3.0, "y": False}, "y: Input should be a valid number"),
+    ("/robots/0/teleop", {"vx": "0.1"}, "vx: Input should be a valid number"),
+    ("/robots/0/teleop", {"vx": 0.1, "duration_s": True}, "duration_s: Input should be a valid number"),
+    ("/robots/0/control", {"mode": ["auto"]}, "mode: Input should be 'auto' or 'teleop'"),
+    ("/reset", {"robots": True}, "robots: Input should be a valid integer"),
+    ("/reset", {"robots": "2"}, "robots: Input should be a valid integer"),
+    ("/reset", {"robots": 2.0}, "robots: Input should be a valid integer"),
+    ("/reset", {"scenario": 1}, "scenario: Input should be a valid string"),
+])
+def test_bodies_are_strictly_typed(client, stack, path, body, words):
+    """Before: ``{"x": true}`` was a goal at x = 1 and ``{"x": "3"}`` one at x = 3 (lax coercion)."""
+    rec = stack.rec
+    rec.clear()
+    r = client.post(path, json=body, headers=AUTH)
+    assert r.status_code == 422 and words in r.json()["detail"], r.text
+    time.sleep(0.1)
+    assert rec.of(msgs.key("0", "goal")) == [] and rec.of(msgs.WORLD_RESET) == []
+
+
+def test_an_int_is_still_a_float(client, stack):
+    r = client.post("/robots/0/goal", json={"x": 3, "y": 1.8}, headers=AUTH)
+    assert r.status_code == 202 and r.json()["published"][-1]["x"] == 3.0, r.text
+    assert client.post("/robots/0/cancel", headers=AUTH).status_code == 202
+
+
+LONG = "r" * 500
+ESTOPS = [  # (headers, raw body, the reason published, what the answer calls irregular)
+    ({}, None, "operator", []),
+    ({"Authorization": "Bearer wrong"}, b'{"reason": "wrong token"}', "wrong token", []),
+    (MONITOR_AUTH, b'{"reason": "monitor saw a person"}', "monitor saw a person", []),
+    (AUTH, json.dumps({"reason": LONG}).encode(), "r" * 200, ["a reason of 500 characters, truncated to 200"]),
+    ({}, json.dumps({"reason": LONG}).encode(), "r" * 200, ["a reason of 500 characters, truncated to 200"]),
+    (AUTH, b"{not json", "operator", ["the body is not JSON"]),
+    ({}, b"\xff\xfe\x00", "operator", ["the body is not JSON"]),
+    (AUTH, b"[1, 2]", "operator", ["the body is not a JSON object"]),
+    (AUTH, b'{"reason": 5}', "operator", ["reason is a int, not a string"]),
+    (AUTH, b'{"reason": "ok", "speed": 3}', "ok", ["unknown fields ['speed']"]),
+    (AUTH, b'{"reason": "line\\nbreak\\u0007"}', "line break", []),
+    ({}, b"x" * 100_000, "operator", ["a body over 4096 bytes (not read)"]),
+]
+
+
+@pytest.mark.parametrize("headers,raw,reason,irregular", ESTOPS)
+def test_the_estop_engages_whatever_is_wrong_with_the_request(client, stack, headers, raw, reason, irregular):
+    """Before: no token (401), a wrong one (403), a reason over 200 characters or a body that
+    is not an object (422) refused the e-stop, and it did not engage."""
+    rec = stack.rec
+    estop = msgs.key("1", "estop")
+    rec.clear()
+    r = client.post("/robots/1/estop", content=raw, headers={**headers, "content-type": "application/json"})
+    assert r.status_code == 202, r.text
+    assert r.json()["irregular"] == irregular and r.json()["published"][0]["reason"] == reason
+    sent = wait_for(lambda: rec.of(estop))[0]
+    assert sent.engaged and sent.reason == reason
+    assert client.get("/robots/1").json()["operator"]["estop"] is True
+    # Only the operator releases it.
+    assert client.post("/robots/1/release").status_code == 401
+    assert client.post("/robots/1/release", headers=MONITOR_AUTH).status_code == 403
+    time.sleep(0.1)
+    assert client.get("/robots/1").json()["operator"]["estop"] is True
+    assert client.post("/robots/1/release", headers=AUTH).status_code == 202
+    assert not client.get("/robots/1").json()["operator"]["estop"]
+
+
+def test_the_estop_of_every_robot_engages_without_a_token_and_is_logged_as_irregular(client, stack):
+    rec = stack.rec
+    rec.clear()
+    r = client.post("/estop", content=json.dumps({"reason": LONG}), headers={"content-type": "application/json"})
+    assert r.status_code == 202 and r.json()["irregular"] == ["a reason of 500 characters, truncated to 200"]
+    for rid in ("0", "1", "2"):
+        assert wait_for(lambda: rec.of(msgs.key(rid, "estop")))[0].engaged
+        assert client.post(f"/robots/{rid}/release", headers=AUTH).status_code == 202
+    log = wait_for(lambda: [line for line in stack.log.read_text().splitlines() if "every robot" in line])
+    assert "127.0.0.1:" in log[-1] and "(no token)" in log[-1] and "irregular request: no valid token" in log[-1]
+    assert client.post("/robots/9/estop").status_code == 404  # an unknown robot stays unknown
+
+
+def test_the_client_address_is_the_sockets_never_a_header(client, stack):
+    """Before: uvicorn took the client's address from X-Forwarded-For (it trusts 127.0.0.1 by
+    default), so a loopback client could name itself "testclient", which _is_loopback trusted."""
+    from dashboard.api import _is_loopback
+
+    assert not _is_loopback("testclient") and not _is_loopback("localhost") and _is_loopback("127.0.0.1")
+    for forwarded in ("203.0.113.9", "testclient", "127.0.0.1"):
+        r = client.get("/robots", headers={"X-Forwarded-For": forwarded})
+        assert r.status_code == 200, (forwarded, r.text)  # the peer is loopback; the header is not read
+
+
+def test_a_page_that_rebinds_its_name_to_loopback_is_not_local(client, stack):
+    """A DNS-rebinding page reaches 127.0.0.1 with its own name in Host: it needs a token."""
+    evil = {"Host": "evil.example.com"}
+    assert client.get("/robots", headers=evil).status_code == 401
+    assert client.get("/robots", headers={**evil, **MONITOR_AUTH}).status_code == 200
+    port = httpx.URL(stack.api).port
+    for local in (f"127.0.0.1:{port}", f"localhost:{port}", f"[::1]:{port}"):
+        assert client.get("/robots", headers={"Host": local}).status_code == 200
+
+
+def _ws_url(api: str, query: str = "") -> str:
+    return api.replace("https://", "wss://").replace("http://", "ws://") + "/stream" + query
+
+
+def _refused(url: str, **kwargs) -> int:
+    """The HTTP status a refused /stream handshake got."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    with pytest.raises(InvalidStatus) as err:
+        with connect(url, open_timeout=5, **kwargs):
+            pass
+    return err.value.response.status_code
+
+
+def _streams(url: str, **kwargs) -> dict:
+    from websockets.sync.client import connect
+
+    with connect(url, open_timeout=5, **kwargs) as ws:
+        return json.loads(ws.recv(timeout=3))
+
+
+def test_stream_checks_origin_and_token(stack):
+    """Before: a page on http://evil.example.com was served the fleet's status, no token asked."""
+    evil = "http://evil.example.com"
+    url = _ws_url(stack.api, "?robot=1")
+    for origin in (evil, "null", "http://127.0.0.1:1", f"http://127.0.0.2:{httpx.URL(stack.ui).port}"):
+        assert _refused(url, origin=origin) == 403, origin
+    assert _refused(url + f"&token={TOKEN}x", origin=evil) == 403
+    assert _refused(url, origin=evil, additional_headers={"Authorization": "Bearer wrong"}) == 403
+    # A foreign page that holds a token (either role) may watch.
+    assert "robots" in _streams(url + f"&token={MONITOR_TOKEN}", origin=evil)
+    assert "robots" in _streams(url, origin=evil, additional_headers=AUTH)
+    # This machine's own pages need none, nor does a client that sends no Origin (not a browser).
+    api_port, ui_port = httpx.URL(stack.api).port, httpx.URL(stack.ui).port
+    for origin in (f"http://127.0.0.1:{ui_port}", f"http://localhost:{ui_port}", f"http://127.0.0.1:{api_port}",
+                   f"https://localhost:{api_port}", None):
+        assert "robots" in _streams(url, origin=origin), origin
+
+
+def test_stream_connections_are_capped(stack):
+    """Before: no limit. The 17th concurrent /stream is closed 1013 (try again later)."""
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    from dashboard.api import MAX_STREAMS
+
+    url = _ws_url(stack.api)
+    open_ = [connect(url, open_timeout=5) for _ in range(MAX_STREAMS)]
+    try:
+        for ws in open_:
+            ws.recv(timeout=3)
+        with connect(url, open_timeout=5) as extra:
+            with pytest.raises(ConnectionClosed) as err:
+                extra.recv(timeout=3)
+            assert err.value.rcvd.code == 1013
+        open_.pop().close()
+        time.sleep(0.3)  # the server notices at its next send
+        assert "robots" in _streams(url)
+    finally:
+        for ws in open_:
+            ws.close()
+
+
+# ---- a non-loopback bind: --allow-remote and TLS -------------------------------------------
+def non_loopback_address() -> str | None:
+    """This host's own address on its default route (a UDP connect sends nothing), if not loopback."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect(("192.0.2.1", 9))
+        except OSError:
+            return None
+        addr = s.getsockname()[0]
+    return None if ipaddress.ip_address(addr).is_loopback else addr
+
+
+REMOTE = non_loopback_address()
+needs_remote = pytest.mark.skipif(REMOTE is None, reason="this host has no non-loopback address to be a remote client")
+
+
+class Remote(NamedTuple):
+    api: str  # https://127.0.0.1:<port>/api/v1 (loopback, through the 0.0.0.0 bind)
+    far: str  # https://<non-loopback address>:<port>/api/v1, or "" without one
+    ui_port: int
+    ca: ssl.SSLContext
+    ready: str  # the "dashboard ready:" line
+    token_file: Path
+    output: Path  # the process's stdout and stderr
+
+
+def _api_certificate(root: Path) -> tuple[Path, Path, Path]:
+    """(ca, cert, key): test_security's CA, and a certificate for this host's addresses."""
+    from test_security import _openssl, make_certs
+
+    certs = make_certs(root)
+    sans = "DNS:localhost,IP:127.0.0.1" + (f",IP:{REMOTE}" if REMOTE else "")
+    ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
+    _openssl("req", *ec, "-keyout", "api.key", "-out", "api.csr", "-subj", "/CN=swervenav api", cwd=certs)
+    (certs / "api.ext").write_text(f"subjectAltName={sans}\nbasicConstraints=CA:FALSE\nextendedKeyUsage=serverAuth\n")
+    _openssl("x509", "-req", "-in", "api.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+             "-out", "api.pem", "-days", "2", "-extfile", "api.ext", cwd=certs)
+    return certs / "ca.pem", certs / "api.pem", certs / "api.key"
+
+
+@pytest.fixture(scope="module")
+def remote(zenoh_router, tmp_path_factory):
+    """``python -m dashboard --host 0.0.0.0 --allow-remote --tls-cert .. --tls-key ..``, at the
+    default rate limit, with no token file yet (it creates one)."""
+    from conftest import free_loopback_port
+
+    tmp = tmp_path_factory.mktemp("remote")
+    ca, cert, key = _api_certificate(tmp)
+    port, api_port = free_loopback_port(), free_loopback_port()
+    token_file = tmp / "config" / "swervenav" / "api-token"
+    output = tmp / "dashboard.out"
+    with open(output, "w") as out:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "dashboard", "--connect", zenoh_router, "--robots", "2", "--host", "0.0.0.0",
+             "--allow-remote", "--tls-cert", str(cert), "--tls-key", str(key), "--port", str(port),
+             "--api-port", str(api_port), "--token-file", str(token_file), "--log-level", "INFO"],
+            cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        deadline = time.monotonic() + 40.0
+        ready = None
+        while ready is None and proc.poll() is None and time.monotonic() < deadline:
+            ready = next((x for x in output.read_text().splitlines() if x.startswith("dashboard ready:")), None)
+            time.sleep(0.1)
+        assert ready is not None, f"the remote dashboard did not start: {output.read_text()[-2000:]}"
+        far = f"https://{REMOTE}:{api_port}/api/v1" if REMOTE else ""
+        yield Remote(f"https://127.0.0.1:{api_port}/api/v1", far, port,
+                     ssl.create_default_context(cafile=str(ca)), ready, token_file, output)
+    finally:
+        stop_process(proc)
+
+
+def test_a_non_loopback_bind_needs_allow_remote_and_tls(capsys, tmp_path):
+    """Before: ``--host 0.0.0.0`` alone was accepted, serving plain HTTP to every network."""
+    from dashboard.__main__ import build_parser
+    from test_auth import dashboard_main
+
+    ca, cert, key = _api_certificate(tmp_path)
+    for argv, words in (
+        (["--host", "0.0.0.0"], "--host 0.0.0.0 is not a loopback address: other hosts could reach the API; "
+                                "add --allow-remote"),
+        (["--host", "192.0.2.77", "--allow-remote"], "--host 192.0.2.77 needs --tls-cert and --tls-key"),
+        (["--host", "::", "--allow-remote", "--tls-cert", str(cert)], "--tls-cert and --tls-key go together"),
+        (["--host", "0.0.0.0", "--allow-remote", "--tls-cert", str(cert), "--tls-key", str(tmp_path / "none.key")],
+         f"--tls-key {tmp_path / 'none.key'}"),
+        (["--host", "0.0.0.0", "--allow-remote", "--tls-cert", str(cert), "--tls-key", str(ca.with_suffix(".key"))],
+         "KEY_VALUES_MISMATCH"),  # the CA's key is not the certificate's
+        (["--host", "example.com", "--allow-remote"], "needs --tls-cert"),
+    ):
+        code, out = dashboard_main([*argv, "--token-file", str(tmp_path / "api-token")], capsys)
+        assert code == 2 and words in out, (argv, out)
+    assert not (tmp_path / "api-token").exists()  # refused before any token was made
+    assert "viser cannot serve TLS" in " ".join(build_parser().format_help().split())
+
+
+def test_remote_api_is_https_only_and_the_dashboard_stays_on_loopback(remote):
+    fields = dict(f.split("=", 1) for f in remote.ready.split()[2:])
+    api_port = httpx.URL(remote.api).port
+    assert fields["api"] == f"https://0.0.0.0:{api_port}/api/v1" and fields["ui"] == f"http://127.0.0.1:{remote.ui_port}"
+    assert "viser cannot serve TLS" in remote.output.read_text()
+    r = httpx.get(remote.api + "/health", verify=remote.ca, timeout=5.0)
+    assert r.status_code == 200 and r.json()["status"] == "ok"  # loopback: read without a token
+    with pytest.raises(httpx.TransportError):
+        httpx.get(f"http://127.0.0.1:{api_port}/api/v1/health", timeout=5.0)  # no clear text
+    with pytest.raises(httpx.ConnectError):
+        httpx.get(remote.api + "/health", timeout=5.0)  # a client that does not trust the CA
+    if REMOTE:
+        with pytest.raises(OSError):  # ConnectionRefusedError: viser did not bind the network
+            socket.create_connection((REMOTE, remote.ui_port), timeout=2).close()
+    socket.create_connection(("127.0.0.1", remote.ui_port), timeout=2).close()
+
+
+def test_the_dashboard_prints_where_the_tokens_are_never_a_token(remote):
+    """Before: a first start printed the generated token; the launcher keeps it in the stack log."""
+    from dashboard.auth import Credentials
+
+    creds = Credentials.load(remote.token_file)  # refuses a file others can read
+    assert remote.token_file.stat().st_mode & 0o777 == 0o600 and remote.token_file.parent.stat().st_mode & 0o777 == 0o700
+    text = remote.output.read_text()
+    assert f"created in {remote.token_file} (mode 0600)" in text
+    assert f"`swervenav token show --token-file {remote.token_file}` prints them" in text
+    assert creds.operator not in text and creds.monitor not in text
+
+
+@needs_remote
+def test_a_remote_client_needs_a_token_whatever_its_headers_say(remote, zenoh_router):
+    from dashboard.auth import Credentials
+
+    creds = Credentials.load(remote.token_file)
+    op, mon = ({"Authorization": f"Bearer {t}"} for t in (creds.operator, creds.monitor))
+    with httpx.Client(base_url=remote.far, verify=remote.ca, timeout=5.0) as c:
+        for headers in ({}, {"X-Forwarded-For": "127.0.0.1"}, {"X-Forwarded-For": "testclient"},
+                        {"Host": "127.0.0.1"}, {"Authorization": f"Bearer {TOKEN}"}):
+            assert c.get("/robots", headers=headers).status_code in (401, 403), headers
+        assert c.get("/robots", headers=mon).status_code == 200 and c.get("/health", headers=op).status_code == 200
+        r = c.post("/robots/0/goal", json={"x": 3.0, "y": 1.8}, headers=mon)
+        assert r.status_code == 403 and r.json()["detail"] == "monitor role is read-only"
+        assert c.post("/robots/0/goal", json={"x": 3.0, "y": 1.8}, headers=op).status_code == 202
+        assert c.post("/robots/0/cancel", headers=op).status_code == 202
+    url = _ws_url(remote.far)
+    assert _refused(url, ssl=remote.ca) == 403  # no Origin, but not local: a token is needed
+    assert "robots" in _streams(url + f"?token={creds.monitor}", ssl=remote.ca)
+
+
+@needs_remote
+def test_a_remote_estop_engages_without_a_token_and_only_the_operator_releases(remote, zenoh_router):
+    from dashboard.auth import Credentials
+
+    creds = Credentials.load(remote.token_file)
+    session = open_session(mode="client", connect=(zenoh_router,))
+    rec = Recorder(session, msgs.key("0", "estop"))
+    try:
+        with httpx.Client(base_url=remote.far, verify=remote.ca, timeout=5.0) as c:
+            assert c.post("/robots/0/estop", content=b"{").status_code == 202
+            assert wait_for(lambda: rec.of(msgs.key("0", "estop")))[0].engaged
+            assert c.post("/robots/0/release").status_code == 401
+            assert c.post("/robots/0/release", headers={"Authorization": f"Bearer {creds.monitor}"}).status_code == 403
+            assert c.post("/robots/0/release", headers={"Authorization": f"Bearer {creds.operator}"}).status_code == 202
+    finally:
+        rec.close()
+        session.close()
+    line = [x for x in remote.output.read_text().splitlines() if "e-stop of robot 0" in x][0]
+    assert f"engaged by {REMOTE}:" in line and "irregular request: no valid token; the body is not JSON" in line
+
+
+@needs_remote
+def test_mutating_calls_are_rate_limited_per_address_but_never_the_estop(remote):
+    """Before: no limit. At the default 20/s (burst 40) a client's 41st call in a burst is a 429."""
+    from dashboard.api import BURST, RATE
+    from dashboard.auth import Credentials
+
+    op = {"Authorization": f"Bearer {Credentials.load(remote.token_file).operator}"}
+    with httpx.Client(base_url=remote.far, verify=remote.ca, timeout=5.0) as far, \
+            httpx.Client(base_url=remote.api, verify=remote.ca, timeout=5.0) as near:
+        t0 = time.monotonic()
+        statuses = [far.post("/robots/1/cancel", headers=op) for _ in range(BURST + 30)]
+        elapsed = time.monotonic() - t0
+        limited = [r for r in statuses if r.status_code == 429]
+        assert limited and int(limited[0].headers["Retry-After"]) >= 1 and "too many calls" in limited[0].text
+        assert {r.status_code for r in statuses} == {202, 429}
+        assert sum(r.status_code == 202 for r in statuses) <= BURST + RATE * elapsed + 1
+        assert far.post("/robots/1/goal", json={"x": 3.0, "y": 1.8}, headers=op).status_code == 429
+        assert far.post("/robots/1/estop").status_code == 202  # never limited
+        assert near.post("/robots/1/cancel", headers=op).status_code == 202  # another address has its own bucket
+        time.sleep(1.5)
+        assert far.post("/robots/1/release", headers=op).status_code == 202  # the bucket refills
+
+
 # ---- schemathesis ------------------------------------------------------------------------
-def _schemathesis_calls(api: str, headers: dict[str, str], examples: int = 8) -> list[tuple[str, int]]:
-    """Every operation of the served spec with valid and invalid inputs; (method, status) of each call."""
+def _schemathesis_calls(api: str, headers: dict[str, str], examples: int = 8,
+                        skip: tuple[str, ...] = ()) -> list[tuple[str, int]]:
+    """Every operation of the served spec (but those whose path ends with one of ``skip``) with
+    valid and invalid inputs; (method, status) of each call."""
     import schemathesis
     from hypothesis import given
     from schemathesis.checks import not_a_server_error
@@ -329,6 +715,7 @@ def _schemathesis_calls(api: str, headers: dict[str, str], examples: int = 8) ->
     schema = schemathesis.openapi.from_url(api + "/openapi.json")
     operations = [result.ok() for result in schema.get_all_operations()]
     assert len(operations) >= 12
+    operations = [op for op in operations if not op.path.endswith(skip)]
     calls: list[tuple[str, int]] = []
     for operation in operations:
         for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
@@ -346,16 +733,17 @@ def _schemathesis_calls(api: str, headers: dict[str, str], examples: int = 8) ->
 def test_openapi_fuzz_never_gets_a_server_error(stack):
     """Every operation of the served spec, valid and invalid inputs, with the token: never a 5xx."""
     pytest.importorskip("schemathesis", reason="schemathesis is not installed (pip install '.[test]')")
-    calls = _schemathesis_calls(stack[0], AUTH)
+    calls = _schemathesis_calls(stack.api, AUTH)
     print("schemathesis:", len(calls), "calls, statuses", sorted({c for _, c in calls}))
     assert calls and max(c for _, c in calls) < 500
 
 
 def test_openapi_fuzz_without_the_token_changes_nothing(client, stack):
     """The same run with no token: every mutating call is refused (401, or 4xx for a malformed
-    request) and no state changes."""
+    request) and no state changes. The e-stops are left out: they engage without a token
+    (test_the_estop_engages_whatever_is_wrong_with_the_request)."""
     pytest.importorskip("schemathesis", reason="schemathesis is not installed (pip install '.[test]')")
-    _, _, rec = stack
+    rec = stack.rec
     commands = ("goal", "teleop", "control", "estop", "cancel", "reset")
 
     def published() -> set[str]:
@@ -382,24 +770,13 @@ def test_openapi_fuzz_without_the_token_changes_nothing(client, stack):
     time.sleep(2.5 * max(CONTROL_REPEAT, ESTOP_REPEAT))  # a window of one repeat period can miss a late repeat
     baseline = published()  # the repeats of whatever is held now
     rec.clear()
-    calls = _schemathesis_calls(stack[0], {}, examples=5)
+    calls = _schemathesis_calls(stack.api, {}, examples=5, skip=("/estop",))
     mutating = [c for m, c in calls if m in ("POST", "PUT", "PATCH", "DELETE")]
     assert mutating and all(400 <= c < 500 for c in mutating), sorted(set(mutating))  # refused, never 2xx
     assert mutating.count(401) > len(mutating) // 2
     time.sleep(0.3)
     assert published() <= baseline, published() - baseline  # no new command reached the bus
     assert state() == before
-
-
-def test_token_is_generated_once_saved_private_and_reused(tmp_path):
-    from dashboard.__main__ import resolve_token
-
-    path = tmp_path / "swervenav" / "api-token"
-    token, source = resolve_token(None, str(path))
-    assert source.startswith("generated") and len(token) >= 24 and path.read_text().strip() == token
-    assert path.stat().st_mode & 0o077 == 0  # owner only
-    assert resolve_token(None, str(path)) == (token, str(path))
-    assert resolve_token("given", str(path)) == ("given", "--token")
 
 
 def test_lidar_hits_are_drawn_at_the_pose_their_scan_was_taken():
