@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from services.common.robot import ConfigError, default_robot
-from services.planner import dwa, teb
+from services.planner import clearance, dwa, teb
 from services.planner.local import (
     LocalContext,
     LocalPlanner,
@@ -201,14 +201,14 @@ def test_dwa_footprint_clearance_matches_the_lidar_model():
     rng = np.random.default_rng(1)
     poses = np.column_stack([rng.normal(size=(7, 2)), rng.uniform(-np.pi, np.pi, 7)]).reshape(7, 1, 3)
     pts = rng.uniform(-4, 4, size=(200, 2))
-    got = dwa.footprint_clearance(poses, pts, ROBOT.footprint_length / 2, ROBOT.footprint_width / 2)
+    got = clearance.footprint_clearance(poses, pts, ROBOT.footprint_length / 2, ROBOT.footprint_width / 2)
     for k in range(7):
         ref = footprint_clearance(ROBOT, to_body(poses[k, 0], pts))
         if ref.min() > 0:
             assert got[k, 0] == pytest.approx(ref.min(), abs=1e-5)
         else:
             assert got[k, 0] <= 0
-    traj = dwa.predict_trajectories(np.array([[0.5, 0.1, 0.2], [0.3, 0.0, 0.0]]), np.array([1.0, 2.0]))
+    traj = clearance.predict_trajectories(np.array([[0.5, 0.1, 0.2], [0.3, 0.0, 0.0]]), np.array([1.0, 2.0]))
     assert np.allclose(traj[0, 1], integrate_twist(np.zeros(3), [0.5, 0.1, 0.2], 2.0))
     assert np.allclose(traj[1, 0], [0.3, 0.0, 0.0])
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from services.common.robot import default_robot
-from services.planner.dwa import DWAPlanner, footprint_clearance
+from services.planner.clearance import footprint_clearance
+from services.planner.dwa import DWAPlanner
 from services.planner.local import LocalContext, integrate_twist, to_body
 from services.planner.movers import MoverParams, MoverTracker, clusters
 from services.planner.shield import SafetyShield

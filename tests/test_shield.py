@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from services.common.robot import ConfigError, default_robot
-from services.planner.dwa import footprint_clearance, predict_trajectories
+from services.planner.clearance import footprint_clearance, predict_trajectories
 from services.planner.local import LocalContext
 from services.planner.shield import SafetyShield, ShieldParams
 from test_dwa_teb import assert_no_contact, closed_loop, footprint_hits_segment, wall_points

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.common.robot import RobotConfig
-from services.planner.dwa import footprint_clearance
+from services.planner.clearance import footprint_clearance
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ xdot = vx cos th - vy sin th,  ydot = vx sin th + vy cos th,  thdot = wz.
 
 from __future__ import annotations
 
+import importlib
 import math
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
@@ -20,6 +21,7 @@ import numpy as np
 import yaml
 
 from services.common.robot import ConfigError, RobotConfig
+from services.sim.lidar import N_SECTORS, LidarConfig, denormalise, sector_points
 
 T = TypeVar("T")
 
@@ -60,8 +62,6 @@ class SectorView:
     """
 
     def __init__(self, inner: LocalPlanner, robot: RobotConfig, per_sector: int = 1, lidar=None) -> None:
-        from services.sim.lidar import LidarConfig
-
         if int(per_sector) != per_sector or per_sector < 1:
             raise ValueError(f"per_sector must be an integer >= 1, got {per_sector!r}")
         self.inner, self.robot, self.per_sector = inner, robot, int(per_sector)
@@ -71,8 +71,6 @@ class SectorView:
         self.inner.reset()
 
     def act(self, ctx: LocalContext) -> np.ndarray:
-        from services.sim.lidar import N_SECTORS, denormalise, sector_points
-
         if ctx.obs is None:
             raise ValueError("SectorView needs the policy state in ctx.obs")
         clear = denormalise(np.asarray(ctx.obs[:N_SECTORS], dtype=float), self.lidar)
@@ -170,20 +168,17 @@ def register_local_planner(name: str, factory: Callable[..., LocalPlanner]) -> N
     _FACTORIES[name] = factory
 
 
-def _dwa(robot: RobotConfig, **kw: Any) -> LocalPlanner:
-    from services.planner.dwa import DWAPlanner
-
-    return DWAPlanner(robot, **kw)
-
-
-def _teb(robot: RobotConfig, **kw: Any) -> LocalPlanner:
-    from services.planner.teb import TEBPlanner
-
-    return TEBPlanner(robot, **kw)
+def _lazy(path: str) -> Callable[..., LocalPlanner]:
+    """A factory that imports ``module:Class`` on first use: the base imports no planner
+    (no cycle), and TEB's scipy loads only for a TEB."""
+    def factory(robot: RobotConfig, **kw: Any) -> LocalPlanner:
+        module, cls = path.split(":")
+        return getattr(importlib.import_module(module), cls)(robot, **kw)
+    return factory
 
 
-register_local_planner("dwa", _dwa)
-register_local_planner("teb", _teb)
+register_local_planner("dwa", _lazy("services.planner.dwa:DWAPlanner"))
+register_local_planner("teb", _lazy("services.planner.teb:TEBPlanner"))
 
 
 def local_planner_names() -> list[str]:

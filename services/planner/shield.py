@@ -37,8 +37,9 @@ import numpy as np
 
 from services.common.robot import ConfigError, RobotConfig
 from services.fuzzy.controller import ModeSelector, target_wheels_batch
-from services.planner.dwa import (DWAPlanner, dynamic_window, footprint_clearance, predict_trajectories,
-                                  rollout_clearance, split_movers, thin_points, track_movers)
+from services.planner.clearance import (footprint_clearance, predict_trajectories, rollout_clearance, split_movers,
+                                        thin_points, track_movers)
+from services.planner.dwa import DWAPlanner, dynamic_window  # the shield's fallback is DWA itself
 from services.planner.local import LocalContext, load_params
 from services.planner.movers import MoverTracker
 

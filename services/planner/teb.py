@@ -69,7 +69,7 @@ from scipy import linalg, ndimage
 from services.common.robot import RobotConfig
 from services.planner.astar import PlanningError, plan
 from services.fuzzy.controller import ModeSelector, target_wheels_batch
-from services.planner.dwa import (
+from services.planner.clearance import (
     footprint_clearance,
     predict_trajectories,
     rollout_clearance,
