@@ -302,7 +302,8 @@ def test_teleop_streams_through_the_fuzzy_keys_and_estop_holds_zero(client, stac
     assert len(moving) >= 5 and all(m.source == "teleop" and m.wz == 0.1 for m in moving)  # ~20 Hz
     wait_for(lambda: rec.of(teleop)[-1].vx == 0.0, timeout=2.0)  # the timed command expired: zero
     # E-stop: EStop engaged, zero teleop at ~20 Hz, and commands refused until the release.
-    client.post("/robots/2/teleop", json={"vx": 0.3, "duration_s": 5}, headers=AUTH)
+    driving = client.post("/robots/2/teleop", json={"vx": 0.3, "duration_s": MAX_TELEOP_DURATION}, headers=AUTH)
+    assert driving.status_code == 202, driving.text  # driving when the e-stop comes
     assert client.post("/robots/2/estop", json={"reason": "test"}, headers=AUTH).status_code == 202
     assert wait_for(lambda: rec.of(estop))[-1].engaged
     time.sleep(0.1)
