@@ -143,7 +143,7 @@ class Bridge:
         changed = []
         with self.lock:
             for rid, latch in replies:
-                if self._latch_changed.get(rid, -float("inf")) >= asked:
+                if self._latch_changed.get(rid, -float("inf")) > asked:
                     continue
                 if latch.engaged and self.control.adopt_estop(rid, True, latch.reason):
                     changed.append(rid)

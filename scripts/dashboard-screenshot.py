@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -30,7 +31,7 @@ from services.sim.scenario import load_scenario  # noqa: E402
 
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
-TOKEN = "screenshot"
+TOKEN = secrets.token_urlsafe(24)  # this run's operator token (dashboard/auth.py: >= 24 characters)
 
 
 def free_port() -> int:
