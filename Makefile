@@ -32,7 +32,7 @@ policy: $(STAMP)
 	$(BIN)/python -m services.policy.imitate --out runs/clone --velocity-in-state --steer-in-state --shield --dagger 6 --steps 8000 --seed 0 \
 		--expert-margin 0.25 --mode-head --select 3
 	$(BIN)/swervenav train --init-actor runs/clone --routes 1 --min-dwell 2 --learning-starts 16000 --critic-warmup 5000 \
-		--init-alpha 0.01 --prior-weight 5 --episodes 2459 --max-updates 53186 --seed 0 --out runs/policy
+		--init-alpha 0.01 --prior-weight 5 --episodes 2459 --max-updates 53186 --seed 0 --out runs/policy --force
 
 test: $(STAMP) browser
 	$(BIN)/python -m pytest -q

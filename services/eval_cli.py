@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+from services.common import atomic
+from services.common.args import SEED, integer
 from services.common.robot import ConfigError
 
 
@@ -22,12 +24,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", choices=METHODS, default="proposed")
     p.add_argument("--scenario", default="all", help="S1, S2, S3, all, or a scenario YAML path")
     p.add_argument("--trials", type=int, default=None, help="tasks per scenario (default: all)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--backend", choices=("pybullet", "fast"), default="pybullet")
     p.add_argument("--policy", default=None, help="policy directory for 'proposed' (default: the shipped one)")
     p.add_argument("--json", metavar="OUT", default=None, help="write the results as JSON")
     p.add_argument("--plots", metavar="DIR", default=None, help="trajectory and comparison plots")
-    p.add_argument("--workers", type=int, default=2, help="parallel processes")
+    p.add_argument("--workers", type=integer(1), default=2, help="parallel processes")
     p.add_argument("--lookahead", type=float, default=None, help="[m] local goal distance along the A* path")
     p.add_argument("--shield", nargs="?", const="on", default=None, choices=("on", "dwa"),
                    help="proposed: the safety shield between the policy and the fuzzy controller; "
@@ -71,8 +73,8 @@ def run(args: argparse.Namespace) -> int:
             return 2
         cfg.dock_time = args.dock
     if args.lookahead is not None:
-        if not args.lookahead > 0:
-            print(f"error: --lookahead must be > 0, got {args.lookahead}", file=sys.stderr)
+        if not (math.isfinite(args.lookahead) and args.lookahead > 0):
+            print(f"error: --lookahead must be > 0 and finite, got {args.lookahead}", file=sys.stderr)
             return 2
         cfg.lookahead = args.lookahead
     if args.shield and not (args.compare or args.method == "proposed"):
@@ -84,13 +86,14 @@ def run(args: argparse.Namespace) -> int:
         return 2
     cfg.driver = args.driver
     if args.min_dwell is not None:
-        if not args.min_dwell >= 0:
-            print(f"error: --min-dwell must be >= 0, got {args.min_dwell}", file=sys.stderr)
+        if not (math.isfinite(args.min_dwell) and args.min_dwell >= 0):
+            print(f"error: --min-dwell must be >= 0 and finite, got {args.min_dwell}", file=sys.stderr)
             return 2
         cfg.min_dwell = args.min_dwell
     if args.clearance_weight is not None:
-        if not args.clearance_weight >= 0:
-            print(f"error: --clearance-weight must be >= 0, got {args.clearance_weight}", file=sys.stderr)
+        if not (math.isfinite(args.clearance_weight) and args.clearance_weight >= 0):
+            print(f"error: --clearance-weight must be >= 0 and finite, got {args.clearance_weight}",
+                  file=sys.stderr)
             return 2
         cfg.clearance_weight = args.clearance_weight
     if args.dwa_margin is not None:
@@ -116,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
         print("\n" + table)
         out = Path(args.plots or ".") / "compare.md"
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(table + "\n")
+        atomic.write_text(out, table + "\n")
     if args.json:
         save_json(all_results if args.compare else all_results[args.method], args.json)
     if args.plots:

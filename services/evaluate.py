@@ -51,8 +51,9 @@ from pathlib import Path
 
 import numpy as np
 
+from services.common import atomic
 from services.common.kinematics import MODE_NAMES
-from services.common.robot import RobotConfig, default_robot
+from services.common.robot import ConfigError, RobotConfig, default_robot
 from services.fuzzy.controller import ControllerSettings
 from services.planner.dock import DockSettings, dock_clear, dock_twist
 from services.planner.follower import LOOKAHEAD, WaypointFollower
@@ -383,7 +384,9 @@ def evaluate(method: str, scenarios: list[str], trials: int | None = None, seed:
     jobs = []
     for name in scenarios:
         scn = load_scenario(name)
-        n = len(scn.tasks) if trials is None else min(trials, len(scn.tasks))
+        if trials is not None and trials > len(scn.tasks):  # refused, not cut down to what is there
+            raise ConfigError(f"{trials} trials asked of {scn.name}, which has {len(scn.tasks)} tasks")
+        n = len(scn.tasks) if trials is None else trials
         jobs += [(name, k, method, cfg, seed + k) for k in range(n)]
     done: list[Trial] = []
     from tqdm import tqdm
@@ -468,7 +471,8 @@ def plot_trials(trials: list[Trial], out_dir: Path, all_results: dict[str, dict[
         ax.set_aspect("equal")
         ax.set_title(f"{scn_name} - {method}: trajectories coloured by motion mode (x = failure)")
         fig.tight_layout()
-        fig.savefig(out_dir / f"traj_{scn_name}_{method}.png", dpi=100)
+        with atomic.atomic_path(out_dir / f"traj_{scn_name}_{method}.png") as tmp:
+            fig.savefig(tmp, dpi=100)
         plt.close(fig)
     if all_results:
         fig, axes = plt.subplots(1, 4, figsize=(16, 4))
@@ -481,7 +485,8 @@ def plot_trials(trials: list[Trial], out_dir: Path, all_results: dict[str, dict[
             ax.set_title(key)
         axes[0].legend()
         fig.tight_layout()
-        fig.savefig(out_dir / "compare.png", dpi=100)
+        with atomic.atomic_path(out_dir / "compare.png") as tmp:
+            fig.savefig(tmp, dpi=100)
         plt.close(fig)
 
 
@@ -495,7 +500,7 @@ def _finite(x):
 
 
 def save_json(results: dict, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(_finite(results), indent=2, allow_nan=False))
+    atomic.write_text(path, json.dumps(_finite(results), indent=2, allow_nan=False))
 
 
 def trials_json(trials: list[Trial]) -> list[dict]:

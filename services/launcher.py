@@ -52,7 +52,7 @@ from typing import Any, TextIO
 import yaml
 import zenoh
 
-from services.common import msgs
+from services.common import msgs, pidfile
 from services.common.args import integer, non_negative, positive, robots
 from services.common.robot import ConfigError
 
@@ -683,9 +683,10 @@ class Launcher:
     # ---- state file --------------------------------------------------------------------
     def write_state(self) -> None:
         self.run_dir.write({
-            "pid": os.getpid(), "port": int(self.values["port"]), "endpoint": self.endpoint,
+            **pidfile.record(os.getpid()), "port": int(self.values["port"]), "endpoint": self.endpoint,
             "started": time.time(), "argv": sys.argv,
-            "services": {c.name: {"pid": c.pid, "restarts": c.restarts, "last_rc": c.last_rc,
+            "services": {c.name: {"pid": c.pid, "start_ticks": pidfile.start_ticks(c.pid) if c.pid else None,
+                                  "restarts": c.restarts, "last_rc": c.last_rc,
                                   "module": c.inst.service.module} for c in self.children},
             "alive": sorted(self.alive()),
         })
@@ -963,17 +964,24 @@ def run_down(args: argparse.Namespace) -> int:
         print(f"no stack running from {run_dir}")
         return 0
     pid = int(state["pid"])
+    recorded = pidfile.ProcessIdentity.from_dict(state)
+    why = ("up.json records no start time and command line" if recorded is None
+           else pidfile.send_signal(recorded, signal.SIGTERM))
+    if why is not None:  # a stale up.json whose pid now names another process: never signal that one
+        RunDir(run_dir).release()
+        print(f"error: {run_dir / 'up.json'} names pid {pid}, which is not the `swervenav up` that wrote it "
+              f"({why}): not signalling it; removed the stale up.json and up.pid", file=sys.stderr)
+        return EXIT_CONFIG
     print(f"stopping the stack of pid {pid} (port {state.get('port')})")
-    os.kill(pid, signal.SIGTERM)
     end = time.monotonic() + args.timeout
     while _alive(pid) and time.monotonic() < end:
         time.sleep(0.1)
     if _alive(pid):
         print(f"pid {pid} did not stop within {args.timeout:g} s: killing it and its services")
-        os.kill(pid, signal.SIGKILL)
+        pidfile.send_signal(recorded, signal.SIGKILL)
     for name, svc in (state.get("services") or {}).items():
         child = svc.get("pid")
-        if child and _alive(int(child)):
+        if child and _alive(int(child)) and pidfile.start_ticks(int(child)) == svc.get("start_ticks"):
             try:
                 os.killpg(int(child), signal.SIGKILL)
             except (ProcessLookupError, PermissionError):

@@ -44,3 +44,13 @@ def integer(lo: int, hi: int | None = None) -> Callable[[str], int]:
 
 
 robots = integer(1, MAX_ROBOTS)  # --robots: how many robots a world holds
+SEED_MAX = 2**32 - 1  # numpy takes no negative seed, torch none above 2**64 - 1: one range for both
+SEED = integer(0, SEED_MAX)  # --seed
+
+
+def beyond_limit(name: str, value: float, limit: float, unit: str, what: str) -> str | None:
+    """Why ``value`` is out of [-limit, limit] (``what`` names the limit), or None: input beyond
+    the robot's limits is refused, not scaled down without a word."""
+    if abs(value) > limit:
+        return f"{name} must be within +-{limit:g} {unit} ({what}), got {value:g}"
+    return None

@@ -7,6 +7,7 @@ import json
 import math
 import sys
 
+from services.common.args import beyond_limit
 from services.common.robot import RobotConfig
 from services.fuzzy.controller import ModeSelector, WheelCommand, target_wheels
 from services.fuzzy.membership import plot_memberships
@@ -17,7 +18,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "fuzzy",
         help="mode, memberships and wheel commands of a body command",
         description="Print the fuzzy controller's steady-state output for VX VY WZ "
-        "([m/s] [m/s] [rad/s]); '-' reads one 'VX VY WZ' line at a time from stdin "
+        "([m/s] [m/s] [rad/s], each within the robot's vx_max, vy_max, wz_max: beyond is refused); '-' reads one 'VX VY WZ' line at a time from stdin "
         "and prints one JSON object per line.",
     )
     p.add_argument("values", nargs="*", metavar="VX VY WZ", help="body command, or '-' for stdin")
@@ -27,17 +28,22 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _parse_triple(tokens: list[str]) -> tuple[float, float, float]:
+def _parse_triple(tokens: list[str], robot: RobotConfig) -> tuple[float, float, float]:
+    """VX VY WZ, each finite and within the robot's limit (the controller would scale it down)."""
     if len(tokens) != 3:
         raise ValueError(f"expected 3 numbers VX VY WZ, got {len(tokens)}")
     out = []
-    for name, tok in zip(("VX", "VY", "WZ"), tokens):
+    limits = (("vx_max", robot.vx_max, "m/s"), ("vy_max", robot.vy_max, "m/s"), ("wz_max", robot.wz_max, "rad/s"))
+    for name, tok, (field, limit, unit) in zip(("VX", "VY", "WZ"), tokens, limits):
         try:
             v = float(tok)
         except ValueError:
             raise ValueError(f"{name} is not a number: {tok!r}") from None
         if not math.isfinite(v):
             raise ValueError(f"{name} must be finite, got {tok!r}")
+        why = beyond_limit(name, v, limit, unit, f"robot {robot.name}'s {field}")
+        if why:
+            raise ValueError(why)
         out.append(v)
     return out[0], out[1], out[2]
 
@@ -66,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
             if not line.strip():
                 continue
             try:
-                cmd = target_wheels(selector, *_parse_triple(line.split()))
+                cmd = target_wheels(selector, *_parse_triple(line.split(), robot))
             except ValueError as exc:
                 print(f"error: line {n}: {exc}", file=sys.stderr)
                 code = 2
@@ -74,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
             print(json.dumps(cmd.to_dict()), flush=True)
         return code
     try:
-        cmd = target_wheels(selector, *_parse_triple(args.values))
+        cmd = target_wheels(selector, *_parse_triple(args.values, robot))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -40,10 +40,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from services.common.robot import RobotConfig
+from services.common.robot import ConfigError, RobotConfig
 from services.sim.layouts import plan_inflation
 from services.sim.occupancy import Grid, distance_field, rasterise
-from services.sim.scenario import Scenario
+from services.sim.scenario import MAX_SIDE, Scenario
 
 log = logging.getLogger(__name__)
 
@@ -364,6 +364,20 @@ def _nearest_in(region: np.ndarray, cell: np.ndarray, resolution: float) -> tupl
 
 
 # ---- the planner of a scenario ---------------------------------------------------------
+MAX_GRID_CELLS = int((MAX_SIDE / 0.1) ** 2)  # the largest floor at the default 0.1 m: 25 M cells
+
+
+def grid_too_big(scenario: Scenario, resolution: float) -> str | None:
+    """Why the planning grid of ``scenario`` at ``resolution`` would not fit (cells beyond
+    MAX_GRID_CELLS: a fine --resolution or a floor built in code), or None."""
+    x0, y0, x1, y1 = scenario.bounds
+    cols, rows = math.ceil((x1 - x0) / resolution), math.ceil((y1 - y0) / resolution)
+    if cols * rows > MAX_GRID_CELLS:
+        return (f"{scenario.source}: a {x1 - x0:g} x {y1 - y0:g} m floor at {resolution:g} m per cell is "
+                f"{cols} x {rows} cells, beyond the planner's limit of {MAX_GRID_CELLS:,} (MAX_GRID_CELLS)")
+    return None
+
+
 @dataclass
 class GlobalPlanner:
     """A* on a scenario's grid inflated by half the footprint width plus ``margin``."""
@@ -382,6 +396,9 @@ class GlobalPlanner:
 
     def __post_init__(self):
         self.inflation = plan_inflation(self.robot, self.margin)
+        too_big = grid_too_big(self.scenario, self.resolution)
+        if too_big:
+            raise ConfigError(too_big)
         self.grid = rasterise(self.scenario, self.resolution, self.inflation)
         self.blocked_mask = np.zeros_like(self.grid.occupied)
         self._static_penalty: np.ndarray | None = None

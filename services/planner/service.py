@@ -245,12 +245,12 @@ class PlannerNode:
         if msg.scenario != self.scenario_name:
             try:
                 scenario = load_scenario(msg.scenario)
+                planner = self._make_planner(scenario)  # ConfigError too: a grid beyond MAX_GRID_CELLS
             except ConfigError as exc:
                 self.drops.drop("scenario")
                 log.warning("reset %d ignored: %s", msg.id, exc)
                 return False
-            self.scenario, self.scenario_name = scenario, msg.scenario
-            self.planner = self._make_planner(scenario)
+            self.scenario, self.scenario_name, self.planner = scenario, msg.scenario, planner
         self.reset_id = msg.id
         self._set_robots(msg.robots)
         for r in self.robots.values():

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.common import atomic
 from services.policy.train import Trainer, TrainConfig, read_metrics, smooth
 
 VARIANTS = ("hierarchical", "pure")
@@ -80,7 +81,8 @@ def plot(runs: dict[str, list[dict[str, np.ndarray]]], out: Path) -> None:
         ax.legend()
     fig.suptitle("Ablation: hierarchical (SAC + fuzzy) vs pure DRL (mean, min-max over seeds)")
     fig.tight_layout()
-    fig.savefig(out, dpi=100)
+    with atomic.atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)
 
 
@@ -107,6 +109,6 @@ def report(out: Path, seeds: list[int]) -> str:
     summary = summarise(runs)
     plot(runs, out / "ablation.png")
     text = table(summary)
-    (out / "ablation.md").write_text(text + "\n")
-    (out / "ablation.json").write_text(json.dumps(summary, indent=2))
+    atomic.write_text(out / "ablation.md", text + "\n")
+    atomic.write_text(out / "ablation.json", json.dumps(summary, indent=2))
     return text

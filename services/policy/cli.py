@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
+
+from services.common.args import SEED, SEED_MAX
 
 
 FINE_TUNE_OPTIONS = (  # flag, type, metavar, help: the knobs of starting SAC from a trained actor
@@ -24,7 +27,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "procedural layout generator. Ctrl-C keeps a usable checkpoint; --resume DIR continues.")
     p.add_argument("--mode", choices=("hierarchical", "pure"), default="hierarchical")
     p.add_argument("--episodes", type=int, default=None, help="episodes to train for (default 2000)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--out", default="runs/train", help="output directory")
     p.add_argument("--envs", type=int, default=None, help="parallel episodes (default 8)")
     p.add_argument("--updates-per-step", type=int, default=None, help="SAC updates per vectorised step")
@@ -33,6 +36,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-updates", type=int, default=None, metavar="N",
                    help="stop once the agent has made N SAC updates (an exact stop point, unlike --time-limit)")
     p.add_argument("--resume", metavar="DIR", default=None, help="continue the run in DIR")
+    p.add_argument("--force", action="store_true",
+                   help="start a new run even if --out is not empty (the earlier run's files are replaced)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--velocity-in-state", action="store_true",
                    help="variant: append the measured body twist to the state (44 values, not the method's 41)")
@@ -70,12 +75,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _positive(name: str, v: int | float | None) -> None:
-    if v is not None and v <= 0:
-        raise SystemExit(f"error: --{name} must be > 0, got {v}")
+    """Exit 2 (a bad option, as everywhere) unless ``v`` is None or > 0 (NaN is not)."""
+    if v is not None and not v > 0:
+        print(f"error: --{name} must be > 0, got {v}", file=sys.stderr)
+        raise SystemExit(2)
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from services.policy.train import Trainer, TrainConfig
+    from services.policy.train import Trainer, TrainConfig, clear_run, out_conflict
 
     for name in ("episodes", "envs", "updates_per_step", "time_limit"):
         _positive(name.replace("_", "-"), getattr(args, name))
@@ -96,6 +103,7 @@ def run_train(args: argparse.Namespace) -> int:
         print(f"error: {', '.join(fixed)} cannot change on --resume (the run's state and reward are fixed)",
               file=sys.stderr)
         return 2
+    conflict = None
     if args.resume:
         cfg_file = Path(args.resume) / "config.json"
         if not cfg_file.is_file():
@@ -115,6 +123,10 @@ def run_train(args: argparse.Namespace) -> int:
                           realise_weight=args.realise_weight or 0.0, min_dwell=args.min_dwell,
                           structure=args.structure or 0.0)
         out, resume = Path(args.out), False
+        conflict = out_conflict(out)
+        if conflict and (not args.force or not out.is_dir()):  # a second run never silently replaces the first
+            print(f"error: {conflict}", file=sys.stderr)
+            return 2
         bad = _init_options(args, cfg)
         if bad:
             print(f"error: {bad}", file=sys.stderr)
@@ -134,6 +146,8 @@ def run_train(args: argparse.Namespace) -> int:
             print(f"error: --max-updates must be >= 1, got {args.max_updates}", file=sys.stderr)
             return 2
         cfg.max_updates = args.max_updates
+    if conflict:  # --force
+        clear_run(out)
     trainer = Trainer(cfg, out, resume=resume, progress=not args.no_progress)
     summary = trainer.run()
     print(json.dumps(summary))
@@ -143,10 +157,14 @@ def run_train(args: argparse.Namespace) -> int:
 
 def _init_options(args: argparse.Namespace, cfg) -> str | None:
     """Apply --init-actor and its companions to ``cfg``; an error message, or None."""
+    from services.policy.networks import SIGMA_MIN
+
     for name in ("init_std", "prior_weight", "init_alpha"):
         v = getattr(args, name)
         if v is not None and not (0 <= v < float("inf")):
             return f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}"
+    if args.init_std is not None and args.init_std < 2 * SIGMA_MIN:  # (the trainer's floor, never applied silently)
+        return f"--init-std must be >= {2 * SIGMA_MIN:g} (twice the actor's least std), got {args.init_std}"
     if args.init_alpha is not None:
         if args.init_alpha <= 0:
             return f"--init-alpha must be > 0, got {args.init_alpha}"
@@ -193,6 +211,12 @@ def run_ablation(args: argparse.Namespace) -> int:
         print(f"error: --seeds must be comma-separated integers, got {args.seeds!r}", file=sys.stderr)
         return 2
     _positive("episodes", args.episodes)
+    if not (math.isfinite(args.time_limit) and args.time_limit >= 0):
+        print(f"error: --time-limit must be a finite number of minutes >= 0, got {args.time_limit}", file=sys.stderr)
+        return 2
+    if any(s < 0 or s > SEED_MAX for s in seeds):
+        print(f"error: --seeds must be in [0, {SEED_MAX}], got {args.seeds}", file=sys.stderr)
+        return 2
     table = run(args.episodes, seeds, Path(args.out), args.time_limit, progress=not args.no_progress)
     print(table)
     return 0

@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.common import atomic
 from services.planner.follower import LOOKAHEAD
 
 TRAIN_NOTE = "random procedural layouts only (S1, S2, S3 are held out for evaluation)"
@@ -412,7 +413,7 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True, save_data: bool = 
     Policy(actor, meta).save(out)
     summary = {"config": asdict(cfg), "rounds": log, "final_loss": loss, "wall_s": time.monotonic() - t0,
                "train_scenarios": TRAIN_NOTE, **({"selection": selection} if selection else {})}
-    (out / "imitate.json").write_text(json.dumps(summary, indent=2))
+    atomic.write_text(out / "imitate.json", json.dumps(summary, indent=2))
     return summary
 
 

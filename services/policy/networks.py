@@ -56,6 +56,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from services.common import atomic
+
 SIGMA_MIN = 1e-4
 LOG2 = math.log(2.0)
 RESIDUAL_CLIP = 0.99  # |v| bound before atanh: atanh(0.99) = 2.65 keeps the base finite
@@ -248,8 +250,10 @@ class Policy:
     def save(self, directory: str | Path) -> Path:
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        torch.save(self.actor.state_dict(), directory / "policy.pt")
-        (directory / "policy.json").write_text(json.dumps(self.meta, indent=2))
+        meta = json.dumps(self.meta, indent=2)  # first: a bad meta must not leave a new .pt beside the old .json
+        with atomic.atomic_path(directory / "policy.pt") as tmp:  # a deployed policy is never half a file
+            torch.save(self.actor.state_dict(), tmp)
+        atomic.write_text(directory / "policy.json", meta)
         return directory / "policy.pt"
 
     def act(self, obs: np.ndarray) -> np.ndarray:

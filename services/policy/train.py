@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from services.common import atomic
 from services.fuzzy.controller import ControllerSettings
 from services.planner.follower import LOOKAHEAD
 from services.policy.networks import Policy
@@ -105,6 +106,28 @@ class TrainConfig:
         return cls(sac=sac, **{k: v for k, v in d.items() if k in known})
 
 
+RUN_FILES = ("config.json", "metrics.csv", "checkpoint.pt", "policy.pt", "policy.json", "curves.png", "summary.json")
+
+
+def out_conflict(out: Path) -> str | None:
+    """Why a new run may not start in ``out`` (it holds something, likely an earlier run), or None."""
+    if out.exists() and not out.is_dir():
+        return f"--out {out} is a file, not a directory"
+    if out.is_dir() and any(out.iterdir()):
+        return (f"--out {out} is not empty (an earlier run?): pass --resume {out} to continue that run, "
+                f"or --force to replace it")
+    return None
+
+
+def clear_run(out: Path) -> None:
+    """Remove an earlier run's artefacts from ``out`` (``--force``), so no file mixes two runs;
+    anything else in the directory is left alone."""
+    for name in RUN_FILES:
+        (out / name).unlink(missing_ok=True)
+    for events in (out / "tb").glob("events.out.tfevents.*"):
+        events.unlink()
+
+
 def controller_settings(cfg: TrainConfig) -> ControllerSettings:
     """The fuzzy controller a run trains through (its config's ``paper_exact_fuzzy``, ``min_dwell``)."""
     return ControllerSettings.with_dwell(cfg.min_dwell, paper_exact=cfg.paper_exact_fuzzy)
@@ -150,7 +173,7 @@ class Trainer:
         self._level_hist: deque = deque(maxlen=50)
         if resume:
             self._load()
-        (self.out / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+        atomic.write_text(self.out / "config.json", json.dumps(cfg.to_dict(), indent=2))
 
     # ---- artefacts -------------------------------------------------------------------
     def policy(self) -> Policy:
@@ -188,11 +211,10 @@ class Trainer:
             self.agent.prior_weight = float(self.cfg.prior_weight)
 
     def save(self) -> None:
-        tmp = self.out / "checkpoint.pt.tmp"
         prior = self.agent.prior.state_dict() if self.agent.prior is not None else None
-        torch.save({"agent": self.agent.state_dict(), "buffer": self.buffer.state_dict(), "episode": self.episode,
-                    "env_steps": self.env_steps, "wall": self._wall(), "level": self.level, "prior": prior}, tmp)
-        tmp.replace(self.out / "checkpoint.pt")  # atomic: a Ctrl-C never leaves half a file
+        with atomic.atomic_path(self.out / "checkpoint.pt") as tmp:  # a Ctrl-C never leaves half a file
+            torch.save({"agent": self.agent.state_dict(), "buffer": self.buffer.state_dict(), "episode": self.episode,
+                        "env_steps": self.env_steps, "wall": self._wall(), "level": self.level, "prior": prior}, tmp)
         self.policy().save(self.out)
 
     def _load(self) -> None:
@@ -319,7 +341,7 @@ class Trainer:
         summary = {"episodes": self.episode, "env_steps": self.env_steps, "updates": self.agent.updates,
                    "wall_s": self._wall(), "success_last100": float(np.mean(recent)) if recent else 0.0,
                    "interrupted": interrupted}
-        (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
+        atomic.write_text(self.out / "summary.json", json.dumps(summary, indent=2))
         return summary
 
     def _pretrain(self) -> None:
@@ -454,7 +476,7 @@ def _upgrade_csv(csv_path: Path) -> None:
         if tuple(reader.fieldnames or ()) == METRIC_FIELDS:
             return
         rows = list(reader)
-    with csv_path.open("w", newline="") as f:
+    with atomic.atomic_path(csv_path) as tmp, tmp.open("w", newline="") as f:  # the run's history stays whole
         w = csv.DictWriter(f, fieldnames=METRIC_FIELDS, extrasaction="ignore")
         w.writeheader()
         w.writerows({k: r.get(k) or 0 for k in METRIC_FIELDS} for r in rows)
@@ -507,5 +529,6 @@ def plot_curves(csv_path: str | Path, out: str | Path, title: str = "training") 
     lv.set_ylim(0, 1)
     fig.suptitle(title + " - policy episodes only")
     fig.tight_layout()
-    fig.savefig(out, dpi=100)
+    with atomic.atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=100)
     plt.close(fig)

@@ -33,6 +33,8 @@ import yaml
 from services.common.robot import ConfigError
 
 SCENARIO_DIR = Path(__file__).with_name("scenarios")
+MAX_SIDE = 500.0  # [m] longest floor side accepted: far above S1-S3 (<= 30 m) and any one factory hall;
+#                  the planner's 0.1 m grid is already 25 M cells there (1e12 at 1e5 m: a MemoryError)
 SHIPPED = ("S1", "S2", "S3")
 
 
@@ -229,6 +231,9 @@ def parse_scenario(raw: Any, source: str = "<dict>") -> Scenario:
     bounds = r.vec(raw, "bounds", "scenario", 4)
     if bounds[2] <= bounds[0] or bounds[3] <= bounds[1]:
         raise r.fail("scenario.bounds", "xmax/ymax must exceed xmin/ymin")
+    if max(bounds[2] - bounds[0], bounds[3] - bounds[1]) > MAX_SIDE:
+        raise r.fail("scenario.bounds", f"the floor is {bounds[2] - bounds[0]:g} x {bounds[3] - bounds[1]:g} m, "
+                                        f"beyond the limit of {MAX_SIDE:g} m a side (MAX_SIDE)")
     static: list[Box | Cylinder | Wall] = []
     for i, o in enumerate(raw.get("static") or []):
         w = f"static[{i}]"
