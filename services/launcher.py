@@ -241,6 +241,19 @@ COMPOSE_HEADER = ("# Generated from stack.yaml by `swervenav compose --out compo
                   "# The bus stays on loopback: every container shares the host network.\n")
 
 
+def with_credentials(stack: Stack, bus_dir: Path) -> Stack:
+    """``up --secure``: every service's argv also names its own credentials file."""
+    from dataclasses import replace
+
+    from services.common.secure import credentials_path
+
+    def creds(name: str) -> tuple[str, ...]:  # braces doubled: args are format templates
+        return "--zenoh-credentials", str(credentials_path(bus_dir, name)).replace("{", "{{").replace("}", "}}")
+
+    return replace(stack, services={n: s if s.builtin else replace(s, args=(*s.args, *creds(n)))
+                                    for n, s in stack.services.items()})
+
+
 def compose_text(stack: Stack, robots: int = 1) -> str:
     body = yaml.safe_dump(render_compose(stack, robots), sort_keys=False, default_flow_style=None, width=200)
     return COMPOSE_HEADER + body
@@ -576,6 +589,10 @@ class Launcher:
             raise ConfigError(f"--shield applies to --method proposed, not {self.values.get('method')}")
         self.robots = int(self.values["robots"])
         self.endpoint = stack.endpoint(self.values)
+        # --secure: the router requires a user per service and enforces the stack's ACL
+        self.bus_dir = self.run_dir.path / "bus" if getattr(args, "secure", False) else None
+        if self.bus_dir is not None:
+            self.stack = with_credentials(stack, self.bus_dir)
         self.children: list[Child] = []
         self._alive: set[str] = set()
         self._alive_lock = threading.Lock()
@@ -748,10 +765,12 @@ class Launcher:
         self.run_dir.claim()
         try:
             try:
-                router = open_router(self.endpoint)
+                router = open_router(self.endpoint, secure=self.bus_dir, stack=self.stack)
             except (zenoh.ZError, BusConfigError) as exc:
                 self.say(f"cannot start the Zenoh router on {self.endpoint}: {exc}")
                 return 1
+            if self.bus_dir is not None:
+                self.say(f"secure bus: every session authenticates (credentials in {self.bus_dir}), ACL default deny")
             with router:
                 return self._run(router, goal)
         finally:
@@ -932,6 +951,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--run-dir", default=None, help="where up.pid / up.json live (default: ~/.cache/swervenav)")
     up.add_argument("--stack", default=str(STACK_FILE), help="the dataflow file (default: stack.yaml)")
     up.add_argument("--color", choices=("auto", "always", "never"), default="auto", help="coloured log prefixes")
+    up.add_argument("--secure", action="store_true",
+                    help="the secure bus profile: every service authenticates to the router as itself (credentials "
+                         "made in <run-dir>/bus, mode 0600) and may send only what stack.yaml says it publishes")
     up.set_defaults(func=run_up)
 
     down = sub.add_parser("down", help="stop the stack started by `swervenav up`",

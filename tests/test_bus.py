@@ -6,6 +6,7 @@ import argparse
 import json
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -131,15 +132,20 @@ def test_run_router_and_router_main_stop_on_the_event(loopback_endpoint):
         assert not thread.is_alive()
 
 
-def test_remote_endpoints_need_an_explicit_opt_in():
-    """Loopback by default; --allow-remote lifts only that check, scouting stays off."""
+def test_remote_endpoints_need_an_explicit_opt_in(tmp_path):
+    """Loopback by default; --allow-remote lifts only that check (for tls/quic, with an ACL:
+    tests/test_secure_bus.py), scouting stays off."""
     import json as _json
 
     from services.common.bus import BusConfigError, zenoh_config
 
     with pytest.raises(BusConfigError, match="not loopback"):
         zenoh_config("router", connect=[], listen=["tls/0.0.0.0:7448"])
-    cfg = zenoh_config("router", connect=[], listen=["tls/0.0.0.0:7448"], allow_remote=True)
+    with pytest.raises(BusConfigError, match="needs access_control enabled"):
+        zenoh_config("router", connect=[], listen=["tls/0.0.0.0:7448"], allow_remote=True)
+    remote = Path(__file__).parents[1] / "configs" / "zenoh-remote.json5"
+    cfg = zenoh_config("router", connect=[], listen=["tls/0.0.0.0:7448"], allow_remote=True, config_file=remote,
+                       secure=tmp_path / "bus")
     assert _json.loads(cfg.get_json("listen/endpoints")) == ["tls/0.0.0.0:7448"]
     assert _json.loads(cfg.get_json("scouting/multicast/enabled")) is False
     assert _json.loads(cfg.get_json("scouting/gossip/enabled")) is False
