@@ -580,7 +580,10 @@ class DashboardApp:
             nodes.mode_label = text
         lidar_due = self._tick % (2 if moved else 10) == 0  # <= 5 Hz moving, 1 Hz still
         pose = r.pose_at(r.points.stamp) if r.points is not None else None
-        if r.points is not None and r.points is not nodes.points and lidar_due and pose is not None:
+        # Redrawn when the scan or the odom it is matched to changes: the odom of the scan's
+        # own step is at times taken in just after the points (1 scan in 200 measured).
+        if (r.points is not None and pose is not None and lidar_due
+                and nodes.changed("lidar", (r.points.stamp, pose.stamp))):
             nodes.points = r.points
             nodes.lidar.points = lidar_points(r.points, pose)
         if nodes.path_version != r.path_version:

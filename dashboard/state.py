@@ -193,10 +193,18 @@ class RobotState:
         return {"engaged": engaged, "reason": reason if engaged else "", "holders": holders}
 
     def pose_at(self, stamp: float) -> Odom | None:
-        """The odometry whose stamp is nearest to ``stamp`` (the pose a scan was taken at)."""
+        """The pose a scan stamped ``stamp`` was taken at: the newest odometry not after it.
+
+        The sim stamps a step's odom at the step's start and its scan (cast at that same
+        state) after the ray cast, up to a step later on a loaded machine, so the nearest
+        stamp can be the next step's (issue 29). Older than every odom held: the oldest.
+        """
         if not self.poses:
             return self.odom
-        return min(self.poses, key=lambda o: abs(o.stamp - stamp))
+        before = [o for o in self.poses if o.stamp <= stamp]
+        if not before:
+            return min(self.poses, key=lambda o: o.stamp)
+        return max(before, key=lambda o: o.stamp)
 
 
 class FleetState:

@@ -394,7 +394,9 @@ class SimNode:
         if scan_due:
             ranges = self.world.scan_ranges(slot.index)
             sectors, min_clear = reduce_scan(self.robot, self.lidar, ranges)
-            hit = ranges < self.lidar.max_range - 1e-6
+            # The world adds range noise to misses too (they read max_range - |noise|): only a
+            # range short of max_range by 5 sigma is a hit (issue 29: misses drawn at ~10 m).
+            hit = ranges < self.lidar.max_range - 5 * self.lidar.noise_std - 1e-6
             pts = self._origins[hit] + ranges[hit, None] * self._dirs[hit]
             # Stamped once the ray cast is done, so the loop latency starts at publishing.
             scan_stamp = max(stamp, self.clock())
