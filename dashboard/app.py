@@ -68,7 +68,8 @@ PATH_COLOR = (51, 65, 85)  # planned path: slate (the trail carries the mode col
 ARROW_SCALE = 1.2  # [m per m/s] wheel arrow length
 TELEOP_KEY_STEPS = 5  # key presses from zero to a limit
 HOLD_HZ = 10.0  # [Hz] the DRIVE button's hold callbacks (viser's client repeats them)
-HOLD_REFRESH = 0.3  # [s] each hold refresh drives this long: released, the robot stops within it
+HOLD_REFRESH = 0.5  # [s] each hold refresh drives this long: released, the robot stops within it (a
+# software-rendered browser refreshes at 2-3 Hz, not the 10 Hz asked: its main thread renders)
 OPERATOR_ONLY = frozenset({"goal", "cancel", "teleop", "set_control", "release", "reset"})
 
 

@@ -194,7 +194,9 @@ def mark(name: str, t0: float) -> None:
 
 
 def shot(page, name: str, t0: float) -> bytes:
-    png = page.screenshot(path=str(ARTIFACTS / f"dashboard-{name}.png"))
+    # The first screenshot waits for SwiftShader's first full frame (shaders compiled on the
+    # CPU): 0.5 s on a quiet machine, 20-30 s on two loaded cores; later ones take 0.1-0.5 s.
+    png = page.screenshot(path=str(ARTIFACTS / f"dashboard-{name}.png"), timeout=120_000)
     mark(name, t0)
     return png
 
@@ -277,6 +279,9 @@ def test_dashboard_in_chromium(world):
             cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
             goal = None
             for dx, dy in ((-0.2, 0.0), (-0.25, 0.0), (-0.15, 0.0), (-0.2, -0.04), (-0.2, 0.04), (-0.3, 0.0)):
+                # A refused click leaves a notification at the top left, over the next clicks'
+                # spot on the canvas: close them first (a stale camera's clicks land on shelves).
+                close_notifications(page)
                 page.mouse.click(cx + dx * box["width"], cy + dy * box["height"])
                 try:
                     goal = wait_for(lambda: rec.of(msgs.key("0", "goal"), Goal), timeout=1.0)[-1]
