@@ -3,6 +3,7 @@ loopback Zenoh router (``zenoh_router`` / ``zenoh_client`` in conftest.py)."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import threading
@@ -197,21 +198,22 @@ class Harness:
         return t
 
     def stream(self, topic: str, msg: msgs.Message | None) -> None:
-        """Publish ``msg`` on ``topic`` at 20 Hz from now on (None: stop that stream)."""
+        """Publish ``msg`` on ``topic`` at 20 Hz from now on, stamped anew each time as a
+        live sender does (the service drops a command that arrives old); None: stop."""
         with self._lock:
             if msg is None:
                 self._streams.pop(topic, None)
             else:
-                self._streams[topic] = encode(msg)
+                self._streams[topic] = msg
         if msg is not None:
-            self.put(topic, self._streams[topic])
+            self.put(topic, dataclasses.replace(msg, stamp=time.time()))
 
     def _pump_loop(self) -> None:
         while not self._pump_stop.wait(0.05):
             with self._lock:
                 streams = list(self._streams.items())
-            for topic, payload in streams:
-                self.pub[topic].put(payload)
+            for topic, msg in streams:
+                self.pub[topic].put(encode(dataclasses.replace(msg, stamp=time.time())))
 
     # ---- outputs -------------------------------------------------------------------
     def wait_wheel(self, pred: Callable[[WheelCmd], bool], timeout: float = 5.0, after: float = 0.0):
@@ -462,3 +464,26 @@ def test_a_cmd_vel_storm_is_coalesced(fuzzy):
     f.wait_wheel(lambda w: w.origin == 2000.0, timeout=3.0)
     ticks = f.status().counters["ticks"]
     assert ticks <= (time.monotonic() - t0 + 1.0) / service.MIN_GAP, (ticks, storm)
+
+
+def test_commands_held_up_in_a_stalled_link_are_dropped_whatever_the_clock_offset():
+    """A link that stalls for 1 s and then delivers its queue in a burst must not replay
+    the queued twists; the sender's clock may be off by any constant amount."""
+    node = FuzzyNode(default_robot(), DEADLINE, RATE)
+    node.handle("control", encode(Control(0.0, "teleop")), 0.0)
+    skew = 1234.5  # [s] the operator's clock runs ahead of the robot's
+    t = 100.0
+    for _ in range(20):  # 20 Hz, 5 ms transit
+        t += 0.05
+        assert node.handle("teleop", encode(CmdVel(t + skew, 0.3, 0.0, 0.0, "teleop")), t + 0.005, t + 0.005)
+    stall_end = t + 1.0
+    for k in range(20):  # sent during the stall, all delivered when it ends
+        sent = t + 0.05 * (k + 1)
+        late = node.handle("teleop", encode(CmdVel(sent + skew, 0.3, 0.0, 0.0, "teleop")), stall_end, stall_end)
+        assert (late is None) == (stall_end - sent > DEADLINE), (k, stall_end - sent)
+    assert node.counters.get("late.teleop") == sum(stall_end - (t + 0.05 * (k + 1)) > DEADLINE for k in range(20))
+    # After the burst, fresh commands drive again (the floor did not move).
+    assert node.handle("teleop", encode(CmdVel(stall_end + 0.05 + skew, 0.3, 0.0, 0.0, "teleop")),
+                       stall_end + 0.055, stall_end + 0.055) is not None
+    # Without a wall receive time (a bare node in a tool), nothing is judged late.
+    assert node.handle("teleop", encode(CmdVel(0.0, 0.3, 0.0, 0.0, "teleop")), stall_end + 0.1) is not None

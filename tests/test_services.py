@@ -110,7 +110,9 @@ def test_sim_drops_garbage_and_out_of_range_commands(sim_node):
 def test_sim_records_the_loop_latency_of_the_first_answer_to_each_scan(sim_node):
     before = sim_node.slots["1"].loop.answers
     rid = "1"
-    for origin, arrival in ((100.0, 100.004), (100.0, 100.030), (100.1, 100.302)):  # a repeat, a late one
+    sim_node.slots[rid].scan_stamps.extend((100.0, 100.1))  # scans this sim published at these stamps
+    # A repeat, a late one, and an origin no scan of this sim had (forged: 1e300 would overflow the p99).
+    for origin, arrival in ((100.0, 100.004), (100.0, 100.030), (100.1, 100.302), (1e300, 100.4)):
         cmd = encode(WheelCmd(1.0, [0.0] * 4, [0.1] * 4, "SM", "policy", origin))
         sim_node.handle(key(rid, "wheel_cmd"), cmd, 0.0, received_wall=arrival)
     loop = sim_node.slots[rid].loop

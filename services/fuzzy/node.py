@@ -10,7 +10,9 @@
   either only while *fresh* (received within ``deadline`` seconds, local monotonic
   receive time, so no clock agreement between processes is needed). In ``teleop`` a
   stale operator stops the robot; it is not silently handed back to the policy - that
-  takes a ``Control(mode="auto")``.
+  takes a ``Control(mode="auto")``. A command that was already old when it arrived (held
+  up in a stalled link and delivered in a burst when it recovers) is dropped too:
+  :class:`TransitLag` compares its transit time with the least one seen recently.
 - :meth:`FuzzyNode.tick` runs :class:`FuzzyController` on that command, or, with no
   fresh command, the WATCHDOG's protective stop: every wheel speed 0, the wheel angles
   kept where they are (``FuzzyController.stop``). Fresh measured wheel angles
@@ -22,6 +24,7 @@
 from __future__ import annotations
 
 import logging
+from collections import deque
 from dataclasses import dataclass
 
 from services.common.msgs import (
@@ -54,6 +57,40 @@ INPUTS: dict[str, tuple[type[Message], str | None]] = {
     "wheel_state": (WheelState, None),
     "estop": (EStop, None),
 }
+
+
+class TransitLag:
+    """Is a command late on arrival? Without trusting the sender's clock to agree with ours.
+
+    Each command carries its sender's wall-clock ``stamp``; its apparent transit time is
+    lag = t_received - stamp (transit plus the clocks' offset). The least lag of the
+    commands taken in the last ``window`` seconds is the offset plus the fastest transit,
+    so a command whose lag exceeds it by more than ``deadline`` waited that long in
+    transit - a queue behind a stall, delivered in a burst - and is late. One whose lag
+    is below it by more than ``future`` claims a stamp from the sender's future (forged,
+    or its clock stepped) and is refused too, so it cannot drag the floor down. Either
+    way the robot stops (the safe side) until the window has forgotten the old floor.
+    """
+
+    def __init__(self, deadline: float, window: float = 5.0, future: float = 1.0):
+        self.deadline, self.window, self.future = deadline, window, future
+        # (received_wall, lag) of taken commands with increasing lags: the front is the
+        # window's least lag (a sliding-window minimum, O(1) per command in a storm too).
+        self._floor: deque[tuple[float, float]] = deque()
+
+    def late(self, stamp: float, received_wall: float) -> bool:
+        """True if the command is late (or from the future); else it is taken into the floor."""
+        while self._floor and received_wall - self._floor[0][0] > self.window:
+            self._floor.popleft()
+        lag = received_wall - stamp
+        if self._floor:
+            floor = self._floor[0][1]
+            if lag - floor > self.deadline or floor - lag > self.future:
+                return True
+        while self._floor and self._floor[-1][1] >= lag:
+            self._floor.pop()
+        self._floor.append((received_wall, lag))
+        return False
 
 
 class CommandArbiter:
@@ -107,14 +144,16 @@ class FuzzyNode:
         # An engaged latch holds the stop whatever the commands; a bare node starts released.
         self.latches = latches if latches is not None else LatchTable.released()
         self.active_source = "none"
+        self.transit = {src: TransitLag(deadline) for src in ("policy", "teleop")}
         self._wheel_state: tuple[WheelState, float] | None = None
         self._last_tick: float | None = None
         self._last_cmd: CmdVel | None = None  # the command the acceleration limit last advanced on
         self._last_advance: float | None = None  # [s] when
 
     # ---- inputs ------------------------------------------------------------------
-    def handle(self, topic: str, payload: bytes, received: float) -> Message | None:
-        """Validate and take one input payload; return the message, or None if dropped."""
+    def handle(self, topic: str, payload: bytes, received: float, received_wall: float | None = None) -> Message | None:
+        """Validate and take one input payload (received at monotonic ``received``, wall
+        ``received_wall``: given, late commands are dropped); the message, or None if dropped."""
         cls, source = INPUTS[topic]
         try:
             msg = decode(cls, payload, limits=self.limits)
@@ -125,6 +164,9 @@ class FuzzyNode:
             return None
         self.counters.add(f"received.{topic}")
         if isinstance(msg, CmdVel):
+            if received_wall is not None and self.transit[msg.source].late(msg.stamp, received_wall):
+                self.counters.add(f"late.{topic}")  # queued behind a stall: not an operator's intent now
+                return None
             self.arbiter.offer(msg, received)
         elif isinstance(msg, EStop):
             if self.latches.apply(self.robot_id, msg):  # latched until an explicit release

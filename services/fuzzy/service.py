@@ -135,7 +135,7 @@ class FuzzyService:
     # ---- Zenoh callbacks (Zenoh's threads: copy and return) -----------------------
     def on_sample(self, topic: str, sample: zenoh.Sample) -> None:
         # Full: the busiest key's oldest sample is evicted, never the newest command.
-        if self.inbox.put(topic, (topic, sample.payload.to_bytes(), time.monotonic())):
+        if self.inbox.put(topic, (topic, sample.payload.to_bytes(), time.monotonic(), time.time())):
             self.node.drops.drop("queue_full")
         if topic in WAKE_TOPICS:
             self.wake.set()
@@ -146,8 +146,8 @@ class FuzzyService:
 
     # ---- loop --------------------------------------------------------------------
     def drain(self) -> None:
-        for topic, payload, received in self.inbox.drain():
-            self.node.handle(topic, payload, received)
+        for topic, payload, received, wall in self.inbox.drain():
+            self.node.handle(topic, payload, received, wall)
 
     def serve(self, session: zenoh.Session, stop_event: threading.Event) -> None:
         robot_id = self.config.robot_id

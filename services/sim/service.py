@@ -61,6 +61,7 @@ import math
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -172,6 +173,7 @@ class RobotSlot:
         self.touching: str | None = None  # obstacle in contact at the last step
         self.loop = LatencyWindow(loop_deadline)  # scan -> answering wheel command
         self.answered = 0.0  # origin of the newest answer seen
+        self.scan_stamps: deque[float] = deque(maxlen=16)  # the newest scans' stamps: what an origin may name
         self.scans = 0
 
     def reset(self) -> None:
@@ -311,7 +313,8 @@ class SimNode:
             return None
         slot.cmd, slot.cmd_received, slot.new_cmd = cmd, received, True
         self.counters.add("received.wheel_cmd")
-        if cmd.origin > slot.answered and received_wall is not None:  # the first answer to a scan
+        # The first answer to a scan this sim published (a forged origin is no latency).
+        if cmd.origin > slot.answered and received_wall is not None and cmd.origin in slot.scan_stamps:
             slot.answered = cmd.origin
             slot.loop.add(received_wall - cmd.origin)
         return cmd
@@ -403,6 +406,7 @@ class SimNode:
             out.append((key(rid, "scan"), Scan(scan_stamp, normalise(sectors, self.lidar), self.lidar.max_range,
                                                float(min_clear))))
             out.append((key(rid, "points"), ScanPoints(scan_stamp, pts)))
+            slot.scan_stamps.append(scan_stamp)
             slot.scans += 1
         return out
 
