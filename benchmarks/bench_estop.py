@@ -40,6 +40,7 @@ class _Operator:
         self.session = _session(endpoint)
         self.key = key
         self.streaming = threading.Event()
+        self.vx = TELEOP_VX  # flips sign at each drive: back and forth, the robot stays clear of the walls
         self._stop = threading.Event()
         self.lock = threading.Lock()
         self.states: list[tuple[float, float]] = []  # (receive time, max |rim speed|)
@@ -79,7 +80,7 @@ class _Operator:
         while not self._stop.wait(0.05):
             if self.streaming.is_set():
                 self.put("control", Control(time.time(), "teleop"))
-                self.put("teleop", CmdVel(time.time(), TELEOP_VX, 0.0, 0.0, "teleop"))
+                self.put("teleop", CmdVel(time.time(), self.vx, 0.0, 0.0, "teleop"))
 
     def wait_speed(self, pred, since: float, timeout: float) -> float:
         """The receive time of the first wheel state after ``since`` whose speed satisfies ``pred``."""
@@ -102,6 +103,7 @@ class _Operator:
         return math.dist(pts[0], pts[-1]) if len(pts) >= 2 else 0.0
 
     def drive(self) -> None:
+        self.vx = -self.vx
         self.streaming.set()
         self.wait_speed(lambda s: s > 0.1, time.perf_counter(), 20.0)
         time.sleep(0.3)  # at speed

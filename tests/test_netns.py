@@ -272,7 +272,8 @@ def test_estop_latency_and_teleop_deadman_over_a_poor_link(site):
     os.kill(site.relay.pid, signal.SIGUSR1)
     stall = robot("wheels", since=t0, below=STOPPED, timeout=5.0)["t"] - t0
     time.sleep(1.0)
-    op("unstream")  # what was sent during the stall is still queued in the relay
+    op("unstream")  # the operator lets go during the stall; what it sent is still queued in the relay
+    time.sleep(0.5)  # so even the newest queued command is older than the 300 ms deadline at the resume
     t_resume = time.monotonic()
     os.kill(site.relay.pid, signal.SIGUSR2)
     time.sleep(1.5)
@@ -288,10 +289,12 @@ def test_estop_latency_and_teleop_deadman_over_a_poor_link(site):
           f"as the operator sees it: {', '.join(f'{x * 1e3:.0f}' for x in seen_by_operator)} ms"
           f"\n  dead-man, the stream stops: {', '.join(f'{x * 1e3:.0f}' for x in deadman)} ms after the last teleop put"
           f"\n  dead-man, the link stalls: {stall * 1e3:.0f} ms after the stall"
-          f"\n  after a 1 s stall, the queued teleop arrives late: wheels up to {replay['max']:.2f} m/s "
-          f"for {replay['moving_s'] * 1e3:.0f} ms after the link resumed")
+          f"\n  a 1.5 s stall, the operator letting go 0.5 s before it ends: the queued teleop arrives "
+          f"late and is dropped: wheels up to "
+          f"{replay['max']:.3f} m/s for {replay['moving_s'] * 1e3:.0f} ms after the link resumed")
     assert max(estop) < ESTOP_LIMIT, estop
     assert max(deadman) < DEADMAN_LIMIT and stall < DEADMAN_LIMIT, (deadman, stall)
+    assert replay["max"] < STOPPED, f"teleop queued in the stalled link drove the robot: {replay}"
     robot("wheels", since=time.monotonic(), below=STOPPED, timeout=DEADMAN_LIMIT)  # and it stops again
 
 
