@@ -543,7 +543,7 @@ class Remote(NamedTuple):
 
 def _api_certificate(root: Path) -> tuple[Path, Path, Path]:
     """(ca, cert, key): test_security's CA, and a certificate for this host's addresses."""
-    from test_security import _openssl, make_certs
+    from tls_certs import _openssl, make_certs
 
     certs = make_certs(root)
     sans = "DNS:localhost,IP:127.0.0.1" + (f",IP:{REMOTE}" if REMOTE else "")
