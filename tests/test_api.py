@@ -297,9 +297,8 @@ def test_teleop_streams_through_the_fuzzy_keys_and_estop_holds_zero(client, stac
     r = client.post("/robots/2/teleop", json={"vx": 0.3, "wz": 0.1, "duration_s": 0.6}, headers=AUTH)
     assert r.status_code == 202, r.text
     assert wait_for(lambda: rec.of(control))[-1].mode == "teleop"
-    time.sleep(0.4)
-    moving = [m for m in rec.of(teleop) if m.vx == 0.3]
-    assert len(moving) >= 5 and all(m.source == "teleop" and m.wz == 0.1 for m in moving)  # ~20 Hz
+    moving = wait_for(lambda: len(m := [m for m in rec.of(teleop) if m.vx == 0.3]) >= 5 and m, timeout=2.0)
+    assert all(m.source == "teleop" and m.wz == 0.1 for m in moving)  # ~20 Hz: 12 in the 0.6 s hold
     wait_for(lambda: rec.of(teleop)[-1].vx == 0.0, timeout=2.0)  # the timed command expired: zero
     # E-stop: EStop engaged, zero teleop at ~20 Hz, and commands refused until the release.
     driving = client.post("/robots/2/teleop", json={"vx": 0.3, "duration_s": MAX_TELEOP_DURATION}, headers=AUTH)
@@ -308,10 +307,12 @@ def test_teleop_streams_through_the_fuzzy_keys_and_estop_holds_zero(client, stac
     assert wait_for(lambda: rec.of(estop))[-1].engaged
     time.sleep(0.1)
     rec.clear()
-    time.sleep(0.6)
+    repeats = wait_for(lambda: len(r := rec.of(estop)) >= 2 and r, timeout=3.0)  # repeated while engaged
     zeros = rec.of(teleop)
     assert len(zeros) >= 8 and all((m.vx, m.vy, m.wz) == (0.0, 0.0, 0.0) for m in zeros)
-    assert [m.engaged for m in rec.of(estop)] == [True]  # repeated (2 Hz) while engaged
+    assert all(m.engaged for m in repeats)
+    gaps = [b.stamp - a.stamp for a, b in zip(repeats, repeats[1:])]
+    assert all(g >= 0.45 for g in gaps), gaps  # at 2 Hz, not a burst (a late tick only widens a gap)
     for path, body in (("/robots/2/goal", {"x": 3.0, "y": 1.8}), ("/robots/2/teleop", {"vx": 0.1}),
                        ("/robots/2/control", {"mode": "auto"})):
         r = client.post(path, json=body, headers=AUTH)

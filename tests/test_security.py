@@ -92,16 +92,41 @@ def remote(tls: str, root: Path, cert: str | None, user: str | None = None) -> z
     return zenoh.open(config)
 
 
-def reaching_the_robot(robot: zenoh.Session, sender: zenoh.Session) -> dict[str, int]:
-    """How many of 5 puts on each key of KEYS from ``sender`` reach the robot's subscribers."""
+MARK = b"marker"
+
+
+def reaching_the_robot(robot: zenoh.Session, sender: zenoh.Session, marker: str | None = None) -> dict[str, int]:
+    """How many of 5 puts on each key of KEYS from ``sender`` reach the robot's subscribers.
+
+    ``marker``: a key the sender may put on. A marker put there first (repeated until one
+    arrives) shows the subscriptions reached the sender; one put after the 5 rounds, once
+    it arrives, shows every earlier put had its chance (one session's puts arrive in
+    order). A sender allowed nothing has no marker: then the absence is judged after a
+    second's wait, which can only make the check pass late, never fail early.
+    """
     got: dict[str, int] = {k: 0 for k in KEYS}
-    subs = [robot.declare_subscriber(k, lambda s, k=k: got.__setitem__(k, got[k] + 1)) for k in KEYS]
-    time.sleep(0.5)
+    marks: list[int] = []
+
+    def on(sample, k: str) -> None:
+        if sample.payload.to_bytes() == MARK:
+            marks.append(1)
+        else:
+            got[k] += 1
+
+    subs = [robot.declare_subscriber(k, lambda s, k=k: on(s, k)) for k in KEYS]
+    if marker is not None:
+        wait_for(lambda: sender.put(marker, MARK) or marks, 10.0, "the robot's subscriptions at the sender")
+    else:
+        time.sleep(0.5)
     for _ in range(5):
         for k in KEYS:
             sender.put(k, b"payload")
-        time.sleep(0.02)
-    time.sleep(0.5)
+    if marker is not None:
+        n = len(marks)
+        sender.put(marker, MARK)
+        wait_for(lambda: len(marks) > n, 10.0, "the closing marker")
+    else:
+        time.sleep(1.0)
     for s in subs:
         s.undeclare()
     return got
@@ -111,7 +136,7 @@ def test_the_operator_sends_goals_and_teleop_but_never_wheel_commands(secured):
     router, robot, tcp, tls, root = secured
     operator = remote(tls, root, "operator")
     try:
-        got = reaching_the_robot(robot, operator)
+        got = reaching_the_robot(robot, operator, marker="swervenav/0/goal")
     finally:
         operator.close()
     assert got == {"swervenav/0/goal": 5, "swervenav/0/teleop": 5, "swervenav/0/wheel_cmd": 0,
@@ -174,7 +199,8 @@ def test_the_robot_services_authenticate_and_count_only_on_loopback_tcp(secured)
     fuzzy, policy = local(tcp, root, "fuzzy"), local(tcp, root, "policy")
     fuzzy_over_tls = remote(tls, root, "operator", user="fuzzy")  # a valid certificate, fuzzy's password
     try:
-        from_fuzzy, from_policy = reaching_the_robot(robot, fuzzy), reaching_the_robot(robot, policy)
+        from_fuzzy = reaching_the_robot(robot, fuzzy, marker="swervenav/0/wheel_cmd")
+        from_policy = reaching_the_robot(robot, policy, marker="swervenav/0/cmd_vel")
         from_tls = reaching_the_robot(robot, fuzzy_over_tls)
     finally:
         for s in (fuzzy, policy, fuzzy_over_tls):
