@@ -58,7 +58,7 @@ from services.common.robot import ConfigError
 
 log = logging.getLogger(__name__)
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 STACK_FILE = ROOT / "stack.yaml"
 BACKOFF_MIN = 0.5  # [s] first restart delay
 BACKOFF_MAX = 10.0  # [s]
