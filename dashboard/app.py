@@ -511,7 +511,8 @@ class DashboardApp:
         label = scene.add_label(f"{base}/label", f"robot {rid}", position=(0.0, 0.0, 1.3),
                                 font_screen_scale=1.1, anchor="bottom-center")
         lidar = scene.add_point_cloud(f"/lidar/{rid}", np.zeros((0, 3), dtype=np.float32), (220, 38, 38),
-                                      point_size=0.12, point_shape="circle")
+                                      point_size=0.12, point_shape="circle",
+                                      precision="float32")  # float16 rounds 16-32 m world coordinates to 1.6 cm
         trail = scene.add_line_segments(f"/trails/{rid}", empty, (0, 0, 0), thickness=0.16)
         path = scene.add_line_segments(f"/paths/{rid}", empty, PATH_COLOR, thickness=0.05)
         waypoint = scene.add_icosphere(f"/waypoints/{rid}", radius=0.18, color=(250, 204, 21), visible=False)
