@@ -29,7 +29,7 @@ from benchmarks.common import table, time_calls
 from services.policy import DEFAULT_POLICY
 from services.policy.networks import Policy
 from services.policy.sac import SAC, ReplayBuffer, SACConfig
-from services.sim.observation import OBS_DIM
+from services.task.observation import OBS_DIM
 
 PAPER_MS = 1.43
 
@@ -53,7 +53,7 @@ def _sb3_updater():
         from stable_baselines3 import SAC as SB3SAC
     except ImportError:
         return None
-    from services.sim.env import NavEnv
+    from services.task.env import NavEnv
 
     env = NavEnv("random", backend="fast")
     model = SB3SAC("MlpPolicy", env, learning_rate=3e-4, buffer_size=20000, batch_size=128, tau=0.005, gamma=0.99,

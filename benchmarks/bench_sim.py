@@ -12,8 +12,9 @@ import time
 import numpy as np
 
 from benchmarks.common import table
-from services.sim.env import FastVecNav, NavEnv, PoolConfig, layout_pool
 from services.common.robot import default_robot
+from services.task.env import NavEnv
+from services.task.vector import FastVecNav, PoolConfig, layout_pool
 
 
 def _env_rate(backend: str, steps: int) -> float:

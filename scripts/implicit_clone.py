@@ -65,7 +65,7 @@ def candidates(obs: np.ndarray, robot, params, selector, dt: float = 0.1) -> np.
 
 def _window_chunk(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     from services.policy.relabel import expert, state_context
-    from services.sim.observation import TaskConfig
+    from services.task.observation import TaskConfig
 
     view, task = expert(), TaskConfig()
     robot = view.robot
@@ -162,7 +162,7 @@ class ImplicitDriver:
         from services.common.robot import default_robot
         from services.fuzzy.controller import ModeSelector
         from services.planner.dwa import DWAParams
-        from services.sim.observation import TaskConfig
+        from services.task.observation import TaskConfig
 
         torch.set_num_threads(1)
         self.state = TaskConfig(velocity_in_state=True, steer_in_state=True)

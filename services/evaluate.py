@@ -59,9 +59,9 @@ from services.planner.dock import DockSettings, dock_clear, dock_twist
 from services.planner.follower import LOOKAHEAD, WaypointFollower
 from services.planner.local import LocalContext, SectorView, make_local_planner, to_body
 from services.policy import DEFAULT_POLICY
-from services.sim.env import ACTION_DIMS, WheelMapper
+from services.task.env import ACTION_DIMS, WheelMapper
 from services.sim.lidar import LidarConfig, beams_body, reduce_scan
-from services.sim.observation import TaskConfig, goal_polar, make_obs, policy_state
+from services.task.observation import TaskConfig, goal_polar, make_obs, policy_state
 from services.sim.scenario import SHIPPED, Scenario, load_scenario
 
 METHODS = ("proposed", "pure", "dwa", "teb")

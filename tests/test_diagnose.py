@@ -31,7 +31,7 @@ def _policy(tmp_path, mode: int | None = 1, modes: int = 4):
 def _state(goal=(4.0, 1.0), clearance: float = 3.0, twist=(0.3, 0.0, 0.0)):
     """A 48-value state (open floor at ``clearance`` all round, a wall 0.4 m off the left side)."""
     from services.sim.lidar import LidarConfig, normalise
-    from services.sim.observation import TaskConfig, make_obs
+    from services.task.observation import TaskConfig, make_obs
 
     robot, task = default_robot(), TaskConfig(velocity_in_state=True, steer_in_state=True)
     sectors = np.full(36, clearance)
@@ -45,7 +45,7 @@ def _state(goal=(4.0, 1.0), clearance: float = 3.0, twist=(0.3, 0.0, 0.0)):
 
 def _ctx(obs):
     from services.policy.relabel import state_context
-    from services.sim.observation import TaskConfig
+    from services.task.observation import TaskConfig
 
     return state_context(obs, default_robot(), TaskConfig())
 

@@ -5,10 +5,11 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import services.sim  # noqa: F401  (registers swervenav/Nav-v0)
+import services.task  # noqa: F401  (registers swervenav/Nav-v0)
 from services.common.robot import default_robot
-from services.sim.env import FastVecNav, NavEnv, PoolConfig, layout_pool
-from services.sim.observation import OBS_DIM, TaskConfig, make_obs, reward_terms
+from services.task.env import NavEnv
+from services.task.observation import OBS_DIM, TaskConfig, make_obs, reward_terms
+from services.task.vector import FastVecNav, PoolConfig, layout_pool
 
 
 @pytest.mark.parametrize("backend", ["fast", "pybullet"])
@@ -191,7 +192,7 @@ def test_routes_need_a_pool():
 
 def test_realise_cost_prices_what_the_motion_mode_drops():
     """R_realise: a pure translation or a pure spin is driven as asked (0); a crab with a turn loses the turn."""
-    from services.sim.env import WheelMapper, realise_cost
+    from services.task.env import WheelMapper, realise_cost
 
     robot = default_robot()
     wheels = WheelMapper(robot, "hierarchical", 3)

@@ -8,7 +8,7 @@ import torch
 
 from services.policy.imitate import ImitateConfig, collect, fit
 from services.policy.networks import Actor
-from services.sim.observation import OBS_DIM
+from services.task.observation import OBS_DIM
 
 
 def test_dwa_routes_give_states_and_actions_in_range():
@@ -443,7 +443,7 @@ def test_signed_soft_labels_split_each_modes_samples_by_side(sector_route):
 
 def test_perturbed_copies_stay_in_bounds_and_keep_the_imu_and_wheels(sector_route):
     from services.policy.relabel import perturb
-    from services.sim.observation import TaskConfig, obs_bounds
+    from services.task.observation import TaskConfig, obs_bounds
 
     obs = sector_route[0]
     copy = perturb(obs, np.random.default_rng(0))

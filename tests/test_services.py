@@ -36,8 +36,8 @@ from services.planner.follower import LOOKAHEAD
 from services.planner.service import PlannerNode, PlannerServiceConfig
 from services.policy.service import PolicyNode, PolicyServiceConfig
 from services.sim.lidar import LidarConfig, normalise
-from services.sim.observation import TaskConfig, goal_polar, make_obs
 from services.sim.service import SimNode, SimServiceConfig, fleet_starts
+from services.task.observation import TaskConfig, goal_polar, make_obs
 
 ROBOT = default_robot()
 START = (8.492780527785992, 16.845978771654917, 0.8778688504940382)  # S1 task 0's start

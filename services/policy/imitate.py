@@ -142,7 +142,7 @@ class ImitateConfig:
         return self.augment > 0 or self.soft is not None
 
     def state(self):
-        from services.sim.observation import TaskConfig
+        from services.task.observation import TaskConfig
 
         return TaskConfig(velocity_in_state=self.velocity_in_state, steer_in_state=self.steer_in_state)
 
@@ -216,7 +216,7 @@ def _route(job: tuple) -> tuple[list, list, bool] | None:
 
 
 def _state_len(cfg: ImitateConfig) -> int:
-    from services.sim.observation import obs_dim
+    from services.task.observation import obs_dim
 
     return obs_dim(cfg.state())
 
@@ -351,7 +351,7 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True, save_data: bool = 
     import torch
 
     from services.policy.networks import Actor, Policy
-    from services.sim.observation import OBS_DIM, obs_dim
+    from services.task.observation import OBS_DIM, obs_dim
 
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)

@@ -55,7 +55,7 @@ class Labels:
 
 
 def _layout(n: int) -> None:
-    from services.sim.observation import OBS_DIM
+    from services.task.observation import OBS_DIM
 
     if n < OBS_DIM + 3:
         raise ValueError(f"state-only labels need the measured twist in the state (velocity_in_state: "
@@ -109,7 +109,7 @@ def label_chunk(job: tuple) -> Labels:
     """Labels of one chunk: ``job`` = (states (N, >=44), margin, temperature or None, heads)."""
     from services.fuzzy.controller import ModeSelector
     from services.policy.networks import head_masks
-    from services.sim.observation import TaskConfig
+    from services.task.observation import TaskConfig
 
     obs, margin, temperature, heads = job
     _layout(obs.shape[1])

@@ -31,7 +31,7 @@ When each robot gets a command (``--trigger``):
 Each command carries the answered scan's stamp as ``origin``. A robot with a fresh
 waypoint gets:
 
-- ``proposed``: the 41-value state of :func:`services.sim.observation.make_obs` (the
+- ``proposed``: the 41-value state of :func:`services.task.observation.make_obs` (the
   scan's sectors back in metres with :func:`services.sim.lidar.denormalise`, the goal
   polar of the waypoint from the odometry, the IMU), one batched ``Policy.act`` for all
   robots, twist = action x (vx_max, vy_max, wz_max); with ``--shield`` each twist then
@@ -94,7 +94,7 @@ from services.planner.local import LocalContext, make_local_planner, to_body, to
 from services.planner.shield import SHIELD_MODES, shield_wanted
 from services.policy import DEFAULT_POLICY
 from services.sim.lidar import LidarConfig, denormalise
-from services.sim.observation import TaskConfig, goal_polar, make_obs, obs_dim, policy_state
+from services.task.observation import TaskConfig, goal_polar, make_obs, obs_dim, policy_state
 
 log = logging.getLogger(__name__)
 

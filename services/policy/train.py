@@ -39,8 +39,8 @@ from services.fuzzy.controller import ControllerSettings
 from services.planner.follower import LOOKAHEAD
 from services.policy.networks import Policy
 from services.policy.sac import SAC, ReplayBuffer, SACConfig
-from services.sim.env import FastVecNav, PoolConfig, layout_pool
-from services.sim.observation import TaskConfig
+from services.task.vector import FastVecNav, PoolConfig, layout_pool
+from services.task.observation import TaskConfig
 
 METRIC_FIELDS = ("episode", "env_steps", "updates", "wall_s", "level", "demo", "route", "return", "success", "collision",
                  "length",

@@ -1,9 +1,4 @@
-"""Simulation: pybullet and fast numpy worlds, scenarios, the Gymnasium env.
+"""Simulation: pybullet and fast numpy worlds, LiDAR, scenarios and layouts, the sim service.
 
-Importing this package registers ``swervenav/Nav-v0`` with Gymnasium.
+The RL task on top of it (state, reward, the Gymnasium env) is :mod:`services.task`.
 """
-
-import gymnasium as _gym
-
-if "swervenav/Nav-v0" not in _gym.registry:
-    _gym.register(id="swervenav/Nav-v0", entry_point="services.sim.env:NavEnv")

@@ -1,0 +1,194 @@
+""":class:`FastVecNav`: N navigation episodes at once on the fast backend (the SAC trainer's env).
+
+:class:`FastVecNav` runs N such episodes at once on the fast backend with automatic
+resets from a pool of random layouts; the trainer uses it. With a ``route_pool`` a share
+of its episodes are *routes*, the evaluation's task on training layouts: A* plans the
+start-goal path, the policy's goal is the carrot ``route_lookahead`` ahead along it
+(:class:`services.planner.follower.WaypointFollower`), and the goal distance of
+R_progress is the distance left along the path,
+
+    d_route = |p - carrot| + (L - s_carrot)        (= |p - goal| once the carrot is the goal)
+
+so the reward pays progress along the route; success is the final goal within 0.2 m.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.common.robot import RobotConfig, default_robot
+from services.fuzzy.controller import ControllerSettings
+from services.planner.astar import GlobalPlanner, PlanningError
+from services.planner.follower import LOOKAHEAD, WaypointFollower
+from services.sim.fast import FastWorld
+from services.sim.layouts import random_layout
+from services.sim.lidar import LidarConfig, reduce_scan
+from services.sim.occupancy import distance_field
+from services.sim.scenario import Scenario
+from services.task.env import ACTION_DIMS, WheelMapper, realise_cost
+from services.task.observation import TaskConfig, goal_polar, make_obs, obs_dim, reward_terms
+
+
+@dataclass
+class PoolConfig:
+    """Random-layout pool for vectorised training (S1-S3 are never used here)."""
+
+    layouts: int = 256  # random layouts generated up front
+    tasks_per_layout: int = 8
+    dist_range: tuple[float, float] = (1.5, 6.0)  # [m] start-goal distance
+    seed: int = 0
+    difficulty: float = 1.0
+    structure: float = 0.0  # share of floors with an industrial structure (rows, doors, pillar grid)
+    extra: dict = field(default_factory=dict)
+
+
+def layout_pool(robot: RobotConfig, cfg: PoolConfig, progress: bool = False) -> list[Scenario]:
+    rng = np.random.default_rng(cfg.seed)
+    it = range(cfg.layouts)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc="random layouts", leave=False)
+    return [random_layout(rng, robot, n_tasks=cfg.tasks_per_layout, dist_range=cfg.dist_range,
+                          difficulty=cfg.difficulty, structure=cfg.structure) for _ in it]
+
+
+class FastVecNav:
+    """N navigation episodes at once on the fast backend, auto-resetting (training)."""
+
+    def __init__(self, n: int, action_mode: str = "hierarchical", pool: list[Scenario] | None = None,
+                 pool_config: PoolConfig = PoolConfig(), robot: RobotConfig | None = None,
+                 lidar: LidarConfig = LidarConfig(), task_config: TaskConfig = TaskConfig(),
+                 controller: ControllerSettings = ControllerSettings(), seed: int = 0,
+                 route_pool: list[Scenario] | None = None, route_frac: float = 0.0, route_steps: int = 300,
+                 route_lookahead: float = LOOKAHEAD):
+        self.robot = robot or default_robot()
+        self.lidar, self.cfg, self.n = lidar, task_config, n
+        if route_frac > 0 and not route_pool:
+            raise ValueError("route_frac > 0 needs a route_pool of layouts")
+        self.route_pool, self.route_frac = route_pool or [], float(route_frac)
+        self.route_steps, self.route_lookahead = int(route_steps), float(route_lookahead)
+        self.follower: list = [None] * n  # WaypointFollower of a route episode, None for a point goal
+        self.final_goal = np.zeros((n, 2))  # [m] the route's end (= goal for point goals)
+        self._planners: dict[int, object] = {}
+        self.rng = np.random.default_rng(seed)
+        self.pool = pool if pool is not None else layout_pool(self.robot, pool_config)
+        self.obs_dim, self.act_dim = obs_dim(task_config), ACTION_DIMS[action_mode]
+        self.mapper = WheelMapper(self.robot, action_mode, n, controller)
+        picks = self.rng.integers(len(self.pool), size=n)
+        self.world = FastWorld(self.robot, [self.pool[i] for i in picks], lidar=lidar, seed=seed)
+        self.goal = np.zeros((n, 2))
+        self.steps = np.zeros(n, dtype=int)
+        self.d = np.zeros(n)
+        self.goal_range: tuple[float, float] | None = None  # curriculum: near goals around the start
+        self._reset_idx(np.arange(n), rebuild=bool(self.route_pool))  # a route installs its own layout
+
+    @property
+    def is_route(self) -> np.ndarray:
+        return np.array([f is not None for f in self.follower])
+
+    def _route(self, i: int) -> tuple[Scenario, np.ndarray] | None:
+        """A route episode for env i (a planned pool task), or None if this reset is a point goal."""
+        self.follower[i] = None
+        if not self.route_pool or self.rng.random() >= self.route_frac:
+            return None
+        k = int(self.rng.integers(len(self.route_pool)))
+        scn = self.route_pool[k]
+        task = scn.tasks[int(self.rng.integers(len(scn.tasks)))]
+        gp = self._planners.get(k) or self._planners.setdefault(k, GlobalPlanner(scn, self.robot))
+        try:
+            path = gp.plan(task.start[:2], task.goal)
+        except PlanningError:
+            return None  # (the generator checks reachability; a snap failure falls back to a point goal)
+        self.follower[i] = WaypointFollower(path, lookahead=self.route_lookahead)
+        return scn, np.asarray(task.start, dtype=float)
+
+    def _reset_idx(self, idx: np.ndarray, rebuild: bool = True) -> None:
+        starts = np.zeros((len(idx), 3))
+        for k, i in enumerate(idx):
+            route = self._route(int(i))
+            if route is not None:
+                scn, starts[k] = route
+                self.goal[i] = self.final_goal[i] = self.follower[i].points[-1]
+            else:
+                scn = self.pool[int(self.rng.integers(len(self.pool)))]
+                task = scn.tasks[int(self.rng.integers(len(scn.tasks)))]
+                starts[k], self.goal[i] = task.start, task.goal
+                if self.goal_range is not None:
+                    self.goal[i] = self._near_goal(scn, np.asarray(task.start[:2]), np.asarray(task.goal))
+                self.final_goal[i] = self.goal[i]
+            if rebuild:
+                self.world.scenarios[i] = scn
+        if rebuild:
+            self.world.set_scenarios(self.world.scenarios)
+        self.world.reset(idx, starts)
+        self.mapper.reset(idx)
+        self.steps[idx] = 0
+        self.d[idx] = self._targets()[1][idx]
+
+    def _near_goal(self, scn: Scenario, start: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+        """A free goal at a distance in ``goal_range`` from ``start`` with a clear straight line."""
+        lo, hi = self.goal_range
+        clear = self.robot.footprint_width / 2 + 0.1
+        for _ in range(12):
+            r, phi = self.rng.uniform(lo, hi), self.rng.uniform(-np.pi, np.pi)
+            g = start + r * np.array([np.cos(phi), np.sin(phi)])
+            line = start + np.linspace(0.0, 1.0, 8)[:, None] * (g - start)
+            if np.all(distance_field(scn, line) > clear):
+                return g
+        return fallback
+
+    def _targets(self) -> tuple[np.ndarray, np.ndarray]:
+        """(goal the policy sees (N, 2), goal distance of the reward (N,)): d_route on routes."""
+        target, extra = self.goal.copy(), np.zeros(self.n)
+        for i, f in enumerate(self.follower):
+            if f is not None:
+                x, y = self.world.pose[i, :2]
+                target[i] = f.local_goal(x, y)
+                extra[i] = f.length - min(f.s + f.lookahead, f.length)
+        return target, np.hypot(*(target - self.world.pose[:, :2]).T) + extra
+
+    def observe(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """-> (state (N, obs_dim), goal distance of the reward (N,), min clearance (N,))."""
+        sectors, r_obs = reduce_scan(self.robot, self.lidar, self.world.scan_ranges())
+        target, d_reward = self._targets()
+        d, b = goal_polar(self.world.pose, target)  # the state holds the carrot's polar, as in the evaluation
+        twist = self.world.twist if self.cfg.velocity_in_state else None
+        steer = self.world.steer if self.cfg.steer_in_state else None
+        obs = make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu(), twist, steer)
+        return obs, d_reward, r_obs
+
+    def reset(self) -> np.ndarray:
+        self._reset_idx(np.arange(self.n))
+        return self.observe()[0]
+
+    def step(self, action: np.ndarray):
+        """-> obs (N, 41), reward (N,), terminated (N,), truncated (N,), info (dict of arrays).
+
+        Finished episodes are reset at once; ``info["final_obs"]`` holds their last state.
+        """
+        steer, speed = self.mapper(action, self.cfg.dt, self.world.steer)
+        self.world.step(steer, speed, self.cfg.dt)
+        self.steps += 1
+        obs, d, r_obs = self.observe()
+        success = np.hypot(*(self.final_goal - self.world.pose[:, :2]).T) <= self.cfg.goal_tol
+        collision = self.world.collided.copy()
+        route = self.is_route
+        terms = reward_terms(self.cfg, self.d, d, r_obs, self.world.accel, self.world.twist[:, 2], success, collision)
+        terms["realise"] = realise_cost(self.cfg, self.mapper, action)
+        reward = sum(terms.values())
+        self.d = d
+        terminated = success | collision
+        truncated = ~terminated & (self.steps >= np.where(route, self.route_steps, self.cfg.max_steps))
+        info = {**terms, "is_success": success, "collision": collision,
+                "drag": np.sqrt(np.sum(self.world.drag**2, axis=1)), "mode": self.mapper.last_mode.copy(),
+                "twist": self.world.twist.copy(), "accel": self.world.accel.copy(), "final_obs": obs.copy(),
+                "route": route}
+        done = terminated | truncated
+        if done.any():
+            self._reset_idx(np.flatnonzero(done))
+            obs_new = self.observe()[0]
+            obs = np.where(done[:, None], obs_new, obs)
+        return obs, reward, terminated, truncated, info
