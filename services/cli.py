@@ -14,9 +14,8 @@ SUBCOMMANDS = (
     "benchmarks.cli",
     "services.sim.cli",
     "services.policy.cli",
-    "services.planner.cli",
     "services.eval_cli",
-    "services.launcher",
+    "services.launcher.cli",
     "dashboard.auth",  # `swervenav token show|rotate`: the dashboard API's tokens
 )
 
@@ -27,13 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in SUBCOMMANDS:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name:  # that part is not built yet
-                continue
-            raise
-        module.add_parser(sub)
+        importlib.import_module(name).add_parser(sub)
     return parser
 
 
