@@ -1,7 +1,7 @@
 # The declared dataflow of swervenav: the services `swervenav up` starts (in this order),
-# how each is started, and the topics (names of services/common/msgs.py TOPICS) each
+# how each is started, and the topics (names of services/common/msgs TOPICS) each
 # publishes and subscribes. tests/test_stack.py checks that every subscribed topic has a
-# publisher, that every topic is in msgs.py, that the services' own declarations agree,
+# publisher, that every topic is in msgs.TOPICS, that the services' own declarations agree,
 # and that compose.yaml (generated: `swervenav compose --out compose.yaml`) and the
 # Dockerfile are in step with this file.
 #

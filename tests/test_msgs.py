@@ -1,4 +1,4 @@
-"""Wire messages and keys (services/common/msgs.py): round trips, rejection, fuzzing."""
+"""Wire messages and keys (services/common/msgs/): round trips, rejection, fuzzing."""
 
 from __future__ import annotations
 

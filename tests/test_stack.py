@@ -1,4 +1,4 @@
-"""The declared dataflow (stack.yaml): a closed graph over the keys of msgs.py, in step with
+"""The declared dataflow (stack.yaml): a closed graph over the keys of msgs.TOPICS, in step with
 the services' own declarations, with compose.yaml and with the Dockerfile."""
 
 from __future__ import annotations
