@@ -12,12 +12,11 @@ from pathlib import Path
 from services.common import atomic
 from services.common.args import SEED, integer
 from services.common.robot import ConfigError
+from services.evaluate import METHODS, EvalConfig, compare_table, driver_names, evaluate, format_table, plot_trials, save_json
+from services.planner.astar import PlanningError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from services.evaluate import METHODS
-    from services.policy.diagnose import DRIVERS
-
     p = sub.add_parser("eval", help="evaluate a method on S1/S2/S3 (the method's table)",
                        description="Run every task (or --trials N) of each scenario with A* waypoints + the local "
                        "method + the fuzzy controller, and print PP, AS, PE, SR, drag, jerk and mode shares.")
@@ -47,18 +46,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dock", type=float, default=None, metavar="S",
                    help="[s] after arriving, the final approach onto the goal for up to S s (to 0.05 m), then brake; "
                         "PP is measured at rest (default: EvalConfig's, 3; 0: brake on arrival)")
-    p.add_argument("--driver", choices=DRIVERS, default="policy",
-                   help="proposed: a diagnostic that takes the policy's motion mode or its twist from its "
-                        "state-only DWA expert instead (services/policy/diagnose.py; not the method)")
+    if len(driver_names()) > 1:  # drivers registered by an experiment (python -m experiments.imitation eval)
+        p.add_argument("--driver", choices=driver_names(), default="policy",
+                       help="proposed: drive a registered driver in the policy's place (a diagnostic, not the method)")
     p.add_argument("--compare", action="store_true", help="all four methods on all scenarios, Markdown table")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.evaluate import METHODS, EvalConfig, compare_table, evaluate, format_table, plot_trials, save_json
-    from services.policy.networks import PolicyError
-    from services.planner.astar import PlanningError
+    from services.policy.networks import PolicyError  # torch: not loaded to build the CLI's parser
 
     if args.trials is not None and args.trials <= 0:
         print(f"error: --trials must be > 0, got {args.trials}", file=sys.stderr)
@@ -81,10 +78,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: --shield applies to --method proposed, not {args.method}", file=sys.stderr)
         return 2
     cfg.shield = args.shield or False
-    if args.driver != "policy" and (args.compare or args.method != "proposed" or args.shield):
+    driver = getattr(args, "driver", "policy")
+    if driver != "policy" and (args.compare or args.method != "proposed" or args.shield):
         print("error: --driver applies to --method proposed without --shield or --compare", file=sys.stderr)
         return 2
-    cfg.driver = args.driver
+    cfg.driver = driver
     if args.min_dwell is not None:
         if not (math.isfinite(args.min_dwell) and args.min_dwell >= 0):
             print(f"error: --min-dwell must be >= 0 and finite, got {args.min_dwell}", file=sys.stderr)

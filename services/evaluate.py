@@ -48,21 +48,26 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
+from tqdm import tqdm
 
 from services.common import atomic
 from services.common.kinematics import MODE_NAMES
 from services.common.robot import ConfigError, RobotConfig, default_robot
 from services.fuzzy.controller import ControllerSettings
-from services.planner.dock import DockSettings, dock_clear, dock_twist
+from services.planner.astar import GlobalPlanner
+from services.planner.dock import DockSettings
 from services.planner.follower import LOOKAHEAD, WaypointFollower
-from services.planner.local import LocalContext, SectorView, make_local_planner, to_body
+from services.planner.local import LocalContext, LocalPlanner, SectorView, make_local_planner
+from services.planner.shield import make_shield, shield_wanted
 from services.policy import DEFAULT_POLICY
-from services.task.env import ACTION_DIMS, WheelMapper
-from services.sim.lidar import LidarConfig, beams_body, reduce_scan
-from services.task.observation import TaskConfig, goal_polar, make_obs, policy_state
+from services.rollout import Recorder, Rollout
+from services.sim.fast import FastSingle
+from services.sim.lidar import LidarConfig
 from services.sim.scenario import SHIPPED, Scenario, load_scenario
+from services.task.observation import TaskConfig, policy_state
 
 METHODS = ("proposed", "pure", "dwa", "teb")
 PAPER = {  # Wang et al., Table (PP m, AS m/s, PE %, SR %)
@@ -93,12 +98,10 @@ class EvalConfig:
     dwa_margin: float | None = None  # [m] DWA's safety margin (None: dwa.yaml's); also DAgger's DWA expert
     movers: bool | None = None  # DWA, TEB and the shield predict moving clusters (None: their yaml's); DAgger: False
     dwa_view: str = "points"  # DWA sees the LiDAR points, or only the policy's 36 sectors ("sectors", SectorView)
-    driver: str = "policy"  # proposed: the policy, or a diagnostic split with its expert (services/policy/diagnose.py)
+    driver: str = "policy"  # proposed: the policy, or a driver registered in its place (register_driver)
 
     def label(self, method: str) -> str:
         """The method's name in tables and JSON (``proposed+shield``, ``proposed+shield-dwa``)."""
-        from services.planner.shield import shield_wanted
-
         if method != "proposed":
             return method
         name = method if self.driver == "policy" else f"proposed[{self.driver}]"
@@ -128,38 +131,22 @@ class Trial:
     overshoot: bool = False  # arrived, but came to rest outside the goal tolerance
 
 
-def struck_by_mover(robot_xy, robot_vel, mover_xy, mover_vel) -> bool:
-    """True when the mover closed the gap faster than the robot did (world frame, m and m/s).
-
-    n = (p_r - p_m) / |p_r - p_m|;  struck  <=>  v_m . n  >  -v_r . n
-    """
-    d = np.asarray(robot_xy, dtype=float) - np.asarray(mover_xy, dtype=float)
-    n = d / max(float(np.hypot(*d)), 1e-9)
-    return bool(np.dot(mover_vel, n) > -np.dot(robot_vel, n))
-
-
-def _struck(scn: Scenario, name: str, t: float, dt: float, robot_xy, prev_xy) -> bool:
-    """Whether a collision with ``name`` at time t [s] was a mover running into the robot."""
-    mover = next((d for d in scn.dynamic if d.name == name), None)
-    if mover is None:  # a static obstacle (or another robot): the robot did it
-        return False
-    now, before = np.array(mover.pose_at(t)[:2]), np.array(mover.pose_at(t - dt)[:2])
-    return struck_by_mover(robot_xy, (np.asarray(robot_xy) - prev_xy) / dt, now, (now - before) / dt)
-
-
 class PolicyPlanner:
     """The SAC policy behind the local planner interface (uses ``ctx.obs``).
 
+    ``policy``: a policy directory, or a loaded :class:`~services.policy.networks.Policy`.
     With a :class:`~services.planner.shield.SafetyShield` (``--shield``) a command that
     would bring the footprint within its margin of a LiDAR point is replaced by the
     nearest one that does not (the policy's actions are in [-1, 1] of the limits; the
     shield works in m/s and rad/s).
     """
 
-    def __init__(self, directory: str | Path, shield=None):
-        from services.policy.networks import Policy
+    def __init__(self, policy, shield=None):
+        if isinstance(policy, (str, Path)):
+            from services.policy.networks import Policy  # torch loads only when a learned policy drives
 
-        self.policy = Policy.load(directory)
+            policy = Policy.load(policy)
+        self.policy = policy
         self.state = policy_state(self.policy.meta)  # the state this policy was trained on
         self.shield = shield
 
@@ -175,18 +162,39 @@ class PolicyPlanner:
         return self.shield.filter(ctx, action * limits) / limits
 
 
+def proposed_planner(cfg: EvalConfig, robot: RobotConfig, policy=None) -> PolicyPlanner:
+    """The proposed method's local layer: ``policy`` (default: ``cfg.policy``) through ``cfg.shield``."""
+    kw = {} if cfg.movers is None else {"predict_movers": cfg.movers}
+    return PolicyPlanner(cfg.policy if policy is None else policy, make_shield(robot, cfg.shield, **kw))
+
+
+# ---- drivers of the proposed method's slot ---------------------------------------------
+# "policy" is the method. Other code (the experiments) registers a driver under a name to
+# run something else in its place through the same loop and metrics, selected with
+# EvalConfig.driver (`eval --driver` where one is registered); the label says which.
+DriverFactory = Callable[[EvalConfig, RobotConfig], LocalPlanner]
+_DRIVERS: dict[str, DriverFactory] = {}
+
+
+def register_driver(name: str, factory: DriverFactory) -> None:
+    """Make ``EvalConfig(driver=name)`` drive ``factory(cfg, robot)`` in the proposed method's place."""
+    if name == "policy":
+        raise ValueError("'policy' is the method's own driver")
+    _DRIVERS[name] = factory
+
+
+def driver_names() -> list[str]:
+    """The method's own driver, "policy", and every registered one."""
+    return ["policy", *sorted(_DRIVERS)]
+
+
 def make_method(method: str, robot: RobotConfig, cfg: EvalConfig):
     if method == "proposed":
-        from services.planner.shield import make_shield, shield_wanted
-
-        if cfg.driver != "policy":
-            from services.policy.diagnose import SplitDriver
-
-            if shield_wanted(cfg.shield):
-                raise ValueError("a diagnostic driver runs without the shield")
-            return SplitDriver(cfg.policy, cfg.driver, robot, cfg.dwa_margin), "hierarchical"
-        kw = {} if cfg.movers is None else {"predict_movers": cfg.movers}
-        return PolicyPlanner(cfg.policy, make_shield(robot, cfg.shield, **kw)), "hierarchical"
+        if cfg.driver == "policy":
+            return proposed_planner(cfg, robot), "hierarchical"
+        if cfg.driver not in _DRIVERS:
+            raise ValueError(f"unknown driver {cfg.driver!r} (known: {', '.join(driver_names())})")
+        return _DRIVERS[cfg.driver](cfg, robot), "hierarchical"
     if method == "pure":
         return PolicyPlanner(cfg.pure_policy), "pure"
     if method == "dwa":
@@ -216,11 +224,9 @@ def controller_for(local, cfg: EvalConfig) -> ControllerSettings:
 
 def _make_world(backend: str, robot: RobotConfig, scn: Scenario, lidar: LidarConfig, seed: int):
     if backend == "fast":
-        from services.sim.fast import FastSingle
-
         return FastSingle(robot, scn, lidar, seed=seed)
     if backend == "pybullet":
-        from services.sim.world import PybulletWorld
+        from services.sim.world import PybulletWorld  # pybullet loads only for a pybullet trial
 
         return PybulletWorld(robot, scn, lidar, seed=seed)
     raise ValueError(f"backend must be 'pybullet' or 'fast', got {backend!r}")
@@ -228,16 +234,12 @@ def _make_world(backend: str, robot: RobotConfig, scn: Scenario, lidar: LidarCon
 
 def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = EvalConfig(), seed: int = 0,
               robot: RobotConfig | None = None, planner_cache: dict | None = None,
-              record: list | None = None, label=None, state: TaskConfig | None = None) -> Trial:
-    """Drive one task end to end and measure it.
+              recorder: Recorder | None = None, state: TaskConfig | None = None) -> Trial:
+    """Drive one task end to end (a :class:`~services.rollout.Rollout`) and measure it.
 
-    ``record`` collects (state, action) per control step, or (state, action, label's
-    action over the limits) when a second local planner ``label`` is given (it sees
-    the same context but does not drive: DAgger's expert). ``state`` sets which policy
-    state is built and recorded (default: the one the local method needs).
+    ``recorder(obs, action, ctx)`` sees every navigation step (data collection);
+    ``state`` sets which policy state is built (default: the one the local method needs).
     """
-    from services.planner.astar import GlobalPlanner
-
     robot = robot or default_robot()
     lidar = LidarConfig()
     task = scn.tasks[task_index]
@@ -250,100 +252,23 @@ def run_trial(scn: Scenario, task_index: int, method: str, cfg: EvalConfig = Eva
     follower = WaypointFollower(path, lookahead=cfg.lookahead)
     local, action_mode = make_method(method, robot, cfg)
     local.reset()
-    task_cfg = state or getattr(local, "state", TaskConfig())
-    if label is not None:
-        label.reset()
-    settings = controller_for(local, cfg)
-    mapper = WheelMapper(robot, action_mode, 1, settings)
-    mapper.reset(np.array([0]))
-    origins, dirs = beams_body(robot, lidar)
     limit = cfg.base_time + cfg.time_per_m * path.reference_length
-    goal = np.asarray(task.goal, dtype=float)
     with _make_world(cfg.backend, robot, scn, lidar, seed) as world:
-        state = world.reset(task.start)
-        travelled, drag_sum, jerk_sum, steps = 0.0, 0.0, 0.0, 0
-        commanded, executed = 0.0, 0.0  # sums of |twist|_1 [m/s + rad/s]
-        prev_acc = np.zeros(2)
-        mode_counts = np.zeros(len(MODE_NAMES))
-        traj = [[state.x, state.y, 0]]
-        collision, struck = None, False
-
-        def control(driver: str) -> bool:
-            """One 10 Hz step driven by ``local`` (the method, towards the carrot), ``dock`` (the
-            final approach onto the goal) or ``brake`` (zero); False where the dock is not clear."""
-            nonlocal state, steps, travelled, drag_sum, jerk_sum, commanded, executed, prev_acc, collision, struck
-            ranges = world.scan_ranges()
-            sectors, _ = reduce_scan(robot, lidar, ranges)
-            local_goal = follower.local_goal(state.x, state.y)
-            d, b = goal_polar(state.pose, local_goal)
-            twist = np.asarray(state.twist)[None] if task_cfg.velocity_in_state else None
-            steer = np.asarray(state.steer)[None] if task_cfg.steer_in_state else None
-            obs = make_obs(robot, lidar, task_cfg, sectors, d, b, world.imu(), twist, steer)[0]
-            hit = ranges < lidar.max_range - 1e-6
-            points = (origins + ranges[:, None] * dirs)[hit]
-            if driver == "dock":
-                if not dock_clear(robot, state.pose, goal, points, cfg.dock):
-                    return False
-                action = dock_twist(state.pose, goal, cfg.dock) / robot.limits
-            elif driver == "local":
-                ctx = LocalContext(to_body(state.pose, local_goal[None])[0], state.twist, points, obs, task_cfg.dt,
-                                   np.asarray(state.pose, dtype=float), stamp=steps * task_cfg.dt)
-                out = np.asarray(local.act(ctx), dtype=float)
-                action = out if isinstance(local, PolicyPlanner) else out / robot.limits
-                if record is not None and not arrived:  # the navigation only (routes end at arrival)
-                    if label is None:
-                        record.append((obs, action))
-                    else:
-                        record.append((obs, action, np.asarray(label.act(ctx), dtype=float) / robot.limits))
-            else:
-                action = np.zeros(ACTION_DIMS[action_mode])
-            steer, speed = mapper(action[None], task_cfg.dt, state.steer[None])
-            prev_xy = np.array([state.x, state.y])
-            state = world.step(steer[0], speed[0], task_cfg.dt)
-            steps += 1
-            travelled += float(np.hypot(state.x - prev_xy[0], state.y - prev_xy[1]))
-            drag_sum += float(np.sqrt(np.sum(state.drag**2)))
-            acc = np.array([state.ax, state.ay])
-            jerk_sum += float(np.linalg.norm(acc - prev_acc)) / task_cfg.dt
-            if action_mode == "hierarchical" and driver == "local":  # what the method asked for
-                commanded += float(np.abs(np.clip(action, -1.0, 1.0) * robot.limits).sum())
-                executed += float(np.abs(state.twist).sum())
-            prev_acc = acc
-            m = int(mapper.last_mode[0])
-            if m >= 0:
-                mode_counts[m] += 1
-            traj.append([round(state.x, 3), round(state.y, 3), m])
-            if state.collision is not None:
-                collision = state.collision
-                struck = _struck(scn, collision, steps * task_cfg.dt, task_cfg.dt, (state.x, state.y), prev_xy)
-            return True
-
-        def error() -> float:
-            return math.hypot(state.x - goal[0], state.y - goal[1])
-
-        arrived = False
-        while steps * task_cfg.dt < limit and collision is None:
-            control("local")
-            arrived = collision is None and error() <= cfg.goal_tol
-            if arrived:
-                break
-        t_arrival, travelled_arrival = steps * task_cfg.dt, travelled
-        if arrived:  # the final approach onto the goal (not for pure: its actions are wheels), then brake to rest
-            dock_end = steps + round(cfg.dock_time / task_cfg.dt) if action_mode == "hierarchical" else steps
-            while collision is None and steps < dock_end and error() > cfg.dock.tol and control("dock"):
-                pass
-            stop_end = steps + round(cfg.stop_time / task_cfg.dt)
-            while collision is None and steps < stop_end and float(np.abs(state.twist).max()) > cfg.rest_speed:
-                control("brake")
-        err = error()
-    success = arrived and collision is None and err <= cfg.goal_tol
-    t = t_arrival
-    shares = {n: float(c / max(steps, 1)) for n, c in zip(MODE_NAMES, mode_counts)}
-    return Trial(scn.name, task_index, method, bool(success), collision, bool(not arrived and collision is None),
-                 float(err), float(t), float(travelled_arrival), float(path.reference_length), drag_sum / max(steps, 1),
-                 jerk_sum / max(steps, 1), shares, traj,
-                 realised=executed / commanded if commanded > 0 else float("nan"), struck=struck,
-                 overshoot=bool(arrived and collision is None and err > cfg.goal_tol))
+        run = Rollout(world, robot, lidar, scn, task, follower, local, action_mode,
+                      state or getattr(local, "state", TaskConfig()), controller_for(local, cfg),
+                      over_limits=isinstance(local, PolicyPlanner), dock=cfg.dock, recorder=recorder)
+        arrived = run.navigate(limit, cfg.goal_tol)
+        t_arrival, travelled_arrival = run.time, run.travelled
+        if arrived:  # the final approach onto the goal, then brake to rest
+            run.dock(cfg.dock_time)
+            run.brake(cfg.stop_time, cfg.rest_speed)
+        err = run.error()
+    collision, steps = run.collision, max(run.steps, 1)
+    return Trial(scn.name, task_index, method, bool(arrived and collision is None and err <= cfg.goal_tol), collision,
+                 bool(not arrived and collision is None), float(err), float(t_arrival), float(travelled_arrival),
+                 float(path.reference_length), run.drag_sum / steps, run.jerk_sum / steps, run.mode_shares(),
+                 run.trajectory, realised=run.executed / run.commanded if run.commanded > 0 else float("nan"),
+                 struck=run.struck, overshoot=bool(arrived and collision is None and err > cfg.goal_tol))
 
 
 def aggregate(trials: list[Trial], method: str) -> dict:
@@ -389,8 +314,6 @@ def evaluate(method: str, scenarios: list[str], trials: int | None = None, seed:
         n = len(scn.tasks) if trials is None else trials
         jobs += [(name, k, method, cfg, seed + k) for k in range(n)]
     done: list[Trial] = []
-    from tqdm import tqdm
-
     bar = tqdm(total=len(jobs), desc=f"eval {cfg.label(method)}", disable=not progress, dynamic_ncols=True)
     if workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(workers) as pool:
@@ -442,7 +365,7 @@ def compare_table(all_results: dict[str, dict[str, dict]]) -> str:
 
 def plot_trials(trials: list[Trial], out_dir: Path, all_results: dict[str, dict[str, dict]] | None = None) -> None:
     """Trajectories over each scenario map coloured by mode, and a bar chart of the methods."""
-    import matplotlib
+    import matplotlib  # only for plots (--plots): the evaluation itself never loads it
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -155,6 +155,7 @@ def test_a_split_needs_a_mode_head_and_a_known_driver(tmp_path):
 def test_the_expert_driver_drives_a_task_as_the_sector_dwa_does(tmp_path):
     """``proposed[expert]`` is the state-only DWA through the proposed method's loop: the
     same trial as ``--method dwa --dwa-view sectors`` at the same dwell and margin."""
+    import services.policy.diagnose  # noqa: F401  (registers the drivers)
     from services.evaluate import EvalConfig, run_trial
     from services.sim.scenario import load_scenario
 
@@ -169,6 +170,7 @@ def test_the_expert_driver_drives_a_task_as_the_sector_dwa_does(tmp_path):
 
 
 def test_eval_refuses_a_driver_outside_the_plain_proposed_method(capsys):
+    import services.policy.diagnose  # noqa: F401  (registers the drivers)
     from services.cli import main
 
     assert main(["eval", "--method", "dwa", "--driver", "expert", "--backend", "fast", "--trials", "1"]) == 2

@@ -29,7 +29,7 @@ def test_metrics_by_hand():
 
 
 def test_struck_by_mover_by_hand():
-    from services.evaluate import struck_by_mover
+    from services.rollout import struck_by_mover
 
     # robot at rest at the origin, a worker 0.5 m to its left walking at it at 0.6 m/s
     assert struck_by_mover((0, 0), (0, 0), (0, 0.5), (0, -0.6))

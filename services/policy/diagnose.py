@@ -28,8 +28,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.evaluate import PolicyPlanner
+from services.evaluate import PolicyPlanner, register_driver
 from services.planner.local import LocalContext
+from services.planner.shield import shield_wanted
 
 DRIVERS = ("policy", "expert", "soft-expert", "expert-mode", "clone-mode-best", "clone-mode-soft")
 TEMPERATURE = 0.03  # the soft labels' T that `make policy`'s relabelling uses
@@ -94,3 +95,17 @@ class SplitDriver(PolicyPlanner):
         if not np.isfinite(best[k]):
             return hard
         return targets[k].astype(float)
+
+
+def _split(driver: str):
+    """The evaluation's factory of ``driver`` (EvalConfig.driver): the policy in ``cfg.policy``,
+    its expert keeping ``cfg.dwa_margin``."""
+    def factory(cfg, robot) -> SplitDriver:
+        if shield_wanted(cfg.shield):
+            raise ValueError("a diagnostic driver runs without the shield")
+        return SplitDriver(cfg.policy, driver, robot, cfg.dwa_margin)
+    return factory
+
+
+for _name in DRIVERS[1:]:  # "policy" is the evaluation's own
+    register_driver(_name, _split(_name))

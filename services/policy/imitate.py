@@ -199,20 +199,36 @@ def _route(job: tuple) -> tuple[list, list, bool] | None:
                       dwa_margin=cfg.expert_margin, dwa_view=cfg.expert_view, dock_time=0.0, stop_time=0.0,  # a route ends on arrival
                       movers=False)  # the shipped clone's labels predate DWA's mover tracker (`make policy`)
     scn = random_layout(rng, robot, n_tasks=1, dist_range=(cfg.dist_min, cfg.dist_max), structure=cfg.structure)
-    record: list = []
+    pairs = Pairs(None if policy is None else make_method(cfg.expert, robot, ecfg)[0], robot.limits)
     try:
         if policy is None:
-            trial = run_trial(scn, 0, cfg.expert, ecfg, seed=int(rng.integers(2**31)), robot=robot, record=record,
+            trial = run_trial(scn, 0, cfg.expert, ecfg, seed=int(rng.integers(2**31)), robot=robot, recorder=pairs,
                               state=cfg.state())
-            pairs = record
         else:  # the clone drives; the expert says what it would have done in each visited state
             trial = run_trial(scn, 0, "proposed", _with_policy(ecfg, policy), seed=int(rng.integers(2**31)),
-                              robot=robot, record=record, label=make_method(cfg.expert, robot, ecfg)[0],
-                              state=cfg.state())
-            pairs = [(o, lab) for o, _, lab in record]
+                              robot=robot, recorder=pairs, state=cfg.state())
     except PlanningError:
         return None
-    return [np.asarray(o, np.float32) for o, _ in pairs], [np.clip(a, -1.0, 1.0) for _, a in pairs], bool(trial.success)
+    return [np.asarray(o, np.float32) for o, _ in pairs.pairs], [np.clip(a, -1.0, 1.0) for _, a in pairs.pairs], \
+        bool(trial.success)
+
+
+class Pairs:
+    """A rollout's recorder: (state, label) of every navigation step, the label being the
+    driver's own action, or with an ``expert`` (a local planner that sees the same context
+    but does not drive: DAgger's) what the expert would have done, over the ``limits``."""
+
+    def __init__(self, expert=None, limits: np.ndarray | None = None):
+        self.expert, self.limits = expert, limits
+        self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
+        if expert is not None:
+            expert.reset()
+
+    def __call__(self, obs: np.ndarray, action: np.ndarray, ctx) -> None:
+        if self.expert is None:
+            self.pairs.append((obs, action))
+        else:
+            self.pairs.append((obs, np.asarray(self.expert.act(ctx), dtype=float) / self.limits))
 
 
 def _state_len(cfg: ImitateConfig) -> int:
