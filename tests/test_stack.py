@@ -13,7 +13,7 @@ import yaml
 
 from services.common import msgs
 from services.common.robot import ConfigError
-from services.launcher import STACK_FILE, Stack, compose_text, render_compose
+from services.launcher import STACK_FILE, Stack, compose_text, launch_values, render_compose
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -95,7 +95,7 @@ def test_service_help_lists_the_bus_options(module):
 
 
 def test_instances_fill_every_template(stack):
-    values = stack.variables(robots=3, rate=2.5, method="dwa", port=7500)
+    values = launch_values(stack, robots=3, rate=2.5, method="dwa", port=7500)
     inst = stack.instances(values, 3, optional=True, installed_only=False)
     names = [i.name for i in inst]
     assert names == ["sim", "fuzzy.0", "fuzzy.1", "fuzzy.2", "planner", "policy", "dashboard"]
@@ -113,17 +113,17 @@ def test_compose_yaml_is_generated_from_the_graph(stack):
     assert on_disk == compose_text(stack)
     services = yaml.safe_load(on_disk)["services"]
     expected = {"router"} | {i.name.replace(".", "-") for i in
-                             stack.instances(stack.variables(), 1, optional=True, installed_only=False)}
+                             stack.instances(launch_values(stack), 1, optional=True, installed_only=False)}
     assert set(services) == expected
     for name, svc in services.items():
         assert svc["network_mode"] == "host" and svc["image"] == "swervenav:latest"
-    assert services["router"]["command"][-1] == stack.endpoint(stack.variables())
+    assert services["router"]["command"][-1] == stack.endpoint(launch_values(stack))
 
 
 def test_dockerfile_agrees_with_the_graph(stack):
     text = (ROOT / "Dockerfile").read_text()
     exposed = {int(p) for line in re.findall(r"^EXPOSE (.+)$", text, re.M) for p in line.split()}
-    values = stack.variables()
+    values = launch_values(stack)
     ports = {int(stack.fill(p, values)) for s in stack.services.values() for p in s.ports}
     assert exposed == ports
     assert re.search(r"^COPY \. /app$", text, re.M) and "stack.yaml" in text
@@ -148,4 +148,4 @@ def test_bad_stack_files_are_refused(raw, message):
 
 def test_unknown_template_values_are_refused(stack):
     with pytest.raises(ConfigError, match="nope"):
-        Stack.fill("{nope}", stack.variables())
+        Stack.fill("{nope}", launch_values(stack))

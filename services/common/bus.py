@@ -39,6 +39,9 @@ from typing import Any, Iterable
 
 import zenoh
 
+from services.common import secure as sec
+from services.common.robot import ConfigError
+
 log = logging.getLogger(__name__)
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
@@ -188,9 +191,6 @@ def zenoh_config(
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/multicast/listen", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
-    from services.common import secure as sec
-    from services.common.robot import ConfigError
-
     try:
         if credentials is not None:
             user, password = sec.read_credentials(credentials)

@@ -26,18 +26,17 @@ is not filtered by Zenoh's ACL: that process is trusted.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import secrets
 import stat
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from services.common import msgs
-
-if TYPE_CHECKING:
-    from services.launcher import Stack
+from services.common.stack import STACK_FILE, Stack
 
 USERS_FILE = "users.txt"  # the router's user-password dictionary
 CRED_SUFFIX = ".cred"
@@ -104,7 +103,7 @@ def _own(topic: msgs.Topic, service: str) -> tuple[str, str]:
     return _key(topic, service), _key(topic)
 
 
-def rights(stack: "Stack") -> dict[str, Rights]:
+def rights(stack: Stack) -> dict[str, Rights]:
     """Every identity's rights: stack.yaml's services, then :data:`REMOTE_ROLES`."""
     services = stack.services
     out = {name: Rights() for name in services}
@@ -134,11 +133,11 @@ def rights(stack: "Stack") -> dict[str, Rights]:
     return out
 
 
-def identities(stack: "Stack") -> list[str]:
+def identities(stack: Stack) -> list[str]:
     return list(rights(stack))
 
 
-def access_control(stack: "Stack") -> dict[str, Any]:
+def access_control(stack: Stack) -> dict[str, Any]:
     """The router's ``access_control`` section: default deny, one policy per identity."""
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
@@ -231,9 +230,7 @@ def apply(config: Any, directory: str | Path, stack: "Stack | str | Path | None"
     enforce :func:`access_control` of ``stack`` (default stack.yaml), making missing
     credentials first. Rules, subjects and policies the config already has are kept
     (configs/zenoh-remote.json5 has none)."""
-    if not hasattr(stack, "services"):
-        from services.launcher import STACK_FILE, Stack
-
+    if not isinstance(stack, Stack):
         stack = Stack.load(stack or STACK_FILE)
     users = ensure_credentials(directory, identities(stack))
     acl = access_control(stack)
@@ -247,10 +244,6 @@ def apply(config: Any, directory: str | Path, stack: "Stack | str | Path | None"
 def main(argv: list[str] | None = None) -> int:
     """``python -m services.common.secure DIR [--stack FILE]``: make the credentials and
     print the access-control list they go with."""
-    import argparse
-
-    from services.launcher import STACK_FILE, Stack
-
     p = argparse.ArgumentParser(prog="python -m services.common.secure", description=main.__doc__)
     p.add_argument("directory")
     p.add_argument("--stack", default=str(STACK_FILE))

@@ -46,10 +46,12 @@ from services.launcher.cli import add_parser, run_compose, run_down, run_up
 from services.launcher.compose import compose_text, render_compose
 from services.launcher.goal import GoalRun
 from services.launcher.rundir import RunDir, _alive, default_run_dir, read_run_state
-from services.launcher.stack import ROOT, STACK_FILE, Instance, ServiceSpec, Stack
+from services.common.stack import ROOT, STACK_FILE, Instance, ServiceSpec, Stack
+from services.launcher.stack import launch_values
 from services.launcher.supervisor import Child, Output, stop_all
 from services.launcher.up import Launcher, with_credentials
 
 __all__ = ["ROOT", "STACK_FILE", "Child", "GoalRun", "Instance", "Launcher", "Output", "RunDir", "ServiceSpec",
-           "Stack", "_alive", "add_parser", "compose_text", "default_run_dir", "read_run_state", "render_compose",
+           "Stack", "_alive", "add_parser", "compose_text", "default_run_dir", "launch_values", "read_run_state",
+           "render_compose",
            "run_compose", "run_down", "run_up", "stop_all", "with_credentials"]

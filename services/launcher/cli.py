@@ -17,7 +17,7 @@ from services.common.args import integer, non_negative, positive, robots
 from services.launcher.compose import compose_text
 from services.launcher.goal import STARTUP_TIMEOUT
 from services.launcher.rundir import RunDir, _alive, default_run_dir, read_run_state
-from services.launcher.stack import STACK_FILE, Stack
+from services.common.stack import STACK_FILE, Stack
 from services.launcher.supervisor import EXIT_CONFIG
 from services.launcher.up import Launcher
 

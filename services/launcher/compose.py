@@ -6,12 +6,13 @@ from typing import Any
 
 import yaml
 
-from services.launcher.stack import Stack
+from services.common.stack import Stack
+from services.launcher.stack import launch_values
 
 
 def render_compose(stack: Stack, robots: int = 1) -> dict[str, Any]:
     """compose.yaml for the graph: one container per process, host network (loopback bus)."""
-    values = stack.variables(robots=robots)
+    values = launch_values(stack, robots=robots)
     endpoint = stack.endpoint(values)
     base = {"image": "swervenav:latest", "network_mode": "host", "init": True, "working_dir": "/app"}
     services: dict[str, Any] = {

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Callable, TextIO
 
-from services.launcher.stack import Instance
+from services.common.stack import Instance
 
 BACKOFF_MIN = 0.5  # [s] first restart delay
 BACKOFF_MAX = 10.0  # [s]

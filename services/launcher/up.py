@@ -22,7 +22,8 @@ from services.common.robot import ConfigError
 from services.common.secure import credentials_path
 from services.launcher.goal import GoalRun, GoalSender
 from services.launcher.rundir import RunDir, default_run_dir
-from services.launcher.stack import ROOT, Stack
+from services.common.stack import ROOT, Stack
+from services.launcher.stack import launch_values
 from services.launcher.supervisor import Child, Output, restart_exited, stop_all, use_colour
 
 
@@ -66,7 +67,7 @@ class Launcher:
         min_dwell = getattr(args, "min_dwell", None)
         if min_dwell is None and (args.method or stack.defaults.get("method")) == "proposed":
             min_dwell = _trained_dwell(policy)  # the dwell the policy was trained through, if it says
-        self.values = stack.variables(port=args.port, scenario=scenario, robots=args.robots, task=args.task,
+        self.values = launch_values(stack, port=args.port, scenario=scenario, robots=args.robots, task=args.task,
                                       rate=args.rate, method=args.method, policy=policy,
                                       shield=getattr(args, "shield", None),
                                       min_dwell=None if min_dwell is None else f"{min_dwell:g}",
