@@ -102,7 +102,7 @@ def test_vector_env_resets_finished_episodes():
 
     pool = layout_pool(default_robot(), PoolConfig(layouts=4, tasks_per_layout=2))
     env = FastVecNav(4, pool=pool, task_config=TaskConfig(max_steps=10))
-    obs = env.reset()
+    obs, _ = env.reset()
     assert obs.shape == (4, OBS_DIM)
     for k in range(10):
         obs, r, term, trunc, info = env.step(np.zeros((4, 3)))
@@ -124,7 +124,7 @@ def test_the_velocity_variant_appends_the_measured_twist():
     """``velocity_in_state``: 44 values, the last three the body twist over the limits (not the method's 41)."""
     cfg = TaskConfig(velocity_in_state=True)
     env = FastVecNav(2, task_config=cfg, pool=layout_pool(None, PoolConfig(layouts=2, tasks_per_layout=2)))
-    obs = env.reset()
+    obs, _ = env.reset()
     assert env.obs_dim == 44 and obs.shape == (2, 44)
     for _ in range(5):
         obs, *_ = env.step(np.tile([1.0, 0.0, 0.0], (2, 1)).astype(np.float32))
@@ -140,7 +140,7 @@ def test_the_steer_variant_appends_the_measured_wheel_angles():
     """``steer_in_state``: + the four measured steering angles over the range, after the twist."""
     cfg = TaskConfig(velocity_in_state=True, steer_in_state=True)
     env = FastVecNav(2, task_config=cfg, pool=layout_pool(None, PoolConfig(layouts=2, tasks_per_layout=2)))
-    obs = env.reset()
+    obs, _ = env.reset()
     assert env.obs_dim == 48 and obs.shape == (2, 48)
     assert obs[:, 44:] == pytest.approx(0.0)  # the wheels start straight
     for _ in range(5):
@@ -165,7 +165,7 @@ def test_route_episodes_chase_the_carrot_and_pay_progress_along_the_path():
                      route_frac=1.0, route_steps=150, seed=0)
     for i in range(4):  # the world holds the route's own layout from the very first episode, reset() or not
         assert any(env.world.scenarios[i] is r for r in routes)
-    obs = env.reset()
+    obs, _ = env.reset()
     assert env.is_route.all()
     f = env.follower[0]
     assert f.length > 4.0  # a long route, not the carrot

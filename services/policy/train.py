@@ -255,7 +255,7 @@ class Trainer:
         recent = deque(maxlen=100)
         bar = _progress(cfg.episodes, self.episode, self.progress)
         self._apply_level()
-        obs = self.env.reset()
+        obs, _ = self.env.reset()
         steps0 = self.env_steps
         interrupted = False
 

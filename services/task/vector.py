@@ -1,7 +1,14 @@
 """:class:`FastVecNav`: N navigation episodes at once on the fast backend (the SAC trainer's env).
 
-:class:`FastVecNav` runs N such episodes at once on the fast backend with automatic
-resets from a pool of random layouts; the trainer uses it. With a ``route_pool`` a share
+:class:`FastVecNav` is a ``gymnasium.vector.VectorEnv`` of N episodes of
+:class:`services.task.env.NavEnv`'s task on the fast backend, each new episode drawn from a
+pool of random layouts; the trainer uses it. It resets a finished episode within the
+step that ends it (``AutoresetMode.SAME_STEP``, declared in its metadata): that step
+returns the new episode's first observation, ``info["final_obs"]`` the finished one's last
+(``info["_final_obs"]`` marks those rows), and every other ``info`` entry, like the
+reward and the flags, is the finished step's (the reset adds no info of its own, so there
+is no ``final_info``). A transition for a replay buffer is (obs, action, reward,
+``final_obs`` where done else the next obs, terminated). With a ``route_pool`` a share
 of its episodes are *routes*, the evaluation's task on training layouts: A* plans the
 start-goal path, the policy's goal is the carrot ``route_lookahead`` ahead along it
 (:class:`services.planner.follower.WaypointFollower`), and the goal distance of
@@ -15,8 +22,13 @@ so the reward pays progress along the route; success is the final goal within 0.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
+import gymnasium as gym
 import numpy as np
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
 
 from services.common.robot import RobotConfig, default_robot
 from services.fuzzy.controller import ControllerSettings
@@ -28,7 +40,7 @@ from services.sim.lidar import LidarConfig, reduce_scan
 from services.sim.occupancy import distance_field
 from services.sim.scenario import Scenario
 from services.task.env import ACTION_DIMS, WheelMapper, realise_cost
-from services.task.observation import TaskConfig, goal_polar, make_obs, obs_dim, reward_terms
+from services.task.observation import TaskConfig, goal_polar, make_obs, obs_bounds, obs_dim, reward_terms
 
 
 @dataclass
@@ -55,8 +67,14 @@ def layout_pool(robot: RobotConfig, cfg: PoolConfig, progress: bool = False) -> 
                           difficulty=cfg.difficulty, structure=cfg.structure) for _ in it]
 
 
-class FastVecNav:
-    """N navigation episodes at once on the fast backend, auto-resetting (training)."""
+class FastVecNav(VectorEnv):
+    """N navigation episodes at once on the fast backend, auto-resetting in the same step (training).
+
+    ``seed`` seeds the episode draws (``np_random``) and the sensor noise; ``reset(seed=s)``
+    seeds both again, ``reset()`` draws new episodes from where they are.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
 
     def __init__(self, n: int, action_mode: str = "hierarchical", pool: list[Scenario] | None = None,
                  pool_config: PoolConfig = PoolConfig(), robot: RobotConfig | None = None,
@@ -65,7 +83,8 @@ class FastVecNav:
                  route_pool: list[Scenario] | None = None, route_frac: float = 0.0, route_steps: int = 300,
                  route_lookahead: float = LOOKAHEAD):
         self.robot = robot or default_robot()
-        self.lidar, self.cfg, self.n = lidar, task_config, n
+        self.lidar, self.cfg = lidar, task_config
+        self.n = self.num_envs = n
         if route_frac > 0 and not route_pool:
             raise ValueError("route_frac > 0 needs a route_pool of layouts")
         self.route_pool, self.route_frac = route_pool or [], float(route_frac)
@@ -73,11 +92,15 @@ class FastVecNav:
         self.follower: list = [None] * n  # WaypointFollower of a route episode, None for a point goal
         self.final_goal = np.zeros((n, 2))  # [m] the route's end (= goal for point goals)
         self._planners: dict[int, object] = {}
-        self.rng = np.random.default_rng(seed)
+        self._np_random, self._np_random_seed = seeding.np_random(seed)  # episode draws: tasks, routes, near goals
         self.pool = pool if pool is not None else layout_pool(self.robot, pool_config)
         self.obs_dim, self.act_dim = obs_dim(task_config), ACTION_DIMS[action_mode]
+        self.single_observation_space = gym.spaces.Box(*obs_bounds(task_config), dtype=np.float32)
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, (self.act_dim,), dtype=np.float32)
+        self.observation_space = batch_space(self.single_observation_space, n)
+        self.action_space = batch_space(self.single_action_space, n)
         self.mapper = WheelMapper(self.robot, action_mode, n, controller)
-        picks = self.rng.integers(len(self.pool), size=n)
+        picks = self.np_random.integers(len(self.pool), size=n)
         self.world = FastWorld(self.robot, [self.pool[i] for i in picks], lidar=lidar, seed=seed)
         self.goal = np.zeros((n, 2))
         self.steps = np.zeros(n, dtype=int)
@@ -92,11 +115,11 @@ class FastVecNav:
     def _route(self, i: int) -> tuple[Scenario, np.ndarray] | None:
         """A route episode for env i (a planned pool task), or None if this reset is a point goal."""
         self.follower[i] = None
-        if not self.route_pool or self.rng.random() >= self.route_frac:
+        if not self.route_pool or self.np_random.random() >= self.route_frac:
             return None
-        k = int(self.rng.integers(len(self.route_pool)))
+        k = int(self.np_random.integers(len(self.route_pool)))
         scn = self.route_pool[k]
-        task = scn.tasks[int(self.rng.integers(len(scn.tasks)))]
+        task = scn.tasks[int(self.np_random.integers(len(scn.tasks)))]
         gp = self._planners.get(k) or self._planners.setdefault(k, GlobalPlanner(scn, self.robot))
         try:
             path = gp.plan(task.start[:2], task.goal)
@@ -113,8 +136,8 @@ class FastVecNav:
                 scn, starts[k] = route
                 self.goal[i] = self.final_goal[i] = self.follower[i].points[-1]
             else:
-                scn = self.pool[int(self.rng.integers(len(self.pool)))]
-                task = scn.tasks[int(self.rng.integers(len(scn.tasks)))]
+                scn = self.pool[int(self.np_random.integers(len(self.pool)))]
+                task = scn.tasks[int(self.np_random.integers(len(scn.tasks)))]
                 starts[k], self.goal[i] = task.start, task.goal
                 if self.goal_range is not None:
                     self.goal[i] = self._near_goal(scn, np.asarray(task.start[:2]), np.asarray(task.goal))
@@ -133,7 +156,7 @@ class FastVecNav:
         lo, hi = self.goal_range
         clear = self.robot.footprint_width / 2 + 0.1
         for _ in range(12):
-            r, phi = self.rng.uniform(lo, hi), self.rng.uniform(-np.pi, np.pi)
+            r, phi = self.np_random.uniform(lo, hi), self.np_random.uniform(-np.pi, np.pi)
             g = start + r * np.array([np.cos(phi), np.sin(phi)])
             line = start + np.linspace(0.0, 1.0, 8)[:, None] * (g - start)
             if np.all(distance_field(scn, line) > clear):
@@ -160,14 +183,21 @@ class FastVecNav:
         obs = make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu(), twist, steer)
         return obs, d_reward, r_obs
 
-    def reset(self) -> np.ndarray:
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        """New episodes in every env -> (obs (N, obs_dim), {}); ``seed`` re-seeds as the constructor does."""
+        if options:
+            raise ValueError(f"FastVecNav.reset takes no options, got {sorted(options)}")
+        super().reset(seed=seed)  # a seed: a new np_random, the stream of default_rng(seed)
+        if seed is not None:
+            self.world.rng = np.random.default_rng(seed)
         self._reset_idx(np.arange(self.n))
-        return self.observe()[0]
+        return self.observe()[0], {}
 
     def step(self, action: np.ndarray):
-        """-> obs (N, 41), reward (N,), terminated (N,), truncated (N,), info (dict of arrays).
+        """-> obs (N, obs_dim), reward (N,), terminated (N,), truncated (N,), info (dict of (N, ...) arrays).
 
-        Finished episodes are reset at once; ``info["final_obs"]`` holds their last state.
+        Finished episodes are reset at once (SAME_STEP): ``obs`` holds their new first state,
+        ``info["final_obs"]`` their last (rows marked by ``info["_final_obs"]``).
         """
         steer, speed = self.mapper(action, self.cfg.dt, self.world.steer)
         self.world.step(steer, speed, self.cfg.dt)
@@ -187,6 +217,7 @@ class FastVecNav:
                 "twist": self.world.twist.copy(), "accel": self.world.accel.copy(), "final_obs": obs.copy(),
                 "route": route}
         done = terminated | truncated
+        info["_final_obs"] = done
         if done.any():
             self._reset_idx(np.flatnonzero(done))
             obs_new = self.observe()[0]
