@@ -29,7 +29,7 @@ demo: $(STAMP)
 # DAgger through the safety shield, labelled by DWA with a 0.25 m margin, the best of 3 fits on validation routes, then SAC fine-tuned from it. Copy runs/policy's
 # policy.pt, policy.json, config.json, metrics.csv and curves.png into services/policy/trained.
 policy: $(STAMP)
-	$(BIN)/python -m services.policy.imitate --out runs/clone --velocity-in-state --steer-in-state --shield --dagger 6 --steps 8000 --seed 0 \
+	$(BIN)/python -m experiments.imitation clone --out runs/clone --velocity-in-state --steer-in-state --shield --dagger 6 --steps 8000 --seed 0 \
 		--expert-margin 0.25 --mode-head --select 3
 	$(BIN)/swervenav train --init-actor runs/clone --routes 1 --min-dwell 2 --learning-starts 16000 --critic-warmup 5000 \
 		--init-alpha 0.01 --prior-weight 5 --episodes 2459 --max-updates 53186 --seed 0 --out runs/policy --force

@@ -12,7 +12,8 @@ from pathlib import Path
 from services.common import atomic
 from services.common.args import SEED, integer
 from services.common.robot import ConfigError
-from services.evaluate import METHODS, EvalConfig, compare_table, driver_names, evaluate, format_table, plot_trials, save_json
+from services.evaluate import (METHODS, EvalConfig, compare_table, driver_names, evaluate, format_table, plot_trials,
+                               save_json)
 from services.planner.astar import PlanningError
 
 

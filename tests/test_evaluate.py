@@ -2,10 +2,19 @@
 
 import json
 import math
+import subprocess
+import sys
 
 import pytest
 
-from services.evaluate import Trial, aggregate, compare_table, format_table
+from services.cli import main
+from services.common.robot import default_robot
+from services.evaluate import (EvalConfig, PolicyPlanner, Trial, aggregate, compare_table, controller_for, format_table,
+                               make_method, run_trial)
+from services.fuzzy.controller import ControllerSettings
+from services.policy.networks import Actor, Policy
+from services.rollout import struck_by_mover
+from services.sim.scenario import Dynamic, Scenario, Task, load_scenario
 
 
 def trial(success, err, t, travelled, planned, collision=None, modes=None):
@@ -29,8 +38,6 @@ def test_metrics_by_hand():
 
 
 def test_struck_by_mover_by_hand():
-    from services.rollout import struck_by_mover
-
     # robot at rest at the origin, a worker 0.5 m to its left walking at it at 0.6 m/s
     assert struck_by_mover((0, 0), (0, 0), (0, 0.5), (0, -0.6))
     # the robot drives into a worker standing still: the robot did it
@@ -43,9 +50,6 @@ def test_struck_by_mover_by_hand():
 
 def test_a_cart_running_into_the_robot_counts_as_struck():
     """A cart at 3 m/s drives down a corridor at a robot that is asked to go sideways."""
-    from services.evaluate import EvalConfig, run_trial
-    from services.sim.scenario import Dynamic, Scenario, Task
-
     cart = Dynamic("cart", ((1.0, 3.0), (19.0, 3.0)), speed=3.0, size=(1.0, 0.7), name="cart_x")
     scn = Scenario("corridor", (0.0, 0.0, 20.0, 8.0), [], [cart], [Task((10.0, 3.0, 0.0), (10.0, 6.5))], "test")
     t = run_trial(scn, 0, "dwa", EvalConfig(backend="fast"), seed=0)
@@ -55,9 +59,6 @@ def test_a_cart_running_into_the_robot_counts_as_struck():
 
 def test_realised_share_of_the_command_from_a_real_trial():
     """DWA on the fast backend: the robot executes a real, partial share of what DWA commands."""
-    from services.evaluate import EvalConfig, run_trial
-    from services.sim.scenario import load_scenario
-
     t = run_trial(load_scenario("S2"), 29, "dwa", EvalConfig(backend="fast"), seed=0)
     assert 0.3 < t.realised < 1.05
     assert aggregate([t], "dwa")["realised"] == pytest.approx(t.realised)
@@ -76,8 +77,6 @@ def test_compare_table_puts_the_paper_beside_ours():
 
 
 def test_eval_cli_json_schema(tmp_path):
-    from services.cli import main
-
     out = tmp_path / "eval.json"
     code = main(["eval", "--method", "dwa", "--scenario", "S2", "--trials", "1", "--backend", "fast", "--workers", "1",
                  "--json", str(out), "--no-progress", "--plots", str(tmp_path / "plots")])
@@ -90,8 +89,6 @@ def test_eval_cli_json_schema(tmp_path):
 
 
 def test_eval_cli_rejects_bad_arguments(capsys):
-    from services.cli import main
-
     assert main(["eval", "--trials", "0"]) == 2
     assert main(["eval", "--clearance-weight", "-1", "--method", "dwa"]) == 2
     assert main(["eval", "--scenario", "/no/such.yaml", "--method", "dwa"]) == 2
@@ -99,10 +96,6 @@ def test_eval_cli_rejects_bad_arguments(capsys):
 
 
 def test_min_dwell_reaches_the_fuzzy_controller_of_a_trial(capsys):
-    from services.cli import main
-    from services.evaluate import EvalConfig, run_trial
-    from services.sim.scenario import load_scenario
-
     scn = load_scenario("S2")
 
     def switches(dwell: float) -> int:
@@ -117,10 +110,6 @@ def test_min_dwell_reaches_the_fuzzy_controller_of_a_trial(capsys):
 
 
 def test_a_policy_is_evaluated_through_the_dwell_it_was_trained_with(tmp_path):
-    from services.evaluate import EvalConfig, PolicyPlanner, controller_for
-    from services.fuzzy.controller import ControllerSettings
-    from services.policy.networks import Actor, Policy
-
     meta = {"obs_dim": 41, "act_dim": 3, "hidden": 8, "action_mode": "hierarchical"}
     Policy(Actor(41, 3, 8), {**meta, "min_dwell": 2.0}).save(tmp_path / "d2")
     Policy(Actor(41, 3, 8), meta).save(tmp_path / "plain")
@@ -131,10 +120,6 @@ def test_a_policy_is_evaluated_through_the_dwell_it_was_trained_with(tmp_path):
 
 
 def test_dwa_margin_reaches_the_dwa_of_a_trial(capsys):
-    from services.cli import main
-    from services.common.robot import default_robot
-    from services.evaluate import EvalConfig, make_method
-
     robot = default_robot()
     assert make_method("dwa", robot, EvalConfig())[0].params.safety_margin == pytest.approx(0.1)  # dwa.yaml
     assert make_method("dwa", robot, EvalConfig(dwa_margin=0.25))[0].params.safety_margin == pytest.approx(0.25)
@@ -145,3 +130,11 @@ def test_dwa_margin_reaches_the_dwa_of_a_trial(capsys):
     for bad in ("-0.1", "nan", "inf"):
         assert main(["eval", "--method", "dwa", "--dwa-margin", bad, "--trials", "1"]) == 2
         assert "--dwa-margin must be a finite value >= 0" in capsys.readouterr().err
+
+
+def test_the_product_cli_offers_no_experiment_driver():
+    """`swervenav eval` has no --driver: the product registers no driver (the experiments do,
+    when imported: a fresh process, since this session may have imported them)."""
+    out = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--help"], capture_output=True, text=True,
+                         check=True).stdout
+    assert "--method" in out and "--driver" not in out

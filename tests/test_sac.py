@@ -321,19 +321,18 @@ def test_structure_reaches_the_pools_and_is_checked(tmp_path, capsys):
     assert all(n & {"row", "door", "grid"} for n in names)
 
 
-@pytest.mark.parametrize("heads", [4, 8])
-def test_sac_fine_tunes_a_mode_head_clone_and_keeps_its_modes(tmp_path, heads):
-    """A clone with a mode head (with its own body) and a residual mean: the run's actor gets
-    them (config and policy.json say so), acts as the clone, and the prior's cross-entropy
-    holds the mode choice."""
+def test_sac_fine_tunes_a_mode_head_clone_and_keeps_its_modes(tmp_path):
+    """A clone with the mode head (the shipped recipe's): the run's actor gets it (config and
+    policy.json say so), acts as the clone, and the prior's cross-entropy holds the mode choice."""
     import json
 
     from services.policy.sac import prior_loss
     from services.policy.train import Trainer, TrainConfig
 
+    heads = 4
     torch.manual_seed(0)
-    clone = Policy(Actor(48, 3, 16, modes=heads, residual=41, mode_hidden=8),
-                   {"obs_dim": 48, "act_dim": 3, "hidden": 16, "modes": heads, "residual": 41, "mode_hidden": 8,
+    clone = Policy(Actor(48, 3, 16, modes=heads),
+                   {"obs_dim": 48, "act_dim": 3, "hidden": 16, "modes": heads,
                     "action_mode": "hierarchical", "velocity_in_state": True, "steer_in_state": True})
     clone.save(tmp_path / "clone")
     cfg = TrainConfig(episodes=1, envs=2, layouts=2, tasks_per_layout=2, velocity_in_state=True, steer_in_state=True,
@@ -341,18 +340,37 @@ def test_sac_fine_tunes_a_mode_head_clone_and_keeps_its_modes(tmp_path, heads):
     tr = Trainer(cfg, tmp_path / "run", progress=False)
     sac_cfg = json.loads((tmp_path / "run" / "config.json").read_text())["sac"]
     assert tr.agent.actor.modes == heads and sac_cfg["modes"] == heads
-    assert tr.agent.actor.residual == 41 and sac_cfg["residual"] == 41
-    assert tr.agent.actor.mode_hidden == 8 and sac_cfg["mode_hidden"] == 8
     obs = torch.rand(64, 48)
     torch.testing.assert_close(tr.agent.actor(obs)[0], clone.actor(obs)[0])
-    meta = tr.policy().meta
-    assert meta["modes"] == heads and meta["residual"] == 41 and meta["mode_hidden"] == 8
+    assert tr.policy().meta["modes"] == heads
     with torch.no_grad():
         logits = clone.actor.heads(obs)[1]  # at the start only the CE's own entropy term is left
         want = float(torch.nn.functional.cross_entropy(logits, logits.argmax(-1)))
         assert float(prior_loss(tr.agent.actor, tr.agent.prior, obs)) == pytest.approx(want, rel=1e-5)
         tr.agent.actor.mode.bias.copy_(torch.zeros(heads).index_fill_(0, torch.tensor(heads - 1), 50.0))  # always RM
         assert float(prior_loss(tr.agent.actor, tr.agent.prior, obs)) > 5.0  # the prior's modes pull back
+
+
+def test_a_policy_of_an_experiments_actor_shape_is_refused(tmp_path, capsys):
+    """A residual mean, a mode body or a signed (8) head is the imitation experiments' actor,
+    not a deployable one: loading it (to deploy or to fine-tune) says so, nothing crashes."""
+    import json
+
+    from services.cli import main
+
+    meta = {"obs_dim": 48, "act_dim": 3, "hidden": 16, "modes": 4, "action_mode": "hierarchical"}
+    Policy(Actor(48, 3, 16, modes=4), meta).save(tmp_path / "ok")
+    assert Policy.load(tmp_path / "ok").actor.modes == 4
+    for key, value, message in (("residual", 41, "residual: an experiment's actor shape"),
+                                ("mode_hidden", 8, "mode_hidden: an experiment's actor shape"),
+                                ("modes", 8, "modes=4")):
+        bad = tmp_path / key
+        Policy(Actor(48, 3, 16, modes=4), {**meta, key: value}).save(bad)
+        with pytest.raises(PolicyError, match=message):
+            Policy.load(bad)
+        assert main(["train", "--init-actor", str(bad), "--out", str(tmp_path / "run"), "--no-progress"]) == 2
+        assert message in capsys.readouterr().err
+    assert json.loads((tmp_path / "ok" / "policy.json").read_text())["modes"] == 4
 
 
 def test_max_updates_stops_training_at_exactly_that_many_updates(tmp_path, capsys):

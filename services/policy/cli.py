@@ -58,7 +58,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="share of training floors with an industrial structure (shelf rows with 2.2-3.4 m aisles, "
                         "a wall with doors, a pillar grid; default 0: scattered obstacles only)")
     p.add_argument("--init-actor", metavar="DIR", default=None,
-                   help="start SAC from this policy's actor (e.g. `python -m services.policy.imitate`'s DWA clone); "
+                   help="start SAC from this policy's actor (e.g. the DWA clone of `python -m experiments.imitation clone`); "
                         "its state variant is used, warm-up and demonstrator envs come from the actor itself")
     for flag, kind, meta, text in FINE_TUNE_OPTIONS:
         p.add_argument(flag, type=kind, default=None, metavar=meta, help=text)

@@ -20,26 +20,6 @@ mode cannot drive,
 
 so SAC's sampling, squashing and losses above stay as they are around m(s).
 
-Signed mode head (``modes`` = 8): within one mode the fuzzy layer can still be asked for
-two opposite things in near-identical states, "slide left round the pillar" and "slide
-right", and a regression averages them into "straight on". The signed head splits each
-mode by the sign of what it steers with (``HEAD_SIGN``: wz for SM and RM, vy for OM and
-LM), heads [SM-, SM+, OM-, OM+, LM-, LM+, RM-, RM+], head k driving mode k // 2 with
-M[k // 2]; the commitment k* = argmax l(s) then picks the side as well as the mode.
-
-Residual mean (``residual`` = the state index of the measured body twist v over the
-limits, optional): DWA picks its twist inside a one-period window around v, so most of
-its labels are v plus a small change. The residual actor starts from "keep the measured
-twist" and learns only the change, in pre-tanh space,
-
-    m_k(s) = M_k (f_k(s) + atanh(clip(v, -c, c))),   c = 0.99,
-
-so tanh(m_k(s)) = M_k v where f_k(s) = 0; everything downstream of m(s) is unchanged.
-
-Mode body (``mode_hidden`` > 0, optional): the logits get their own s -> h -> h (ReLU) MLP
-instead of sharing the means' body, so the mode cross-entropy and the twist regression
-no longer trade against each other through shared weights.
-
 Critic: Q(s, a): (s, a) -> 512 -> 512 (ReLU) -> 1; SAC uses two (twin) and their
 targets.
 """
@@ -60,7 +40,6 @@ from services.common import atomic
 
 SIGMA_MIN = 1e-4
 LOG2 = math.log(2.0)
-RESIDUAL_CLIP = 0.99  # |v| bound before atanh: atanh(0.99) = 2.65 keeps the base finite
 
 
 def mlp(inp: int, hidden: int, layers: int = 2) -> nn.Sequential:
@@ -72,88 +51,46 @@ def mlp(inp: int, hidden: int, layers: int = 2) -> nn.Sequential:
 
 # What each motion mode drives of (vx, vy, wz), in Mode order (SM, OM, LM, RM).
 MODE_MASKS = np.array([[1, 0, 1], [1, 1, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float32)
-# The twist component each mode steers with, whose sign splits it in a signed (8) head.
-HEAD_SIGN = np.array([2, 1, 1, 2])
-HEAD_COUNTS = (4, 8)  # a mode head: one head per mode, or per mode and sign
-
-
-def head_masks(heads: int) -> np.ndarray:
-    """(heads, 3): what each head's mode drives, M[k // (heads / 4)]."""
-    if heads not in HEAD_COUNTS:
-        raise ValueError(f"a mode head has {' or '.join(map(str, HEAD_COUNTS))} heads, got {heads}")
-    return np.repeat(MODE_MASKS, heads // len(MODE_MASKS), axis=0)
-
-
-def head_of(twists: np.ndarray, modes: np.ndarray, heads: int) -> np.ndarray:
-    """(N,) head of each twist (N, 3) in its motion mode (N,): the mode, or for 8 heads
-    2 mode + [the mode's steering component >= 0]."""
-    modes = np.asarray(modes, dtype=np.int64)
-    if heads == len(MODE_MASKS):
-        return modes
-    head_masks(heads)  # refuses a count it does not know
-    lateral = np.take_along_axis(np.asarray(twists), HEAD_SIGN[modes][:, None], axis=1)[:, 0]
-    return 2 * modes + (lateral >= 0)
+MODES = len(MODE_MASKS)  # a mode head has one head per motion mode
 
 
 class Actor(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512, modes: int = 0,
-                 residual: int | None = None, mode_hidden: int = 0):
+    """The tanh-Gaussian actor of a deployable policy: a plain twist (or wheel) actor
+    (``modes`` 0) or one with the mode head (``modes`` 4, module docstring)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512, modes: int = 0):
         super().__init__()
-        if modes not in (0, *HEAD_COUNTS) or (modes and act_dim != MODE_MASKS.shape[1]):
-            raise ValueError(f"a mode head needs modes=4 (or 8, signed) and act_dim=3, got {modes}, {act_dim}")
-        if residual is not None and not 0 <= residual <= obs_dim - act_dim:
-            raise ValueError(f"residual: the measured twist's index must leave {act_dim} values in a "
-                             f"{obs_dim}-value state, got {residual}")
-        if mode_hidden < 0 or (mode_hidden and not modes):
-            raise ValueError(f"mode_hidden (>= 0, got {mode_hidden}) gives the mode logits their own body: "
-                             "it needs a mode head (modes=4 or 8)")
+        if modes not in (0, MODES) or (modes and act_dim != MODE_MASKS.shape[1]):
+            raise ValueError(f"a mode head needs modes={MODES} and act_dim=3, got {modes}, {act_dim}")
         self.modes = modes
-        self.residual = residual
-        self.mode_hidden = mode_hidden
         self.body = mlp(obs_dim, hidden)
         self.mean = nn.Linear(hidden, act_dim * max(modes, 1))
         self.std = nn.Linear(hidden, act_dim)
         if modes:
-            if mode_hidden:
-                self.mode_body = mlp(obs_dim, mode_hidden)
-            self.mode = nn.Linear(mode_hidden or hidden, modes)
-            self.register_buffer("masks", torch.from_numpy(head_masks(modes)), persistent=False)
+            self.mode = nn.Linear(hidden, modes)
+            self.register_buffer("masks", torch.from_numpy(MODE_MASKS), persistent=False)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(pre-tanh mean, standard deviation); with a mode head, the committed mode's masked mean."""
         h = self.body(obs)
         std = F.softplus(self.std(h)) + SIGMA_MIN
         if not self.modes:
-            return self.mean(h) + self._base(obs), std
+            return self.mean(h), std
         means, logits = self._heads(h, obs)
         k = logits.argmax(-1)
         return means.gather(-2, k[..., None, None].expand(*k.shape, 1, means.shape[-1])).squeeze(-2), std
 
-    def _base(self, obs: torch.Tensor) -> torch.Tensor | float:
-        """Pre-tanh "keep the measured twist", atanh(clip(v, -c, c)), of a residual actor (else 0)."""
-        if self.residual is None:
-            return 0.0
-        v = obs[..., self.residual:self.residual + self.std.out_features]
-        return torch.atanh(v.clamp(-RESIDUAL_CLIP, RESIDUAL_CLIP))
-
     def _heads(self, h: torch.Tensor, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        base = self._base(obs)
-        base = base[..., None, :] if torch.is_tensor(base) else base
-        means = (self.mean(h).unflatten(-1, (self.modes, -1)) + base) * self.masks
-        return means, self.mode(self.mode_body(obs) if self.mode_hidden else h)
+        """(masked means, logits) from the body's features ``h`` (``obs``: for a subclass's heads)."""
+        return self.mean(h).unflatten(-1, (self.modes, -1)) * self.masks, self.mode(h)
 
     def shape_meta(self) -> dict:
         """The policy.json keys that give this actor's shape beyond (obs, act, hidden): the
-        mode head, and the residual and mode body where set (what Policy.load reads back)."""
-        meta: dict = {"modes": self.modes}
-        if self.residual is not None:
-            meta["residual"] = self.residual
-        if self.mode_hidden:
-            meta["mode_hidden"] = self.mode_hidden
-        return meta
+        mode head (what Policy.load reads back)."""
+        return {"modes": self.modes}
 
     def heads(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mode head: (masked pre-tanh means (..., heads, 3), head logits (..., heads))."""
+        """Mode head: (masked pre-tanh means (..., modes, 3), mode logits (..., modes))."""
         if not self.modes:
             raise ValueError("this actor has no mode head")
         return self._heads(self.body(obs), obs)
@@ -215,14 +152,19 @@ class Policy:
                 return [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
                         for m in mods if isinstance(m, nn.Linear)]
 
-            n_act = a.std.out_features
-            self._net = _NumpyActor(
-                body=np_layers(a.body), mean=np_layers([a.mean])[0],
-                mode_body=np_layers(a.mode_body) if a.mode_hidden else [],
-                mode=np_layers([a.mode])[0] if a.modes else None,
-                residual=None if a.residual is None else slice(a.residual, a.residual + n_act),
-                masks=head_masks(a.modes) if a.modes else None)
+            self._net = _NumpyActor(body=np_layers(a.body), mean=np_layers([a.mean])[0],
+                                    mode=np_layers([a.mode])[0] if a.modes else None,
+                                    masks=MODE_MASKS if a.modes else None)
         return self._net
+
+    @classmethod
+    def actor_for(cls, meta: dict) -> Actor:
+        """The (untrained) actor a policy.json describes; ValueError for a shape no deployable
+        policy has (the imitation experiments' residual mean or mode body)."""
+        extra = sorted(k for k, inert in (("residual", None), ("mode_hidden", 0)) if meta.get(k, inert) != inert)
+        if extra:
+            raise ValueError(f"{', '.join(extra)}: an experiment's actor shape, not a deployable policy's")
+        return Actor(int(meta["obs_dim"]), int(meta["act_dim"]), int(meta.get("hidden", 512)), int(meta.get("modes", 0)))
 
     @classmethod
     def load(cls, path: str | Path) -> "Policy":
@@ -235,10 +177,7 @@ class Policy:
             raise PolicyError(f"{meta_file}: policy metadata not found")
         try:
             meta = json.loads(meta_file.read_text())
-            residual = meta.get("residual")
-            actor = Actor(int(meta["obs_dim"]), int(meta["act_dim"]), int(meta.get("hidden", 512)),
-                          int(meta.get("modes", 0)), None if residual is None else int(residual),
-                          int(meta.get("mode_hidden", 0)))
+            actor = cls.actor_for(meta)
             state = torch.load(pt, map_location="cpu", weights_only=True)
             actor.load_state_dict(state)
         except (json.JSONDecodeError, KeyError, ValueError) as exc:
@@ -256,21 +195,22 @@ class Policy:
         atomic.write_text(directory / "policy.json", meta)
         return directory / "policy.pt"
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """Deterministic action for one (41,) or a batch (N, 41) of observations."""
+    def observation(self, obs: np.ndarray) -> np.ndarray:
+        """``obs`` as float32, checked: finite, with the policy's state length (ValueError)."""
         x = np.asarray(obs, dtype=np.float32)
         if x.shape[-1] != self.obs_dim or not np.isfinite(x).all():
             raise ValueError(f"observation must be finite with {self.obs_dim} values, got shape {x.shape}")
+        return x
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic action for one (41,) or a batch (N, 41) of observations."""
+        x = self.observation(obs)
         net = self._numpy()
         h = _relu_layers(x, net.body)
         mean = h @ net.mean[0] + net.mean[1]
-        if net.residual is not None:  # the pre-tanh "keep the measured twist"
-            mean = mean + np.tile(np.arctanh(np.clip(x[..., net.residual], -RESIDUAL_CLIP, RESIDUAL_CLIP)),
-                                  1 if net.masks is None else len(net.masks))
         if net.mode is None:
             return np.tanh(mean)
-        g = _relu_layers(x, net.mode_body) if net.mode_body else h
-        logits = g @ net.mode[0] + net.mode[1]
+        logits = h @ net.mode[0] + net.mode[1]
         if x.ndim == 1:  # the deployed case: plain indexing, take_along_axis costs ~20 us here
             k = int(logits.argmax())
             return np.tanh(mean[3 * k:3 * k + 3] * net.masks[k])
@@ -284,10 +224,8 @@ class _NumpyActor(NamedTuple):
 
     body: list[tuple[np.ndarray, np.ndarray]]
     mean: tuple[np.ndarray, np.ndarray]
-    mode_body: list[tuple[np.ndarray, np.ndarray]]  # empty: the logits share the body
     mode: tuple[np.ndarray, np.ndarray] | None  # None: no mode head
-    residual: slice | None  # where the measured twist sits in the state (None: not residual)
-    masks: np.ndarray | None  # (heads, 3) what each head drives (None: no mode head)
+    masks: np.ndarray | None  # (modes, 3) what each mode drives (None: no mode head)
 
 
 def _relu_layers(x: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:

@@ -41,9 +41,7 @@ class SACConfig:
     buffer_size: int = 500_000  # replay capacity (preallocated)
     init_alpha: float = 0.2  # initial entropy temperature
     autotune: bool = True  # automatic entropy tuning
-    modes: int = 0  # the actor's motion-mode head (networks.Actor): 4, 8 (signed), or 0 for the method's plain actor
-    residual: int | None = None  # the actor's residual mean: the state index of the measured twist (networks.Actor)
-    mode_hidden: int = 0  # width of the mode logits' own body (networks.Actor; 0: shared with the means)
+    modes: int = 0  # the actor's motion-mode head (networks.Actor): 4, or 0 for the method's plain actor
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -144,7 +142,7 @@ class SAC:
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig = SACConfig()):
         self.cfg = cfg
-        self.actor = Actor(obs_dim, act_dim, cfg.hidden, cfg.modes, cfg.residual, cfg.mode_hidden)
+        self.actor = Actor(obs_dim, act_dim, cfg.hidden, cfg.modes)
         self.q1, self.q2 = Critic(obs_dim, act_dim, cfg.hidden), Critic(obs_dim, act_dim, cfg.hidden)
         self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
         for p in (*self.q1_t.parameters(), *self.q2_t.parameters()):

@@ -37,7 +37,7 @@ import torch
 from services.common import atomic
 from services.fuzzy.controller import ControllerSettings
 from services.planner.follower import LOOKAHEAD
-from services.policy.networks import Policy
+from services.policy.networks import SIGMA_MIN, Policy
 from services.policy.sac import SAC, ReplayBuffer, SACConfig
 from services.task.vector import FastVecNav, PoolConfig, layout_pool
 from services.task.observation import TaskConfig
@@ -154,9 +154,8 @@ class Trainer:
                               controller=controller_settings(cfg),
                               route_pool=routes, route_frac=cfg.route_frac, route_steps=cfg.route_steps,
                               route_lookahead=cfg.route_lookahead)
-        if cfg.init_actor and not resume:  # the clone's actor shape, mode head and residual included, is the run's
-            modes, residual, mode_hidden = _actor_shape(cfg.init_actor)
-            self.cfg = cfg = replace(cfg, sac=replace(cfg.sac, modes=modes, residual=residual, mode_hidden=mode_hidden))
+        if cfg.init_actor and not resume:  # the clone's actor shape, its mode head included, is the run's
+            self.cfg = cfg = replace(cfg, sac=replace(cfg.sac, modes=int(Policy.load(cfg.init_actor).actor.modes)))
         self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac)
         if cfg.init_actor and not resume:
             self._init_actor(cfg.init_actor)
@@ -192,8 +191,6 @@ class Trainer:
         (a clone's std head was never fitted). With ``prior_weight`` a frozen copy of the
         starting actor becomes the regulariser's prior (:mod:`services.policy.sac`).
         """
-        from services.policy.networks import SIGMA_MIN, Policy
-
         pol = Policy.load(directory)  # PolicyError on a missing or corrupt file
         shape = (int(pol.meta.get("obs_dim", -1)), int(pol.meta.get("act_dim", -1)), int(pol.meta.get("hidden", -1)))
         want = (self.env.obs_dim, self.env.act_dim, self.cfg.sac.hidden)
@@ -430,15 +427,6 @@ def demo_action(env: FastVecNav, obs: np.ndarray, rng: np.random.Generator, nois
         act = np.concatenate([steer / robot.steer_range, speed / robot.wheel_speed_max], axis=1)
     act = act + rng.normal(0.0, noise, act.shape)
     return np.clip(act, -1.0, 1.0).astype(np.float32)
-
-
-def _actor_shape(directory: str) -> tuple[int, int | None, int]:
-    """(mode head size, residual index, mode body width) of the policy in ``directory``
-    (0, None, 0: the method's plain actor; PolicyError if unreadable)."""
-    from services.policy.networks import Policy
-
-    actor = Policy.load(directory).actor
-    return int(actor.modes), actor.residual, int(actor.mode_hidden)
 
 
 def _robot():

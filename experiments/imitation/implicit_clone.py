@@ -9,33 +9,41 @@ that twist admissible (its footprint roll-out keeps the margin). The driver take
 
     a* = argmax_{a in W(s), sigmoid(g(s, a)) > 0.5} f(s, a)   (the likeliest admissible a if none passes)
 
-Trained on recorded states (``imitate --save-data``) labelled offline by the state-only
-DWA (``services/policy/relabel.py``): a softmax over each state's window against DWA's
+Trained on recorded states (``clone --save-data``) labelled offline by the state-only
+DWA (``experiments/imitation/relabel.py``): a softmax over each state's window against DWA's
 cost-softmax over its admissible twists, plus the admissibility's cross-entropy,
 
     L = -sum_j p_j log softmax_j f(s, a_j) + w_adm * BCE(g(s, a_j), ok_j),
     p_j = ok_j exp(-(J_j - J*) / T) / Z,  J* = min over the admissible J_j.
 
-See docs/imitation.md, session 19, for what it reached. Usage:
+See LOG.md, session 19, for what it reached. Usage:
 
-    python scripts/implicit_clone.py windows --data runs/sec01/data.npz --out runs/win.npz --workers 2
-    python scripts/implicit_clone.py fit --data runs/sec01/data.npz --windows runs/win.npz --seed 0 --out runs/ibc0.pt
-    python scripts/implicit_clone.py eval --model runs/ibc0.pt --json runs/ibc0.json
+    python -m experiments.imitation implicit windows --data runs/sec01/data.npz --out runs/win.npz --workers 2
+    python -m experiments.imitation implicit fit --data runs/sec01/data.npz --windows runs/win.npz --seed 0 --out runs/ibc0.pt
+    python -m experiments.imitation implicit eval --model runs/ibc0.pt --json runs/ibc0.json
+
+``eval`` drives it as the evaluation's registered driver ``implicit`` (``proposed[implicit]``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
+from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from experiments.imitation.pool import ordered_map
+from experiments.imitation.relabel import expert, state_context
+from services import evaluate as ev
+from services.common.robot import default_robot
+from services.fuzzy.controller import ModeSelector, target_wheels_batch
+from services.planner.dwa import DWAParams, dynamic_window
+from services.task.observation import TaskConfig
 
 WINDOW = 175  # padded window width: DWA's grid has 7 x 5 x 5 twists (+ current and stop; fewer once projected)
 
@@ -56,17 +64,11 @@ class Scorer(nn.Module):
 
 def candidates(obs: np.ndarray, robot, params, selector, dt: float = 0.1) -> np.ndarray:
     """(C, 3) DWA's realisable window at a 48-value state, over the limits (as DWAPlanner.act builds it)."""
-    from services.fuzzy.controller import target_wheels_batch
-    from services.planner.dwa import dynamic_window
-
     s = dynamic_window(robot, params, np.asarray(obs[41:44], dtype=float) * robot.limits, dt)
     return np.unique(target_wheels_batch(selector, s)[4].round(6), axis=0) / robot.limits
 
 
 def _window_chunk(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    from services.policy.relabel import expert, state_context
-    from services.task.observation import TaskConfig
-
     view, task = expert(), TaskConfig()
     robot = view.robot
     n = len(obs)
@@ -85,14 +87,10 @@ def _window_chunk(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def windows(a: argparse.Namespace) -> None:
     """Every recorded state's scored window: samples (N, 175, 3), cost (inf: padding), admissible."""
-    from tqdm import tqdm
-
-    from services.policy.imitate import _pool
-
     obs = np.load(a.data)["obs"]
     chunks = [obs[i:i + 2000] for i in range(0, len(obs), 2000)]
     parts = []
-    with _pool(a.workers) as run_map:
+    with ordered_map(a.workers) as run_map:
         for part in tqdm(run_map(_window_chunk, chunks), total=len(chunks), desc="windows", unit="chunk"):
             parts.append(part)
     np.savez(a.out, **{k: np.concatenate([p[i] for p in parts]) for i, k in enumerate(("samples", "cost", "ok"))})
@@ -159,11 +157,6 @@ class ImplicitDriver:
     """The scorer behind the local planner interface (``ctx.obs``: the 48-value state)."""
 
     def __init__(self, model_path: str, threshold: float = 0.5):
-        from services.common.robot import default_robot
-        from services.fuzzy.controller import ModeSelector
-        from services.planner.dwa import DWAParams
-        from services.task.observation import TaskConfig
-
         torch.set_num_threads(1)
         self.state = TaskConfig(velocity_in_state=True, steer_in_state=True)
         self.robot, self.params = default_robot(), DWAParams.load()
@@ -185,14 +178,11 @@ class ImplicitDriver:
 
 
 def evaluate(a: argparse.Namespace) -> None:
-    import services.evaluate as ev
-
-    make = ev.make_method  # the evaluation's "proposed" slot drives the scorer (fork: the workers inherit it)
-    ev.make_method = lambda m, robot, cfg: ((ImplicitDriver(a.model, a.threshold), "hierarchical")
-                                            if m == "proposed" else make(m, robot, cfg))
+    # the proposed method's slot drives the scorer (registered here: forked workers inherit it)
+    ev.register_driver("implicit", lambda cfg, robot: ImplicitDriver(a.model, a.threshold))
     scenarios = ["S1", "S2", "S3"] if a.scenario == "all" else [a.scenario]
-    res, _ = ev.evaluate("proposed", scenarios, a.trials, a.seed, ev.EvalConfig(backend=a.backend, min_dwell=a.min_dwell),
-                         a.workers, progress=True)
+    cfg = ev.EvalConfig(backend=a.backend, min_dwell=a.min_dwell, driver="implicit")
+    res, _ = ev.evaluate("proposed", scenarios, a.trials, a.seed, cfg, a.workers, progress=True)
     print(ev.format_table(res))
     print("successes:", {k: v["successes"] for k, v in res.items()}, sum(v["successes"] for v in res.values()))
     if a.json:
@@ -200,7 +190,7 @@ def evaluate(a: argparse.Namespace) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.imitation implicit", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     w = sub.add_parser("windows", help="score every recorded state's DWA window (state-only DWA)")
     w.add_argument("--data", required=True)

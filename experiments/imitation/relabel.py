@@ -1,9 +1,9 @@
 """Labels from an expert that sees only the state: relabelling, perturbed copies, soft labels.
 
-The state-only DWA (``imitate --expert-view sectors``, :class:`services.planner.local.SectorView`
+The state-only DWA (``clone --expert-view sectors``, :class:`services.planner.local.SectorView`
 around DWA with its mover prediction off) decides from the 48-value state alone: the 36
 sectors, the goal and the measured twist. So any state, recorded or made up, can be
-labelled offline, as many as wanted (``imitate --augment K --soft T``):
+labelled offline, as many as wanted (``clone --augment K --soft T``):
 
 - :func:`perturb`: copies of recorded states with Gaussian noise (in the state's
   normalised units) on the sectors, the goal distance and bearing and the measured
@@ -23,10 +23,10 @@ labelled offline, as many as wanted (``imitate --augment K --soft T``):
   near-ties between modes (DWA's OM, SM and RM are often close) become shared mass
   instead of a coin flip. The mode head fits them with
   sum_k p_k |tanh(M_k m_k(s)) - m*_k|^2 / 3 + w_mode CE(l(s), p)
-  (:func:`services.policy.imitate.soft_bc_loss`). Where no sample is admissible, the
+  (:func:`experiments.imitation.imitate.soft_bc_loss`). Where no sample is admissible, the
   hard label and its mode stand in.
 
-With ``heads`` = 8 (a signed mode head, :data:`services.policy.networks.HEAD_SIGN`) each
+With ``heads`` = 8 (a signed mode head, :data:`experiments.imitation.variants.HEAD_SIGN`) each
 mode's samples are split once more by the sign of what the mode steers with (SM and RM
 by wz, OM and LM by vy), so "round the pillar on the left" and "on the right" each get
 their own target and probability instead of one cost-weighted mean between them.
@@ -38,6 +38,15 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from tqdm import tqdm
+
+from experiments.imitation.pool import ordered_map
+from experiments.imitation.variants import head_masks, head_of
+from services.common.robot import default_robot
+from services.fuzzy.controller import ModeSelector
+from services.planner.local import LocalContext, SectorView, make_local_planner
+from services.sim.lidar import N_SECTORS
+from services.task.observation import OBS_DIM, TaskConfig
 
 # [-] noise of perturbed copies, in the state's normalised units (session 13's choice)
 SIGMA_SECTORS, SIGMA_DIST, SIGMA_BEARING, SIGMA_TWIST = 0.03, 0.01, 0.03, 0.05
@@ -55,8 +64,6 @@ class Labels:
 
 
 def _layout(n: int) -> None:
-    from services.task.observation import OBS_DIM
-
     if n < OBS_DIM + 3:
         raise ValueError(f"state-only labels need the measured twist in the state (velocity_in_state: "
                          f"{OBS_DIM + 3} or more values), got {n}")
@@ -64,8 +71,6 @@ def _layout(n: int) -> None:
 
 def perturb(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Copies of states (N, >=44) with Gaussian noise on the sectors, goal and twist, in bounds."""
-    from services.sim.lidar import N_SECTORS
-
     obs = np.asarray(obs, dtype=np.float32)
     _layout(obs.shape[1])
     o = obs.copy()
@@ -79,9 +84,6 @@ def perturb(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 def expert(margin: float | None = None):
     """The state-only DWA expert: :class:`SectorView` around DWA without the mover tracker."""
-    from services.common.robot import default_robot
-    from services.planner.local import SectorView, make_local_planner
-
     robot = default_robot()
     kw = {} if margin is None else {"safety_margin": float(margin)}
     return SectorView(make_local_planner("dwa", robot, predict_movers=False, **kw), robot)
@@ -89,8 +91,6 @@ def expert(margin: float | None = None):
 
 def state_context(o: np.ndarray, robot, task):
     """The :class:`LocalContext` a state holds: goal from distance and bearing, the twist."""
-    from services.planner.local import LocalContext
-
     d, b = float(o[36]) * task.goal_scale, float(o[37]) * math.pi
     return LocalContext(np.array([d * math.cos(b), d * math.sin(b)]), o[41:44].astype(float) * robot.limits,
                         np.zeros((0, 2)), o, task.dt)
@@ -98,19 +98,13 @@ def state_context(o: np.ndarray, robot, task):
 
 def twist_heads(selector, twists: np.ndarray, heads: int = 4) -> np.ndarray:
     """(N,) head of each twist (N, 3) [m/s, rad/s]: the fuzzy selector's mode, split by side
-    for a signed (8) head (:func:`services.policy.networks.head_of`)."""
-    from services.policy.networks import head_of
-
+    for a signed (8) head (:func:`experiments.imitation.variants.head_of`)."""
     twists = np.asarray(twists, dtype=float)
     return head_of(twists, selector.select_batch(twists)[0], heads)
 
 
 def label_chunk(job: tuple) -> Labels:
     """Labels of one chunk: ``job`` = (states (N, >=44), margin, temperature or None, heads)."""
-    from services.fuzzy.controller import ModeSelector
-    from services.policy.networks import head_masks
-    from services.task.observation import TaskConfig
-
     obs, margin, temperature, heads = job
     _layout(obs.shape[1])
     view = expert(margin)
@@ -141,8 +135,6 @@ def mode_targets(last: dict, selector, limits: np.ndarray, temperature: float, h
     probabilities p_k and the targets m*_k over the limits (module docstring), masked to what
     head k's mode drives. Needs an admissible sample.
     """
-    from services.policy.networks import head_masks
-
     samples, cost, ok = last["samples"], last["cost"], last["admissible"]
     groups, masks = twist_heads(selector, samples, heads), head_masks(heads)
     best, means = np.full(heads, np.inf), np.zeros((heads, 3), np.float32)
@@ -163,10 +155,6 @@ def relabel(obs: np.ndarray, margin: float | None = None, temperature: float | N
             progress: bool = False, heads: int = 4) -> Labels:
     """Labels of every state (N, >=44) from the state-only expert, in ``workers`` processes;
     soft ones for a ``heads``-head actor (4: per mode, 8: per mode and sign)."""
-    from tqdm import tqdm
-
-    from services.policy.imitate import _pool
-
     if temperature is not None and not (math.isfinite(temperature) and temperature > 0):
         raise ValueError(f"the soft labels' temperature must be finite and > 0, got {temperature}")
     obs = np.asarray(obs, dtype=np.float32)
@@ -174,7 +162,7 @@ def relabel(obs: np.ndarray, margin: float | None = None, temperature: float | N
     jobs = [(obs[i:i + CHUNK], margin, temperature, heads) for i in range(0, len(obs), CHUNK)]
     parts: list[Labels] = []
     bar = tqdm(total=len(obs), desc="labelling", unit="state", disable=not progress, dynamic_ncols=True, leave=False)
-    with _pool(workers) as run_map:
+    with ordered_map(workers) as run_map:
         for part in run_map(label_chunk, jobs):
             parts.append(part)
             bar.update(len(part.hard))

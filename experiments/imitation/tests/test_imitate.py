@@ -1,14 +1,21 @@
-"""Behaviour cloning of DWA (services/policy/imitate.py): real DWA routes, a fit that learns."""
+"""Behaviour cloning of DWA (experiments/imitation/imitate.py): real DWA routes, a fit that learns."""
 
 from __future__ import annotations
+
+import copy
+import json
+import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 
-from services.policy.imitate import ImitateConfig, collect, fit
-from services.policy.networks import Actor
-from services.task.observation import OBS_DIM
+from experiments.imitation.imitate import ImitateConfig, bc_loss, collect, fit, label_modes, main, run
+from experiments.imitation.relabel import perturb, relabel
+from experiments.imitation.variants import HEAD_SIGN, VariantActor, head_masks, load_policy
+from services.policy.networks import MODE_MASKS, Actor, Policy, PolicyError
+from services.task.observation import OBS_DIM, TaskConfig, obs_bounds
 
 
 def test_dwa_routes_give_states_and_actions_in_range():
@@ -21,11 +28,6 @@ def test_dwa_routes_give_states_and_actions_in_range():
 def test_teb_can_be_the_expert_that_drives_and_labels(tmp_path, capsys):
     """--expert teb: TEB drives the first route and labels the clone's states in DAgger;
     the DWA-only options are refused with it."""
-    import json
-
-    from services.policy.imitate import main
-    from services.policy.networks import Policy
-
     obs, act, _ = collect(ImitateConfig(expert="teb", dist_min=3.0, dist_max=4.0), 1, np.random.default_rng(3))
     assert obs.shape[1] == OBS_DIM and act.shape == (len(obs), 3) and len(obs) > 20
     assert np.all(np.abs(act) <= 1.0) and np.abs(act).max() > 0.1
@@ -53,8 +55,6 @@ def test_teb_can_be_the_expert_that_drives_and_labels(tmp_path, capsys):
 def test_a_config_built_in_code_is_checked_like_the_cli(bad, message):
     """ImitateConfig refuses what the CLI refuses, so code that builds one directly cannot
     start a run that fails an hour in (an unknown expert used to fail in make_method)."""
-    from dataclasses import replace
-
     with pytest.raises(ValueError, match=message):
         ImitateConfig(**bad)
     with pytest.raises(ValueError, match=message):  # replace() runs the same checks
@@ -84,10 +84,6 @@ def test_the_variant_states_are_recorded_for_a_variant_clone():
 
 
 def test_min_dwell_and_shield_options_reach_the_rollouts(capsys):
-    import pytest
-
-    from services.policy.imitate import main
-
     with pytest.raises(SystemExit) as exc:
         main(["--out", "/nonexistent/never", "--min-dwell", "-1"])
     assert exc.value.code == 2 and "--min-dwell must be >= 0" in capsys.readouterr().err
@@ -99,10 +95,6 @@ def test_min_dwell_and_shield_options_reach_the_rollouts(capsys):
 
 
 def test_expert_margin_changes_the_dwa_labels(capsys):
-    import pytest
-
-    from services.policy.imitate import main
-
     with pytest.raises(SystemExit) as exc:
         main(["--out", "/nonexistent/never", "--expert-margin", "-0.5"])
     assert exc.value.code == 2 and "--expert-margin must be a finite value >= 0" in capsys.readouterr().err
@@ -114,8 +106,6 @@ def test_expert_margin_changes_the_dwa_labels(capsys):
 
 
 def test_routes_in_two_or_three_processes_give_the_same_data():
-    from dataclasses import replace
-
     two = collect(replace(ImitateConfig(), workers=2), 3, np.random.default_rng(7))
     three = collect(replace(ImitateConfig(), workers=3), 3, np.random.default_rng(7))
     assert len(two[0]) > 50 and np.array_equal(two[0], three[0]) and np.array_equal(two[1], three[1])
@@ -135,8 +125,6 @@ def _two_mode_data(n: int = 2000, seed: int = 0):
 
 
 def test_labels_get_the_fuzzy_selectors_mode():
-    from services.policy.imitate import label_modes
-
     act = np.array([[0.9, 0.0, 0.5], [0.5, -0.6, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]], np.float32)
     assert label_modes(act).tolist() == [0, 1, 2, 3]  # SM, OM, LM, RM
 
@@ -145,8 +133,6 @@ def test_the_mode_head_commits_where_a_plain_clone_blends():
     """Where both modes are DWA's choice a plain regression outputs their average, vy and wz
     together, which the fuzzy layer drives as one mode, dropping the other; the mode
     head outputs one mode's twist."""
-    from services.policy.imitate import label_modes
-
     obs, act = _two_mode_data()
     cfg = ImitateConfig(steps=1500, batch=128, lr=3e-3)
     torch.manual_seed(0)
@@ -167,8 +153,6 @@ def test_the_mode_head_commits_where_a_plain_clone_blends():
 
 
 def test_a_mode_head_policy_round_trips_and_acts_as_its_torch_actor(tmp_path):
-    from services.policy.networks import Policy
-
     torch.manual_seed(1)
     actor = Actor(OBS_DIM, 3, 16, modes=4)
     with torch.no_grad():
@@ -189,9 +173,6 @@ def test_a_mode_head_policy_round_trips_and_acts_as_its_torch_actor(tmp_path):
 
 
 def test_signed_heads_split_each_mode_by_the_sign_it_steers_with():
-    from services.policy.imitate import label_modes
-    from services.policy.networks import head_masks
-
     act = np.array([[0.9, 0.0, 0.5], [0.9, 0.0, -0.5], [0.5, -0.6, 0.0], [0.5, 0.6, 0.0],
                     [0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]], np.float32)
     assert label_modes(act).tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
@@ -200,7 +181,7 @@ def test_signed_heads_split_each_mode_by_the_sign_it_steers_with():
     with pytest.raises(ValueError, match="4 or 8 heads"):
         head_masks(6)
     with pytest.raises(ValueError, match="modes=4"):
-        Actor(OBS_DIM, 3, 16, modes=6)
+        VariantActor(OBS_DIM, 3, 16, modes=6)
 
 
 def test_the_signed_head_picks_a_side_where_a_mode_head_averages_both():
@@ -212,7 +193,7 @@ def test_the_signed_head_picks_a_side_where_a_mode_head_averages_both():
     act = np.stack([np.full(4000, 0.5), 0.6 * side, np.zeros(4000)], axis=1).astype(np.float32)
     cfg = ImitateConfig(steps=1500, batch=128, lr=3e-3)
     torch.manual_seed(0)
-    four, eight = Actor(4, 3, 32, modes=4), Actor(4, 3, 32, modes=8)
+    four, eight = Actor(4, 3, 32, modes=4), VariantActor(4, 3, 32, modes=8)
     fit(four, obs, act, cfg, torch.Generator().manual_seed(0))
     fit(eight, obs, act, cfg, torch.Generator().manual_seed(0))
     x = torch.as_tensor(rng.uniform(-1, 1, (50, 4)).astype(np.float32))
@@ -221,14 +202,14 @@ def test_the_signed_head_picks_a_side_where_a_mode_head_averages_both():
 
 
 def test_a_signed_head_policy_round_trips_and_acts_as_its_torch_actor(tmp_path):
-    from services.policy.networks import Policy, head_masks
-
     torch.manual_seed(5)  # a seed whose logits let every head win somewhere
-    actor = Actor(OBS_DIM, 3, 16, modes=8)
+    actor = VariantActor(OBS_DIM, 3, 16, modes=8)
     with torch.no_grad():
         actor.mode.weight.mul_(30.0)
     Policy(actor, {"obs_dim": OBS_DIM, "act_dim": 3, "hidden": 16, **actor.shape_meta()}).save(tmp_path)
-    pol = Policy.load(tmp_path)
+    with pytest.raises(PolicyError, match="modes=4"):  # not a shape the product deploys
+        Policy.load(tmp_path)
+    pol = load_policy(tmp_path)
     assert pol.actor.modes == 8
     x = np.random.default_rng(2).normal(size=(2000, OBS_DIM)).astype(np.float32)
     want = actor.deterministic(torch.as_tensor(x)).numpy()
@@ -242,15 +223,13 @@ def test_a_signed_head_policy_round_trips_and_acts_as_its_torch_actor(tmp_path):
 def test_a_residual_actor_starts_from_the_measured_twist_and_round_trips(tmp_path):
     """m_k(s) = M_k (f_k(s) + atanh(clip(v, -0.99, 0.99))): with f = 0 it sends M_k v, and the
     numpy policy equals the torch actor, one observation and a batch, plain and mode head."""
-    from services.policy.networks import Policy
-
     n = OBS_DIM + 3
     x = np.random.default_rng(3).uniform(-1, 1, (200, n)).astype(np.float32)
     v = np.clip(x[:, OBS_DIM:], -0.99, 0.99)
     masks = np.array([[1, 0, 1], [1, 1, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float32)
     for modes in (0, 4):
         torch.manual_seed(1)
-        actor = Actor(n, 3, 16, modes=modes, residual=OBS_DIM)
+        actor = VariantActor(n, 3, 16, modes=modes, residual=OBS_DIM)
         with torch.no_grad():
             actor.mean.weight.zero_()
             actor.mean.bias.zero_()
@@ -267,22 +246,22 @@ def test_a_residual_actor_starts_from_the_measured_twist_and_round_trips(tmp_pat
             actor.mean.bias.add_(0.3)  # a learned change moves it off the copy, same in numpy
         meta = {"obs_dim": n, "act_dim": 3, "hidden": 16, "modes": modes, "residual": OBS_DIM}
         Policy(actor, meta).save(tmp_path / str(modes))
-        pol = Policy.load(tmp_path / str(modes))
+        with pytest.raises(PolicyError, match="residual: an experiment's actor shape"):
+            Policy.load(tmp_path / str(modes))
+        pol = load_policy(tmp_path / str(modes))
         assert pol.actor.residual == OBS_DIM
         want = actor.deterministic(torch.as_tensor(x)).numpy()
         np.testing.assert_allclose(pol.act(x), want, atol=1e-5)
         np.testing.assert_allclose(np.stack([pol.act(r) for r in x]), want, atol=1e-5)
     with pytest.raises(ValueError, match="residual"):
-        Actor(n, 3, 16, residual=n - 2)  # the twist would run off the end of the state
+        VariantActor(n, 3, 16, residual=n - 2)  # the twist would run off the end of the state
 
 
 def test_a_mode_body_actor_picks_its_modes_from_its_own_mlp_and_round_trips(tmp_path):
     """mode_hidden > 0: the logits depend on the mode body only (the means' body can change
     without moving them), and the numpy policy equals the torch actor."""
-    from services.policy.networks import Policy, PolicyError
-
     torch.manual_seed(2)
-    actor = Actor(OBS_DIM, 3, 16, modes=4, mode_hidden=32)
+    actor = VariantActor(OBS_DIM, 3, 16, modes=4, mode_hidden=32)
     x = torch.as_tensor(np.random.default_rng(4).normal(size=(300, OBS_DIM)).astype(np.float32))
     with torch.no_grad():
         actor.mode.weight.mul_(30.0)
@@ -293,26 +272,19 @@ def test_a_mode_body_actor_picks_its_modes_from_its_own_mlp_and_round_trips(tmp_
         torch.testing.assert_close(actor.heads(x)[1], logits)  # the shared body no longer moves the modes
     assert set(logits.argmax(-1).numpy()) == {0, 1, 2, 3}
     Policy(actor, {"obs_dim": OBS_DIM, "act_dim": 3, "hidden": 16, "modes": 4, "mode_hidden": 32}).save(tmp_path)
-    pol = Policy.load(tmp_path)
+    pol = load_policy(tmp_path)
     want = actor.deterministic(x).numpy()
     np.testing.assert_allclose(pol.act(x.numpy()), want, atol=1e-5)
     np.testing.assert_allclose(np.stack([pol.act(r) for r in x.numpy()]), want, atol=1e-5)
     with pytest.raises(ValueError, match="mode head"):
-        Actor(OBS_DIM, 3, 16, mode_hidden=8)
+        VariantActor(OBS_DIM, 3, 16, mode_hidden=8)
     meta = tmp_path / "policy.json"
     meta.write_text(meta.read_text().replace('"mode_hidden": 32', '"mode_hidden": -1'))
     with pytest.raises(PolicyError, match="bad policy metadata"):  # a corrupt shape is named, not a crash
-        Policy.load(tmp_path)
+        load_policy(tmp_path)
 
 
 def test_select_keeps_the_candidate_that_reaches_most_validation_routes(tmp_path, capsys):
-    import json
-
-    import pytest
-
-    from services.policy.imitate import main, run
-    from services.policy.networks import Policy
-
     with pytest.raises(SystemExit) as exc:
         main(["--out", "/nonexistent/never", "--select", "0"])
     assert exc.value.code == 2 and "--select and --val-routes must be >= 1" in capsys.readouterr().err
@@ -332,11 +304,6 @@ def test_select_keeps_the_candidate_that_reaches_most_validation_routes(tmp_path
 
 def test_an_annealed_fit_ends_on_the_ema_of_cosine_decayed_steps():
     """fit(anneal=True) by hand: lr_i = lr/2 (1 + cos(pi i / N)), theta_ema <- d theta_ema + (1 - d) theta."""
-    import copy
-    import math
-
-    from services.policy.imitate import bc_loss, label_modes
-
     rng = np.random.default_rng(5)
     obs = rng.normal(size=(64, OBS_DIM)).astype(np.float32)
     act = rng.uniform(-1, 1, (64, 3)).astype(np.float32)
@@ -368,8 +335,6 @@ def test_an_annealed_fit_ends_on_the_ema_of_cosine_decayed_steps():
 
 
 def test_select_steps_and_anneal_need_fresh_fits(capsys):
-    from services.policy.imitate import main
-
     for argv in (["--select-anneal"], ["--select", "1", "--select-steps", "100"], ["--select", "3", "--select-steps", "0"]):
         with pytest.raises(SystemExit) as exc:
             main(["--out", "/nonexistent/never", *argv])
@@ -378,7 +343,7 @@ def test_select_steps_and_anneal_need_fresh_fits(capsys):
     assert "K must be >= 2" in err and "--select-steps must be >= 1" in err
 
 
-# ---- the state-only expert's offline labels (services/policy/relabel.py) ----------------
+# ---- the state-only expert's offline labels (experiments/imitation/relabel.py) ----------
 @pytest.fixture(scope="module")
 def sector_route():
     """States and labels of one route driven by the state-only DWA (48-value state)."""
@@ -390,8 +355,6 @@ def sector_route():
 
 def test_the_state_only_expert_relabels_its_recorded_states(sector_route):
     """Its label is a function of the state: offline it gives back what the loop recorded."""
-    from services.policy.relabel import relabel
-
     obs, act = sector_route
     hard = relabel(obs[:120]).hard
     assert np.mean(np.abs(hard - act[:120]).max(axis=1) < 1e-4) >= 0.98
@@ -400,10 +363,6 @@ def test_the_state_only_expert_relabels_its_recorded_states(sector_route):
 
 
 def test_soft_labels_are_per_mode_and_sharpen_into_the_hard_label(sector_route):
-    from services.policy.imitate import label_modes
-    from services.policy.networks import MODE_MASKS
-    from services.policy.relabel import relabel
-
     obs = sector_route[0][:60]
     warm = relabel(obs, temperature=0.03)
     assert np.allclose(warm.probs.sum(axis=1), 1.0, atol=1e-5) and (warm.probs >= 0).all()
@@ -423,10 +382,6 @@ def test_soft_labels_are_per_mode_and_sharpen_into_the_hard_label(sector_route):
 def test_signed_soft_labels_split_each_modes_samples_by_side(sector_route):
     """8 heads: each mode's best cost is the better of its two sides' and its targets lie on
     their side; T -> 0 puts the mass on the head of DWA's own choice."""
-    from services.policy.imitate import label_modes
-    from services.policy.networks import HEAD_SIGN, head_masks
-    from services.policy.relabel import relabel
-
     obs = sector_route[0][:60]
     four, eight = relabel(obs, temperature=0.03), relabel(obs, temperature=0.03, heads=8)
     assert eight.probs.shape == (60, 8) and eight.means.shape == (60, 8, 3)
@@ -442,9 +397,6 @@ def test_signed_soft_labels_split_each_modes_samples_by_side(sector_route):
 
 
 def test_perturbed_copies_stay_in_bounds_and_keep_the_imu_and_wheels(sector_route):
-    from services.policy.relabel import perturb
-    from services.task.observation import TaskConfig, obs_bounds
-
     obs = sector_route[0]
     copy = perturb(obs, np.random.default_rng(0))
     low, high = obs_bounds(TaskConfig(velocity_in_state=True, steer_in_state=True))
@@ -458,11 +410,6 @@ def test_perturbed_copies_stay_in_bounds_and_keep_the_imu_and_wheels(sector_rout
 def test_imitate_relabels_saved_data_for_its_last_fit(sector_route, tmp_path, capsys):
     """--from-data, --augment and --soft end to end: the last fit learns from the original
     states and their copies, all labelled offline, and says so in imitate.json."""
-    import json
-
-    from services.policy.imitate import main
-    from services.policy.networks import Policy
-
     obs, act = sector_route
     data = tmp_path / "data.npz"
     np.savez_compressed(data, obs=obs[:80], act=act[:80])
@@ -478,11 +425,11 @@ def test_imitate_relabels_saved_data_for_its_last_fit(sector_route, tmp_path, ca
     assert np.all(np.abs(policy.act(obs[:5])) <= 1.0)
     assert main(["--out", str(tmp_path / "shaped"), "--from-data", str(data), *common, "--mode-head", "--soft", "0.03",
                  "--residual", "--mode-hidden", "16", "--steps", "20", "--final-steps", "30"]) == 0
-    shaped = Policy.load(tmp_path / "shaped")  # the actor's shape options reach the saved policy
+    shaped = load_policy(tmp_path / "shaped")  # the actor's shape options reach the saved policy
     assert shaped.actor.residual == 41 and shaped.actor.mode_hidden == 16 and shaped.meta["mode_hidden"] == 16
     assert main(["--out", str(tmp_path / "signed"), "--from-data", str(data), *common, "--signed-head",
                  "--soft", "0.03", "--steps", "20", "--final-steps", "30"]) == 0
-    assert Policy.load(tmp_path / "signed").actor.modes == 8 and Policy.load(tmp_path / "signed").meta["modes"] == 8
+    assert load_policy(tmp_path / "signed").actor.modes == 8 and load_policy(tmp_path / "signed").meta["modes"] == 8
     # refused: offline labels without the state-only expert, soft labels without a mode head, bad files
     for argv, message in ((["--augment", "2"], "need the state-only expert"),
                           ([*common, "--soft", "0.03"], "needs --mode-head"),

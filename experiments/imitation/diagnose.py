@@ -2,9 +2,9 @@
 
 A mode-head policy (:mod:`services.policy.networks`) makes two choices each step: a
 motion mode k* = argmax_k l_k(s), and a twist for it, tanh(M_k* m_k*(s)). Its expert,
-the state-only DWA (:func:`services.policy.relabel.expert`), sees the same state and
+the state-only DWA (:func:`experiments.imitation.relabel.expert`), sees the same state and
 scores every sample of its window, so either choice can be taken from the expert
-instead (``swervenav eval --method proposed --driver D``):
+instead (``python -m experiments.imitation eval --driver D``):
 
 =================== ===================================================== ================
 driver              mode                                                   twist
@@ -18,7 +18,7 @@ driver              mode                                                   twist
 =================== ===================================================== ================
 
 with J*_k and m*_k the soft labels' per-mode best cost and cost-weighted mean twist at
-temperature T (:func:`services.policy.relabel.mode_targets`, what ``imitate --soft T``
+temperature T (:func:`experiments.imitation.relabel.mode_targets`, what ``clone --soft T``
 fits). Where a driver needs a sample of a mode that has none admissible, DWA's own
 choice drives that step. None of this is the method: it tells which part of the
 learned policy to work on.
@@ -27,10 +27,15 @@ learned policy to work on.
 from __future__ import annotations
 
 import numpy as np
+import torch
 
+from experiments.imitation.relabel import expert, mode_targets, twist_heads
+from experiments.imitation.variants import load_policy
 from services.evaluate import PolicyPlanner, register_driver
+from services.fuzzy.controller import ModeSelector
 from services.planner.local import LocalContext
 from services.planner.shield import shield_wanted
+from services.policy.networks import PolicyError
 
 DRIVERS = ("policy", "expert", "soft-expert", "expert-mode", "clone-mode-best", "clone-mode-soft")
 TEMPERATURE = 0.03  # the soft labels' T that `make policy`'s relabelling uses
@@ -41,17 +46,13 @@ class SplitDriver(PolicyPlanner):
 
     def __init__(self, directory, driver: str, robot, margin: float | None = None,
                  temperature: float = TEMPERATURE) -> None:
-        from services.fuzzy.controller import ModeSelector
-        from services.policy.networks import PolicyError
-        from services.policy.relabel import expert
-
         if driver not in DRIVERS:
             raise ValueError(f"unknown driver {driver!r} (known: {', '.join(DRIVERS)})")
         if not (np.isfinite(temperature) and temperature > 0):
             raise ValueError(f"the temperature must be finite and > 0, got {temperature}")
-        super().__init__(directory)
+        super().__init__(load_policy(directory))  # a signed (8) head too
         if not self.policy.actor.modes:
-            raise PolicyError(f"{directory}: driver {driver!r} needs a mode-head policy (imitate --mode-head)")
+            raise PolicyError(f"{directory}: driver {driver!r} needs a mode-head policy (clone --mode-head)")
         self.driver, self.temperature = driver, float(temperature)
         self.robot = robot
         self.expert = expert(margin)  # None: dwa.yaml's margin, the sector clone's expert
@@ -62,15 +63,11 @@ class SplitDriver(PolicyPlanner):
 
     def heads(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
         """The policy's per-head twists tanh(M_k m_k(s)) (heads, 3) and its head k*."""
-        import torch
-
         with torch.no_grad():
             means, logits = self.policy.actor.heads(torch.as_tensor(np.asarray(obs, np.float32))[None])
         return np.tanh(means[0].numpy()), int(logits[0].argmax())
 
     def act(self, ctx: LocalContext) -> np.ndarray:
-        from services.policy.relabel import mode_targets, twist_heads
-
         if self.driver == "policy":
             return self.policy.act(ctx.obs)
         limits = self.robot.limits

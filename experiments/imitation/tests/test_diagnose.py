@@ -1,4 +1,4 @@
-"""The split drivers of services/policy/diagnose.py and the soft targets they share with relabel."""
+"""The split drivers of experiments/imitation/diagnose.py and the soft targets they share with relabel."""
 
 from __future__ import annotations
 
@@ -8,8 +8,18 @@ import numpy as np
 import pytest
 import torch
 
+from experiments.imitation.__main__ import main  # `swervenav eval` with the drivers registered
+from experiments.imitation.diagnose import SplitDriver
+from experiments.imitation.relabel import expert, mode_targets, state_context
+from experiments.imitation.variants import VariantActor, head_of
 from services.common.robot import default_robot
+from services.evaluate import EvalConfig, run_trial
+from services.fuzzy.controller import ModeSelector
 from services.policy.networks import MODE_MASKS, Actor, Policy, PolicyError
+from services.sim.lidar import LidarConfig, normalise
+from services.sim.scenario import load_scenario
+from services.task.observation import TaskConfig, make_obs
+
 
 N_OBS = 48  # the sector clone's state: 41 + twist + wheel angles
 
@@ -17,7 +27,7 @@ N_OBS = 48  # the sector clone's state: 41 + twist + wheel angles
 def _policy(tmp_path, mode: int | None = 1, modes: int = 4):
     """A small random mode-head policy on the 48-value state that always commits to ``mode``."""
     torch.manual_seed(3)
-    actor = Actor(N_OBS, 3, 32, modes=modes)
+    actor = (VariantActor if modes == 8 else Actor)(N_OBS, 3, 32, modes=modes)
     if modes and mode is not None:
         with torch.no_grad():
             actor.mode.weight.zero_()
@@ -30,9 +40,6 @@ def _policy(tmp_path, mode: int | None = 1, modes: int = 4):
 
 def _state(goal=(4.0, 1.0), clearance: float = 3.0, twist=(0.3, 0.0, 0.0)):
     """A 48-value state (open floor at ``clearance`` all round, a wall 0.4 m off the left side)."""
-    from services.sim.lidar import LidarConfig, normalise
-    from services.task.observation import TaskConfig, make_obs
-
     robot, task = default_robot(), TaskConfig(velocity_in_state=True, steer_in_state=True)
     sectors = np.full(36, clearance)
     sectors[24:30] = 0.4  # sectors 24-29: +60..+120 deg, the left side
@@ -44,18 +51,12 @@ def _state(goal=(4.0, 1.0), clearance: float = 3.0, twist=(0.3, 0.0, 0.0)):
 
 
 def _ctx(obs):
-    from services.policy.relabel import state_context
-    from services.task.observation import TaskConfig
-
     return state_context(obs, default_robot(), TaskConfig())
 
 
 def test_mode_targets_weigh_each_modes_samples_by_cost():
     """Hand case: two SM samples 0.03 apart in cost at T = 0.03 weigh 1 and 1/e; one OM
     sample; the LM sample is inadmissible; no RM sample."""
-    from services.fuzzy.controller import ModeSelector
-    from services.policy.relabel import mode_targets
-
     robot = default_robot()
     samples = np.array([[0.5, 0.0, 0.05], [0.3, 0.0, 0.05], [0.4, 0.2, 0.0], [0.0, 0.3, 0.0]])
     sel = ModeSelector(robot)
@@ -74,10 +75,6 @@ def test_mode_targets_weigh_each_modes_samples_by_cost():
 
 
 def test_each_driver_takes_its_half_from_where_it_says(tmp_path):
-    from services.fuzzy.controller import ModeSelector
-    from services.policy.diagnose import SplitDriver
-    from services.policy.relabel import expert, mode_targets
-
     robot, sel = default_robot(), ModeSelector(default_robot())
     path = _policy(tmp_path, mode=1)  # the policy always commits to OM
     obs = _state()
@@ -111,11 +108,6 @@ def test_each_driver_takes_its_half_from_where_it_says(tmp_path):
 def test_a_signed_head_policy_takes_its_side_from_its_head(tmp_path):
     """8 heads: the policy commits to head 2, OM sliding right (vy < 0); the split drivers
     take the expert's best sample and soft target on that side."""
-    from services.fuzzy.controller import ModeSelector
-    from services.policy.diagnose import SplitDriver
-    from services.policy.networks import head_of
-    from services.policy.relabel import expert, mode_targets
-
     robot, sel = default_robot(), ModeSelector(default_robot())
     path = _policy(tmp_path, mode=2, modes=8)
     obs = _state()
@@ -140,8 +132,6 @@ def test_a_signed_head_policy_takes_its_side_from_its_head(tmp_path):
 
 
 def test_a_split_needs_a_mode_head_and_a_known_driver(tmp_path):
-    from services.policy.diagnose import SplitDriver
-
     robot = default_robot()
     plain = _policy(tmp_path / "plain", modes=0)
     with pytest.raises(PolicyError, match="mode-head"):
@@ -155,10 +145,6 @@ def test_a_split_needs_a_mode_head_and_a_known_driver(tmp_path):
 def test_the_expert_driver_drives_a_task_as_the_sector_dwa_does(tmp_path):
     """``proposed[expert]`` is the state-only DWA through the proposed method's loop: the
     same trial as ``--method dwa --dwa-view sectors`` at the same dwell and margin."""
-    import services.policy.diagnose  # noqa: F401  (registers the drivers)
-    from services.evaluate import EvalConfig, run_trial
-    from services.sim.scenario import load_scenario
-
     scn = load_scenario("S2")
     cfg = EvalConfig(backend="fast", policy=str(_policy(tmp_path)), min_dwell=2.0, dwa_margin=0.1)
     a = run_trial(scn, 5, "proposed", EvalConfig(**{**cfg.__dict__, "driver": "expert"}), seed=5)
@@ -170,9 +156,15 @@ def test_the_expert_driver_drives_a_task_as_the_sector_dwa_does(tmp_path):
 
 
 def test_eval_refuses_a_driver_outside_the_plain_proposed_method(capsys):
-    import services.policy.diagnose  # noqa: F401  (registers the drivers)
-    from services.cli import main
-
     assert main(["eval", "--method", "dwa", "--driver", "expert", "--backend", "fast", "--trials", "1"]) == 2
     assert main(["eval", "--driver", "expert", "--shield", "--backend", "fast", "--trials", "1"]) == 2
     assert "--driver applies" in capsys.readouterr().err
+
+
+
+def test_the_experiments_eval_offers_the_drivers(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["eval", "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert all(d in out for d in ("expert", "soft-expert", "expert-mode", "clone-mode-best", "clone-mode-soft", "variant"))

@@ -1,9 +1,8 @@
-"""The implicit-clone experiment (scripts/implicit_clone.py): its windows are DWA's own, the
+"""The implicit-clone experiment (experiments/imitation/implicit_clone.py): its windows are DWA's own, the
 driver ranks exactly the twists it was trained on, and a short fit learns DWA's choice."""
 
 from __future__ import annotations
 
-import importlib.util
 from argparse import Namespace
 from pathlib import Path
 
@@ -11,22 +10,22 @@ import numpy as np
 import pytest
 import torch
 
-from services.policy.imitate import ImitateConfig, collect
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "implicit_clone.py"
+from experiments.imitation import implicit_clone
+from experiments.imitation.imitate import ImitateConfig, collect
+from services.common.robot import default_robot
+from services.fuzzy.controller import ModeSelector
+from services.planner.dwa import DWAParams
+from services.planner.local import LocalContext
 
 
 @pytest.fixture(scope="module")
 def ic():
-    spec = importlib.util.spec_from_file_location("implicit_clone", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return implicit_clone
 
 
 @pytest.fixture(scope="module")
 def route(tmp_path_factory):
-    """One route of the state-only DWA (48-value states), saved as `imitate --save-data` does."""
+    """One route of the state-only DWA (48-value states), saved as `clone --save-data` does."""
     cfg = ImitateConfig(velocity_in_state=True, steer_in_state=True, expert_view="sectors", dist_min=3.0, dist_max=5.0)
     obs, act, _ = collect(cfg, 1, np.random.default_rng(5))
     path = tmp_path_factory.mktemp("ic") / "data.npz"
@@ -35,10 +34,6 @@ def route(tmp_path_factory):
 
 
 def test_windows_are_dwas_and_the_driver_ranks_the_same_twists(ic, route, tmp_path):
-    from services.common.robot import default_robot
-    from services.fuzzy.controller import ModeSelector
-    from services.planner.dwa import DWAParams
-
     out = tmp_path / "win.npz"
     ic.windows(Namespace(data=str(route), out=str(out), workers=1))
     w, d = np.load(out), np.load(route)
@@ -78,8 +73,6 @@ def test_a_short_fit_learns_dwas_choice_and_drives_within_the_window(ic, route, 
                      temperature=0.03, w_adm=1.0, threads=1))
     before, after = hits(None), hits(model)
     assert after >= 0.5 and after > before + 0.3, (before, after)  # it learns the states it saw
-
-    from services.planner.local import LocalContext
 
     driver = ic.ImplicitDriver(str(model))
     o = np.load(route)["obs"][10]

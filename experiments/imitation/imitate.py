@@ -19,7 +19,7 @@ mode's mean is regressed:
 
 so states where DWA turns in SM and states where it slides in OM no longer pull one
 output towards their average. ``--signed-head`` splits each mode once more by the sign
-of what it steers with (8 heads, :data:`services.policy.networks.HEAD_SIGN`), so "left
+of what it steers with (8 heads, :data:`experiments.imitation.variants.HEAD_SIGN`), so "left
 round the pillar" and "right round it" do not average to "into it" either.
 DAgger rounds (``--dagger``) then let the cloned policy drive, label the states it
 visits with DWA's action for them, and refit on everything, which fixes the drift of a
@@ -31,24 +31,39 @@ With the state-only expert (``--expert-view sectors``, whose label is a function
 48-value state) the last fit can also learn from states nobody drove: ``--augment K``
 adds K perturbed copies of every state, labelled exactly offline, and ``--soft T``
 replaces the hard labels by DWA's per-mode cost-weighted twists and soft mode targets
-(:mod:`services.policy.relabel`); ``--final-steps N`` sets that fit's length and
+(:mod:`experiments.imitation.relabel`); ``--final-steps N`` sets that fit's length and
 ``--from-data FILE`` starts from a saved ``data.npz`` instead of driving.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
+import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
+import torch
+from torch.nn import functional as F
+from tqdm import tqdm
 
+from experiments.imitation.pool import ordered_map
+from experiments.imitation.relabel import perturb, relabel, twist_heads
+from experiments.imitation.variants import VariantActor
 from services.common import atomic
+from services.common.robot import default_robot
+from services.evaluate import EvalConfig, make_method, run_trial
+from services.fuzzy.controller import ModeSelector
+from services.planner.astar import PlanningError
 from services.planner.follower import LOOKAHEAD
+from services.policy.networks import Actor, Policy
+from services.sim.layouts import random_layout
+from services.task.observation import OBS_DIM, TaskConfig, obs_dim
 
 TRAIN_NOTE = "random procedural layouts only (S1, S2, S3 are held out for evaluation)"
 EXPERTS = ("dwa", "teb")  # the local planners a clone can learn from
@@ -80,7 +95,7 @@ class ImitateConfig:
     mode_head: bool = False  # the actor commits to one motion mode (networks.Actor's mode head)
     signed_head: bool = False  # ... and to one side of it: 8 heads, mode x sign (implies mode_head)
     mode_hidden: int = 0  # width of the mode logits' own 2-layer body (0: they share the means' body)
-    residual: bool = False  # the actor learns the change from the measured twist (networks.Actor's residual mean)
+    residual: bool = False  # the actor learns the change from the measured twist (variants.VariantActor's residual mean)
     w_mode: float = 0.1  # weight of the mode head's cross-entropy against the twist MSE
     select: int = 1  # candidates after the last round: the chained actor + (select - 1) fresh fits on all the data
     val_routes: int = 40  # held-out procedural routes each candidate drives (no shield); the best is kept
@@ -141,9 +156,7 @@ class ImitateConfig:
         """The last fit learns from the state-only expert's offline labels (``augment`` / ``soft``)."""
         return self.augment > 0 or self.soft is not None
 
-    def state(self):
-        from services.task.observation import TaskConfig
-
+    def state(self) -> TaskConfig:
         return TaskConfig(velocity_in_state=self.velocity_in_state, steer_in_state=self.steer_in_state)
 
 
@@ -157,13 +170,11 @@ def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=
     the data do not depend on how many processes there are (but differ from one
     process's). A floor whose start and goal A* cannot join is skipped for the next.
     """
-    from tqdm import tqdm
-
     obs, act, ok, done = [], [], 0, 0
     policy = None if policy is None else str(policy)
     bar = tqdm(total=episodes, desc="clone drives" if policy else f"{cfg.expert.upper()} drives", unit="route",
                disable=not progress, dynamic_ncols=True, leave=False)
-    with _pool(cfg.workers) as run_map:
+    with ordered_map(cfg.workers) as run_map:
         while done < episodes:
             if cfg.workers <= 1:
                 routes = [_route((cfg, rng, policy))]  # one stream, route after route
@@ -187,11 +198,6 @@ def collect(cfg: ImitateConfig, episodes: int, rng: np.random.Generator, policy=
 
 def _route(job: tuple) -> tuple[list, list, bool] | None:
     """One route: (states, DWA actions, reached), or None when A* cannot plan it."""
-    from services.common.robot import default_robot
-    from services.evaluate import EvalConfig, make_method, run_trial
-    from services.planner.astar import PlanningError
-    from services.sim.layouts import random_layout
-
     cfg, seed, policy = job  # seed: an int, or the Generator to draw from
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     robot = default_robot()
@@ -232,59 +238,31 @@ class Pairs:
 
 
 def _state_len(cfg: ImitateConfig) -> int:
-    from services.task.observation import obs_dim
-
     return obs_dim(cfg.state())
 
 
-class _pool:
-    """``with _pool(n) as run_map``: map in ``n`` processes (in order), or in this one for n = 1."""
-
-    def __init__(self, workers: int):
-        self.workers = workers
-        self.ex = None
-
-    def __enter__(self):
-        if self.workers <= 1:
-            return lambda f, jobs: map(f, jobs)
-        from concurrent.futures import ProcessPoolExecutor
-
-        self.ex = ProcessPoolExecutor(self.workers, initializer=_one_thread)
-        return lambda f, jobs: self.ex.map(f, jobs)
-
-    def __exit__(self, *exc) -> None:
-        if self.ex is not None:
-            self.ex.shutdown()
+def _with_policy(ecfg: EvalConfig, policy) -> EvalConfig:
+    """``ecfg`` with ``policy`` driving as the registered ``variant`` driver (any actor shape)."""
+    return replace(ecfg, policy=str(policy), driver="variant")
 
 
-def _one_thread() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-
-
-def _with_policy(ecfg, policy):
-    from dataclasses import replace
-
-    return replace(ecfg, policy=str(policy))
+def make_actor(n_obs: int, cfg: ImitateConfig) -> Actor:
+    """The untrained actor ``cfg`` asks for: the product's (plain, mode head) or a variant."""
+    if cfg.signed_head or cfg.residual or cfg.mode_hidden:
+        return VariantActor(n_obs, 3, cfg.hidden, modes=cfg.heads, residual=OBS_DIM if cfg.residual else None,
+                            mode_hidden=cfg.mode_hidden)
+    return Actor(n_obs, 3, cfg.hidden, modes=cfg.heads)
 
 
 def label_modes(act: np.ndarray, heads: int = 4) -> np.ndarray:
     """(N,) head of each action (over the limits): the motion mode the fuzzy selector picks
     for it, or for a signed (8) head that mode and the sign of its steering component."""
-    from services.common.robot import default_robot
-    from services.fuzzy.controller import ModeSelector
-    from services.policy.relabel import twist_heads
-
     robot = default_robot()
     return twist_heads(ModeSelector(robot), np.asarray(act, dtype=float) * robot.limits, heads)
 
 
 def bc_loss(actor, o, a, k=None, w_mode: float = 0.1):
     """The BC loss of one minibatch; with a mode head, the label mode ``k`` picks the mean."""
-    import torch
-    from torch.nn import functional as F
-
     if not actor.modes:
         return ((torch.tanh(actor(o)[0]) - a) ** 2).mean()
     means, logits = actor.heads(o)
@@ -298,9 +276,6 @@ def soft_bc_loss(actor, o, p, m, w_mode: float = 0.1):
 
         sum_k p_k |tanh(M_k m_k(s)) - m*_k|^2 / 3 + w_mode CE(l(s), p).
     """
-    import torch
-    from torch.nn import functional as F
-
     means, logits = actor.heads(o)  # masked already: M_k m_k(s)
     mse = (p * ((torch.tanh(means) - m) ** 2).sum(-1)).sum(-1).mean() / 3
     return mse - w_mode * (p * F.log_softmax(logits, -1)).sum(-1).mean()
@@ -322,10 +297,6 @@ def fit(actor, obs: np.ndarray, act: np.ndarray, cfg: ImitateConfig, gen, steps:
     step's: a constant-rate fit stops wherever its last minibatches left it, and such
     fits of one recipe spread from 27 to 43 of the 90 S1-S3 tasks (see the README).
     """
-    import copy
-
-    import torch
-
     steps = cfg.steps if steps is None else steps
     o, a = torch.as_tensor(obs), torch.as_tensor(act)
     if soft is not None and not actor.modes:
@@ -364,11 +335,6 @@ def fit(actor, obs: np.ndarray, act: np.ndarray, cfg: ImitateConfig, gen, steps:
 
 
 def run(cfg: ImitateConfig, out: Path, progress: bool = True, save_data: bool = False) -> dict:
-    import torch
-
-    from services.policy.networks import Actor, Policy
-    from services.task.observation import OBS_DIM, obs_dim
-
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -385,13 +351,12 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True, save_data: bool = 
         obs, act, sr = collect(cfg, cfg.episodes, rng, progress=progress)
         log.append({"round": 0, "driver": cfg.expert, "episodes": cfg.episodes, "samples": len(obs), "success": sr})
         _say(progress, f"{cfg.expert.upper()}: {cfg.episodes} routes, {len(obs)} samples, success {100 * sr:.0f} %")
-    actor = Actor(n_obs, 3, cfg.hidden, modes=cfg.heads, residual=OBS_DIM if cfg.residual else None,
-                  mode_hidden=cfg.mode_hidden)
+    actor = make_actor(n_obs, cfg)
     meta = {"obs_dim": n_obs, "act_dim": 3, "hidden": cfg.hidden, **actor.shape_meta(), "action_mode": "hierarchical",
             "velocity_in_state": cfg.velocity_in_state, "steer_in_state": cfg.steer_in_state,
             "shield": cfg.shield, "min_dwell": cfg.min_dwell, "expert_margin": cfg.expert_margin,
             "expert_view": cfg.expert_view, "expert": cfg.expert,
-            "trained_by": f"behaviour cloning of {cfg.expert.upper()} + DAgger (services/policy/imitate.py)"}
+            "trained_by": f"behaviour cloning of {cfg.expert.upper()} + DAgger (experiments/imitation/imitate.py)"}
     loss = math.nan
     if cfg.dagger or not cfg.relabels:  # with neither DAgger nor the plain data to fit, the last fit is all
         loss = fit(actor, obs, act, cfg, gen)
@@ -418,7 +383,7 @@ def run(cfg: ImitateConfig, out: Path, progress: bool = True, save_data: bool = 
         _say(progress, f"relabelled: {len(fit_obs)} states ({cfg.augment} copies each, "
                        f"{'soft labels, T = %g' % cfg.soft if soft is not None else 'hard labels'})")
         torch.manual_seed(cfg.seed)
-        actor = Actor(n_obs, 3, cfg.hidden, modes=actor.modes, residual=actor.residual, mode_hidden=actor.mode_hidden)
+        actor = make_actor(n_obs, cfg)
         loss = fit(actor, fit_obs, fit_act, cfg, gen, cfg.final_steps, soft=soft)
         _say(progress, f"last fit: loss {loss:.4f}")
         meta = {**meta, "samples": int(len(fit_obs)), "augment": cfg.augment, "soft": cfg.soft}
@@ -453,8 +418,6 @@ def expand(cfg: ImitateConfig, obs: np.ndarray, act: np.ndarray, rng: np.random.
     """The last fit's data: the states and ``cfg.augment`` perturbed copies of each, labelled
     by the state-only expert (the recorded labels for the recorded states when hard), and the
     soft targets (probabilities, per-mode means) when ``cfg.soft`` is set."""
-    from services.policy.relabel import perturb, relabel
-
     copies = [perturb(obs, rng) for _ in range(cfg.augment)]
     if cfg.soft is None:  # only the copies need labels: the recorded ones are the expert's already
         labels = relabel(np.concatenate(copies), cfg.expert_margin, None, cfg.workers, progress)
@@ -473,19 +436,11 @@ def select_fit(cfg: ImitateConfig, obs: np.ndarray, act: np.ndarray, chained, ch
     ranks them about as S1-S3 do, so the choice never looks at the evaluation. Returns
     (actor, {"candidates": [...], "chosen": name, "loss": its final fit loss}).
     """
-    import shutil
-    from dataclasses import replace
-
-    import torch
-
-    from services.policy.networks import Actor, Policy
-
     candidates = [("last fit, seed %d" % cfg.seed if cfg.relabels else "chained", chained, chained_loss)]
     steps = cfg.select_steps or (cfg.final_steps if cfg.relabels else None)
     for j in range(1, cfg.select):
         torch.manual_seed(cfg.seed + j)
-        fresh = Actor(chained.body[0].in_features, 3, cfg.hidden, modes=chained.modes, residual=chained.residual,
-                      mode_hidden=chained.mode_hidden)
+        fresh = make_actor(chained.body[0].in_features, cfg)
         loss = fit(fresh, obs, act, cfg, torch.Generator().manual_seed(cfg.seed + j), steps,
                    cfg.select_anneal, soft)
         candidates.append((f"fresh fit, seed {cfg.seed + j}", fresh, loss))
@@ -510,7 +465,7 @@ def _say(enabled: bool, text: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     d = ImitateConfig()
-    p = argparse.ArgumentParser(prog="python -m services.policy.imitate", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m experiments.imitation clone", description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True, help="policy directory to write")
     p.add_argument("--episodes", type=int, default=d.episodes)
     p.add_argument("--dagger", type=int, default=d.dagger)
@@ -539,12 +494,12 @@ def main(argv: list[str] | None = None) -> int:
                         "(needs --mode-head; 0: shared)")
     p.add_argument("--residual", action="store_true",
                    help="the actor learns the change from the measured body twist, tanh(f(s) + atanh(v)) "
-                        "(needs --velocity-in-state; networks.Actor)")
+                        "(needs --velocity-in-state; variants.VariantActor)")
     p.add_argument("--mode-head", action="store_true",
                    help="the actor commits to one motion mode: a mean per mode and mode logits (networks.Actor)")
     p.add_argument("--signed-head", action="store_true",
                    help="a mode head whose heads are split by side as well: 8, mode x sign of its steering "
-                        "component (implies --mode-head; networks.Actor)")
+                        "component (implies --mode-head; variants.VariantActor)")
     p.add_argument("--select", type=int, default=d.select, metavar="K",
                    help="after the last round keep the best of the chained actor and K-1 fresh fits on "
                         f"--val-routes held-out procedural routes (default {d.select}: the chained actor)")
@@ -561,7 +516,7 @@ def main(argv: list[str] | None = None) -> int:
                         "(needs --expert-view sectors --velocity-in-state)")
     p.add_argument("--soft", type=float, default=None, metavar="T",
                    help="last fit: the state-only expert's soft labels at temperature T (per-mode cost-weighted "
-                        "twists, soft mode targets; needs --mode-head too; services/policy/relabel.py)")
+                        "twists, soft mode targets; needs --mode-head too; experiments/imitation/relabel.py)")
     p.add_argument("--final-steps", type=int, default=None, metavar="N",
                    help="gradient steps of the last fit on the relabelled data (default: --steps)")
     a = p.parse_args(argv)
