@@ -25,14 +25,13 @@ browser:
 demo: $(STAMP)
 	$(BIN)/swervenav up --scenario S2 --task 5
 
-# How services/policy/trained was produced (about 23 + 42 min; re-run end to end 2026-12-17, reproducing its policy.pt bit for bit, see the README): a mode-head DWA clone with
-# DAgger through the safety shield, labelled by DWA with a 0.25 m margin, the best of 3 fits on validation routes, then SAC fine-tuned from it. Copy runs/policy's
-# policy.pt, policy.json, config.json, metrics.csv and curves.png into services/policy/trained.
+# How services/policy/trained was produced (about 23 + 42 min; reproduces its policy.pt bit for bit: see its MODEL_CARD.md),
+# from the two recipe files in services/policy/recipes: the clone (clone.yaml, run by the imitation experiment's code:
+# a mode-head DWA clone with DAgger through the safety shield, the best of 3 fits), then SAC fine-tuned from it
+# (shipped.yaml). Copy runs/policy's policy.pt, policy.json, config.json, metrics.csv and curves.png into services/policy/trained.
 policy: $(STAMP)
-	$(BIN)/python -m experiments.imitation clone --out runs/clone --velocity-in-state --steer-in-state --shield --dagger 6 --steps 8000 --seed 0 \
-		--expert-margin 0.25 --mode-head --select 3
-	$(BIN)/swervenav train --init-actor runs/clone --routes 1 --min-dwell 2 --learning-starts 16000 --critic-warmup 5000 \
-		--init-alpha 0.01 --prior-weight 5 --episodes 2459 --max-updates 53186 --seed 0 --out runs/policy --force
+	$(BIN)/python -m experiments.imitation clone --config services/policy/recipes/clone.yaml --out runs/clone
+	$(BIN)/swervenav train --config services/policy/recipes/shipped.yaml --out runs/policy --force
 
 test: $(STAMP) browser
 	$(BIN)/python -m pytest -q

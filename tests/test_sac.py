@@ -1,15 +1,24 @@
 """SAC: loss terms on hand-computable cases, target updates, scaling, checkpoints, learning."""
 
 import copy
+import csv
+import json
 import math
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from torch import nn
 
+import services.policy.train as train
+from services.cli import main
+from services.fuzzy.controller import ControllerSettings
+from services.policy import DEFAULT_POLICY
 from services.policy.networks import Actor, Policy, PolicyError, squash
-from services.policy.sac import SAC, ReplayBuffer, SACConfig, actor_loss, alpha_loss, critic_loss, soft_update
+from services.policy.sac import SAC, ReplayBuffer, SACConfig, actor_loss, alpha_loss, critic_loss, prior_loss, soft_update
+from services.policy.train import METRIC_FIELDS, TrainConfig, Trainer, _upgrade_csv, controller_settings, read_metrics
 
 
 class ConstQ(nn.Module):
@@ -103,8 +112,6 @@ def test_policy_checkpoint_round_trip_and_errors(tmp_path):
 
 
 def test_shipped_policy_loads_and_is_small():
-    from services.evaluate import DEFAULT_POLICY
-
     if not (DEFAULT_POLICY / "policy.pt").is_file():
         pytest.skip("no shipped policy yet")
     pol = Policy.load(DEFAULT_POLICY)
@@ -132,8 +139,6 @@ def test_sac_learns_a_one_step_bandit():
 @pytest.mark.slow
 def test_short_training_run_improves_the_return(tmp_path):
     """The real trainer on near goals: the last episodes beat the first ones."""
-    from services.policy.train import Trainer, TrainConfig, read_metrics
-
     cfg = TrainConfig(episodes=260, envs=8, layouts=8, tasks_per_layout=4, learning_starts=2000, sac=SACConfig(hidden=64),
                       demo_envs=0, checkpoint_every=100)
     Trainer(cfg, tmp_path, progress=False).run()
@@ -155,22 +160,23 @@ def test_deployed_numpy_forward_matches_torch():
     np.testing.assert_allclose(pol.act(obs[0]), ref[0], atol=1e-5)
 
 
-@pytest.mark.parametrize("flag", ["--time-penalty", "--yaw-weight", "--realise-weight", "--min-dwell"])
-@pytest.mark.parametrize("value", ["-0.1", "nan", "inf"])
-def test_train_rejects_bad_shaping_weights(tmp_path, capsys, flag, value):
-    from services.cli import main
-
-    assert main(["train", flag, value, "--out", str(tmp_path / "run"), "--no-progress"]) == 2
-    assert flag in capsys.readouterr().err
+@pytest.mark.parametrize("key", ["time_penalty", "yaw_weight", "realise_weight", "min_dwell"])
+@pytest.mark.parametrize("value", ["-0.1", ".nan", ".inf"])
+def test_train_rejects_bad_shaping_weights(tmp_path, capsys, key, value):
+    """The shaping weights are recipe fields (no option): a bad value in the file is refused by name."""
+    recipe = tmp_path / "recipe.yaml"
+    recipe.write_text(f"{key}: {value}\n")
+    assert main(["train", "--config", str(recipe), "--out", str(tmp_path / "run"), "--no-progress"]) == 2
+    assert key in capsys.readouterr().err
     assert not (tmp_path / "run").exists()  # refused before anything was written
+    assert main(["train", "--min-dwell", value.lstrip("."), "--out", str(tmp_path / "run"), "--no-progress"]) == 2
+    assert "--min-dwell" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # no option for the shaping terms
+        main(["train", "--time-penalty", "0.1", "--out", str(tmp_path / "run")])
 
 
 def test_shaping_reaches_the_env_and_the_saved_config(tmp_path):
     """The run's config records the shaping, and the trainer's env computes it."""
-    import json
-
-    from services.policy.train import Trainer, TrainConfig
-
     cfg = TrainConfig(episodes=1, envs=2, layouts=2, tasks_per_layout=2, time_penalty=0.02, yaw_weight=0.1,
                       sac=SACConfig(hidden=16))
     tr = Trainer(cfg, tmp_path, progress=False)
@@ -182,18 +188,12 @@ def test_shaping_reaches_the_env_and_the_saved_config(tmp_path):
 
 
 def test_train_rejects_a_bad_route_share(tmp_path, capsys):
-    from services.cli import main
-
     for v in ("1.5", "-0.1", "nan"):
         assert main(["train", "--routes", v, "--out", str(tmp_path / "run"), "--no-progress"]) == 2
         assert "--routes" in capsys.readouterr().err
 
 
 def test_resume_upgrades_a_metrics_csv_from_before_the_route_column(tmp_path):
-    import csv
-
-    from services.policy.train import METRIC_FIELDS, _upgrade_csv, read_metrics
-
     old = [f for f in METRIC_FIELDS if f != "route"]
     path = tmp_path / "metrics.csv"
     with path.open("w", newline="") as f:
@@ -210,18 +210,12 @@ def test_resume_upgrades_a_metrics_csv_from_before_the_route_column(tmp_path):
 
 
 def test_resume_refuses_to_change_the_state_or_the_reward(tmp_path, capsys):
-    from services.cli import main
-
-    for flags in (["--steer-in-state"], ["--time-penalty", "0.02"], ["--yaw-weight", "0.1"], ["--realise-weight", "0.1"],
-                  ["--min-dwell", "2"]):
+    for flags in (["--steer-in-state"], ["--min-dwell", "2"], ["--config", str(tmp_path / "recipe.yaml")]):
         assert main(["train", "--resume", str(tmp_path), *flags, "--no-progress"]) == 2
         assert "cannot change on --resume" in capsys.readouterr().err
 
 
 def test_min_dwell_reaches_the_training_controller():
-    from services.fuzzy.controller import ControllerSettings
-    from services.policy.train import TrainConfig, controller_settings
-
     assert controller_settings(TrainConfig()).min_dwell == ControllerSettings().min_dwell
     assert controller_settings(TrainConfig(min_dwell=2.0)).min_dwell == 2.0
     assert TrainConfig.from_dict(TrainConfig(min_dwell=2.0).to_dict()).min_dwell == 2.0
@@ -229,8 +223,6 @@ def test_min_dwell_reaches_the_training_controller():
 
 def test_prior_loss_by_hand_and_its_pull():
     """L_prior = mean_b sum_i (tanh m(s) - tanh m_prior(s))^2; SAC with a prior moves towards it."""
-    from services.policy.sac import prior_loss
-
     actor, prior = Actor(2, 2, 8), Actor(2, 2, 8)
     obs = torch.randn(5, 2)
     with torch.no_grad():
@@ -258,11 +250,6 @@ def test_prior_loss_by_hand_and_its_pull():
 
 def test_init_actor_starts_sac_from_a_clone(tmp_path, capsys):
     """--init-actor: the run's actor is the clone's (its mean), with the chosen sampling std."""
-    import json
-
-    from services.cli import main
-    from services.policy.train import Trainer, TrainConfig
-
     clone = Policy(Actor(48, 3, 16), {"obs_dim": 48, "act_dim": 3, "hidden": 16, "action_mode": "hierarchical",
                                       "velocity_in_state": True, "steer_in_state": True})
     clone.save(tmp_path / "clone")
@@ -291,12 +278,10 @@ def test_init_actor_starts_sac_from_a_clone(tmp_path, capsys):
 
 
 def test_train_cli_init_actor_errors(tmp_path, capsys):
-    from services.cli import main
-
     assert main(["train", "--init-actor", str(tmp_path / "none"), "--out", str(tmp_path / "r"), "--no-progress"]) == 2
     assert "--init-actor" in capsys.readouterr().err
     assert main(["train", "--prior-weight", "1", "--out", str(tmp_path / "r"), "--no-progress"]) == 2
-    assert "need --init-actor" in capsys.readouterr().err
+    assert "need init_actor (--init-actor)" in capsys.readouterr().err
     for flag, v in (("--init-alpha", "0"), ("--init-std", "nan"), ("--learning-starts", "0"),
                     ("--critic-warmup", "-1")):
         assert main(["train", flag, v, "--out", str(tmp_path / "r"), "--no-progress"]) == 2
@@ -307,9 +292,6 @@ def test_train_cli_init_actor_errors(tmp_path, capsys):
 
 
 def test_structure_reaches_the_pools_and_is_checked(tmp_path, capsys):
-    from services.cli import main
-    from services.policy.train import Trainer, TrainConfig
-
     for v in ("1.5", "-0.1", "nan"):
         assert main(["train", "--structure", v, "--out", str(tmp_path / "run"), "--no-progress"]) == 2
         assert "--structure" in capsys.readouterr().err
@@ -324,11 +306,6 @@ def test_structure_reaches_the_pools_and_is_checked(tmp_path, capsys):
 def test_sac_fine_tunes_a_mode_head_clone_and_keeps_its_modes(tmp_path):
     """A clone with the mode head (the shipped recipe's): the run's actor gets it (config and
     policy.json say so), acts as the clone, and the prior's cross-entropy holds the mode choice."""
-    import json
-
-    from services.policy.sac import prior_loss
-    from services.policy.train import Trainer, TrainConfig
-
     heads = 4
     torch.manual_seed(0)
     clone = Policy(Actor(48, 3, 16, modes=heads),
@@ -354,10 +331,6 @@ def test_sac_fine_tunes_a_mode_head_clone_and_keeps_its_modes(tmp_path):
 def test_a_policy_of_an_experiments_actor_shape_is_refused(tmp_path, capsys):
     """A residual mean, a mode body or a signed (8) head is the imitation experiments' actor,
     not a deployable one: loading it (to deploy or to fine-tune) says so, nothing crashes."""
-    import json
-
-    from services.cli import main
-
     meta = {"obs_dim": 48, "act_dim": 3, "hidden": 16, "modes": 4, "action_mode": "hierarchical"}
     Policy(Actor(48, 3, 16, modes=4), meta).save(tmp_path / "ok")
     assert Policy.load(tmp_path / "ok").actor.modes == 4
@@ -375,11 +348,6 @@ def test_a_policy_of_an_experiments_actor_shape_is_refused(tmp_path, capsys):
 
 def test_max_updates_stops_training_at_exactly_that_many_updates(tmp_path, capsys):
     """An exact stop point (a wall-clock limit stops wherever the clock says)."""
-    import json
-
-    from services.cli import main
-    from services.policy.train import Trainer, TrainConfig
-
     cfg = TrainConfig(episodes=1000, envs=2, layouts=2, tasks_per_layout=2, learning_starts=40, max_updates=25,
                       sac=SACConfig(hidden=16, batch_size=8))
     summary = Trainer(cfg, tmp_path / "run", progress=False).run()
@@ -388,3 +356,58 @@ def test_max_updates_stops_training_at_exactly_that_many_updates(tmp_path, capsy
     assert json.loads((tmp_path / "run" / "config.json").read_text())["max_updates"] == 25
     assert main(["train", "--max-updates", "0", "--out", str(tmp_path / "bad"), "--no-progress"]) == 2
     assert "--max-updates must be >= 1" in capsys.readouterr().err
+
+
+RECIPES = Path(__file__).resolve().parents[1] / "services" / "policy" / "recipes"
+
+
+def test_the_shipped_recipe_is_the_shipped_policys_config():
+    """recipes/shipped.yaml is the shipped run's config.json but for where the clone is, and
+    the exact stop point in place of the 42-minute clock that stopped the first run there."""
+    recipe = TrainConfig.load(RECIPES / "shipped.yaml")
+    shipped = TrainConfig.load(DEFAULT_POLICY / "config.json")
+    assert (shipped.init_actor, shipped.time_limit_min, shipped.max_updates) == ("runs/clonemh_sel", 42.0, 0)
+    want = replace(shipped, init_actor="runs/clone", time_limit_min=0.0, max_updates=53186,
+                   sac=replace(shipped.sac, modes=0))  # (the run takes the clone's mode head)
+    assert recipe == want and recipe.problem() is None
+
+
+def test_train_config_file_options_override_it_and_unknown_keys_are_refused(tmp_path, capsys, monkeypatch):
+    """--config FILE: its values, the options given beside it win; a key that is no field (at
+    any depth), or a value of the wrong type, is refused by name before anything is written."""
+    seen = []
+    monkeypatch.setattr(train, "Trainer", lambda cfg, out, **kw: seen.append(cfg) or pytest.fail("stop"))
+    recipe = tmp_path / "recipe.yaml"
+    recipe.write_text("episodes: 3\nroute_frac: 0.5\nlayouts: 16\nsac:\n  init_alpha: 0.05\n")
+    with pytest.raises(pytest.fail.Exception):
+        main(["train", "--config", str(recipe), "--episodes", "7", "--init-alpha", "0.1", "--out", str(tmp_path / "a")])
+    cfg = seen[-1]
+    assert (cfg.episodes, cfg.route_frac, cfg.layouts, cfg.sac.init_alpha) == (7, 0.5, 16, 0.1)
+    assert cfg.sac.hidden == train.SACConfig().hidden  # the rest: the defaults
+    for text, message in (("epsiodes: 3\n", "unknown key(s) epsiodes"), ("sac:\n  alpha: 1\n", "unknown key(s) sac.alpha"),
+                          ("episodes: 2.5\n", "episodes must be an integer"), ("curriculum: 1\n", "true or false"),
+                          ("- 1\n", "expected a mapping"), ("episodes: [\n", "cannot parse YAML"),
+                          ("route_frac: 2\n", "route_frac (--routes) must be a share")):
+        recipe.write_text(text)
+        assert main(["train", "--config", str(recipe), "--out", str(tmp_path / "b"), "--no-progress"]) == 2
+        assert message in capsys.readouterr().err, text
+    assert main(["train", "--config", str(tmp_path / "none.yaml"), "--out", str(tmp_path / "b")]) == 2
+    assert "config file not found" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists() and len(seen) == 1
+
+
+def test_the_makefiles_old_flags_and_the_recipe_give_one_config(tmp_path, monkeypatch):
+    """`make policy` ran the SAC stage as ten options; the recipe gives the Trainer the same config."""
+    clone = tmp_path / "clone"
+    Policy(Actor(48, 3, 512, modes=4), {"obs_dim": 48, "act_dim": 3, "hidden": 512, "modes": 4,
+                                         "action_mode": "hierarchical", "velocity_in_state": True,
+                                         "steer_in_state": True}).save(clone)
+    seen = []
+    monkeypatch.setattr(train, "Trainer", lambda cfg, out, **kw: seen.append(cfg) or pytest.fail("stop"))
+    for argv in (["--config", str(RECIPES / "shipped.yaml"), "--init-actor", str(clone)],
+                 ["--init-actor", str(clone), "--routes", "1", "--min-dwell", "2", "--learning-starts", "16000",
+                  "--critic-warmup", "5000", "--init-alpha", "0.01", "--prior-weight", "5", "--episodes", "2459",
+                  "--max-updates", "53186", "--seed", "0"]):
+        with pytest.raises(pytest.fail.Exception):
+            main(["train", *argv, "--out", str(tmp_path / "run"), "--force"])
+    assert seen[0] == seen[1] and seen[0].velocity_in_state and seen[0].warmup == "policy"

@@ -55,8 +55,8 @@ from tqdm import tqdm
 from experiments.imitation.pool import ordered_map
 from experiments.imitation.relabel import perturb, relabel, twist_heads
 from experiments.imitation.variants import VariantActor
-from services.common import atomic
-from services.common.robot import default_robot
+from services.common import atomic, recipe
+from services.common.robot import ConfigError, default_robot
 from services.evaluate import EvalConfig, make_method, run_trial
 from services.fuzzy.controller import ModeSelector
 from services.planner.astar import PlanningError
@@ -465,31 +465,36 @@ def _say(enabled: bool, text: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     d = ImitateConfig()
-    p = argparse.ArgumentParser(prog="python -m experiments.imitation clone", description=__doc__.splitlines()[0])
+    # every option's default is "not given": a given option overrides the recipe file's value
+    p = argparse.ArgumentParser(prog="python -m experiments.imitation clone", description=__doc__.splitlines()[0],
+                                argument_default=argparse.SUPPRESS)
+    p.add_argument("--config", metavar="FILE",
+                   help="a recipe: ImitateConfig's fields in YAML (e.g. services/policy/recipes/clone.yaml, the "
+                        "shipped clone's); the options below override its values, unknown keys are refused")
     p.add_argument("--out", required=True, help="policy directory to write")
-    p.add_argument("--episodes", type=int, default=d.episodes)
-    p.add_argument("--dagger", type=int, default=d.dagger)
-    p.add_argument("--dagger-episodes", type=int, default=d.dagger_episodes)
-    p.add_argument("--steps", type=int, default=d.steps)
-    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--episodes", type=int, help=f"expert routes to record (default {d.episodes})")
+    p.add_argument("--dagger", type=int, help=f"DAgger rounds (default {d.dagger})")
+    p.add_argument("--dagger-episodes", type=int, help=f"routes the clone drives per round (default {d.dagger_episodes})")
+    p.add_argument("--steps", type=int, help=f"gradient steps per fit (default {d.steps})")
+    p.add_argument("--seed", type=int, help=f"seed of everything (default {d.seed})")
     p.add_argument("--velocity-in-state", action="store_true", help="variant state: + the measured body twist")
     p.add_argument("--steer-in-state", action="store_true", help="variant state: + the measured wheel angles")
     p.add_argument("--shield", action="store_true",
                    help="DAgger rounds: the clone drives through the safety shield (as `eval --shield`)")
-    p.add_argument("--min-dwell", type=float, default=None, metavar="S",
+    p.add_argument("--min-dwell", type=float, metavar="S",
                    help="[s] the fuzzy controller's mode dwell in every rollout (as `eval --min-dwell`)")
-    p.add_argument("--structure", type=float, default=0.0, metavar="P",
+    p.add_argument("--structure", type=float, metavar="P",
                    help="share of floors with an industrial structure (as `swervenav train --structure`)")
-    p.add_argument("--workers", type=int, default=d.workers, help="processes that drive routes (1: routes from one random stream; any N > 1: the same data as each other)")
-    p.add_argument("--expert-margin", type=float, default=None, metavar="M",
+    p.add_argument("--workers", type=int, help="processes that drive routes (1: routes from one random stream; any N > 1: the same data as each other)")
+    p.add_argument("--expert-margin", type=float, metavar="M",
                    help="[m] the DWA expert's least footprint clearance (default: dwa.yaml's, 0.1)")
-    p.add_argument("--expert", choices=EXPERTS, default=d.expert,
+    p.add_argument("--expert", choices=EXPERTS,
                    help="the local planner that drives the first routes and labels every state (default dwa; "
                         "teb: its band's tracked twist, a continuous optimum instead of DWA's argmin over samples)")
-    p.add_argument("--expert-view", choices=("points", "sectors"), default=d.expert_view,
+    p.add_argument("--expert-view", choices=("points", "sectors"),
                    help="the DWA expert plans on the LiDAR points (default) or only on the state's 36 sector "
                         "clearances, so that its labels are a function of the state (services.planner.local.SectorView)")
-    p.add_argument("--mode-hidden", type=int, default=d.mode_hidden, metavar="H",
+    p.add_argument("--mode-hidden", type=int, metavar="H",
                    help="the mode logits get their own 2 x H ReLU body instead of sharing the means' "
                         "(needs --mode-head; 0: shared)")
     p.add_argument("--residual", action="store_true",
@@ -500,42 +505,40 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--signed-head", action="store_true",
                    help="a mode head whose heads are split by side as well: 8, mode x sign of its steering "
                         "component (implies --mode-head; variants.VariantActor)")
-    p.add_argument("--select", type=int, default=d.select, metavar="K",
+    p.add_argument("--select", type=int, metavar="K",
                    help="after the last round keep the best of the chained actor and K-1 fresh fits on "
                         f"--val-routes held-out procedural routes (default {d.select}: the chained actor)")
-    p.add_argument("--val-routes", type=int, default=d.val_routes)
-    p.add_argument("--select-steps", type=int, default=None, metavar="N",
+    p.add_argument("--val-routes", type=int, help=f"held-out routes each candidate drives (default {d.val_routes})")
+    p.add_argument("--select-steps", type=int, metavar="N",
                    help="gradient steps of each fresh fit of --select (default: --steps)")
     p.add_argument("--select-anneal", action="store_true",
                    help="fresh fits of --select: cosine-decayed learning rate and EMA weights")
     p.add_argument("--save-data", action="store_true", help="also write the states and labels to DIR/data.npz")
-    p.add_argument("--from-data", default=None, metavar="FILE",
+    p.add_argument("--from-data", metavar="FILE",
                    help="start from a --save-data file's states and labels instead of driving DWA's routes")
-    p.add_argument("--augment", type=int, default=d.augment, metavar="K",
+    p.add_argument("--augment", type=int, metavar="K",
                    help="last fit: K perturbed copies of every state, labelled offline by the state-only expert "
                         "(needs --expert-view sectors --velocity-in-state)")
-    p.add_argument("--soft", type=float, default=None, metavar="T",
+    p.add_argument("--soft", type=float, metavar="T",
                    help="last fit: the state-only expert's soft labels at temperature T (per-mode cost-weighted "
                         "twists, soft mode targets; needs --mode-head too; experiments/imitation/relabel.py)")
-    p.add_argument("--final-steps", type=int, default=None, metavar="N",
+    p.add_argument("--final-steps", type=int, metavar="N",
                    help="gradient steps of the last fit on the relabelled data (default: --steps)")
-    a = p.parse_args(argv)
-    if a.from_data is not None and not Path(a.from_data).is_file():
-        p.error(f"--from-data: no such file {a.from_data}")
+    given = vars(p.parse_args(argv))
+    out, save_data, config = Path(given.pop("out")), given.pop("save_data", False), given.pop("config", None)
+    if "from_data" in given:
+        given["data"] = given.pop("from_data")
+        if not Path(given["data"]).is_file():
+            p.error(f"--from-data: no such file {given['data']}")
+    if given.get("signed_head"):
+        given["mode_head"] = True  # a signed head is a mode head
     try:  # the config checks every option together; its messages name the flags
-        cfg = ImitateConfig(episodes=a.episodes, dagger=a.dagger, dagger_episodes=a.dagger_episodes, steps=a.steps,
-                            seed=a.seed, velocity_in_state=a.velocity_in_state, steer_in_state=a.steer_in_state,
-                            shield=a.shield, min_dwell=a.min_dwell, structure=a.structure,
-                            expert_margin=a.expert_margin, expert_view=a.expert_view, expert=a.expert,
-                            workers=a.workers, mode_head=a.mode_head or a.signed_head, signed_head=a.signed_head,
-                            residual=a.residual, mode_hidden=a.mode_hidden,
-                            select=a.select, val_routes=a.val_routes, select_steps=a.select_steps,
-                            select_anneal=a.select_anneal, augment=a.augment, soft=a.soft, final_steps=a.final_steps,
-                            data=a.from_data)
-    except ValueError as exc:
+        cfg = recipe.from_mapping(ImitateConfig, {**(recipe.read_mapping(config) if config else {}), **given},
+                                  config or "the options")
+    except (ConfigError, ValueError) as exc:
         p.error(str(exc))
     try:
-        run(cfg, Path(a.out), save_data=a.save_data)
+        run(cfg, out, save_data=save_data)
     except ValueError as exc:  # a bad --from-data file
         print(f"imitate: {exc}", file=sys.stderr)
         return 2

@@ -13,8 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
+from services.common.recipe import read_yaml
 from services.common.robot import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -69,14 +68,7 @@ class Stack:
 
     @classmethod
     def load(cls, path: str | Path = STACK_FILE) -> "Stack":
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"{path}: stack file not found")
-        try:
-            raw = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: cannot parse YAML: {' '.join(str(exc).split())}") from exc
-        return cls.parse(raw, str(path))
+        return cls.parse(read_yaml(path, "stack file not found"), str(path))
 
     @classmethod
     def parse(cls, raw: Any, source: str = "<dict>") -> "Stack":

@@ -18,8 +18,7 @@ from pathlib import Path
 from typing import Any, Callable, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
-import yaml
-
+from services.common.recipe import read_yaml
 from services.common.robot import ConfigError, RobotConfig
 from services.sim.lidar import N_SECTORS, LidarConfig, denormalise, sector_points
 
@@ -128,13 +127,7 @@ def clip_twist(robot: RobotConfig, twist, previous=None, dt: float | None = None
 # ---- parameter files ------------------------------------------------------------------
 def load_params(cls: type[T], path: str | Path, overrides: dict[str, Any] | None = None) -> T:
     """A parameter dataclass from a YAML mapping, then ``overrides``; unknown keys fail."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: parameter file not found")
-    try:
-        raw = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: cannot parse YAML: {exc}") from exc
+    raw = read_yaml(path, "parameter file not found") or {}
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: expected a mapping of {cls.__name__} fields")
     raw.update(overrides or {})

@@ -28,16 +28,17 @@ import math
 import signal
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from services.common import atomic
+from services.common import atomic, recipe
+from services.common.args import SEED_MAX
 from services.fuzzy.controller import ControllerSettings
 from services.planner.follower import LOOKAHEAD
-from services.policy.networks import SIGMA_MIN, Policy
+from services.policy.networks import SIGMA_MIN, Policy, PolicyError
 from services.policy.sac import SAC, ReplayBuffer, SACConfig
 from services.task.vector import FastVecNav, PoolConfig, layout_pool
 from services.task.observation import TaskConfig
@@ -99,11 +100,75 @@ class TrainConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
+    def from_dict(cls, d: dict, source: str = "<config>") -> "TrainConfig":
+        """A config from its mapping (a run's config.json); unknown keys are refused (ConfigError)."""
         d = dict(d)
-        sac = SACConfig(**d.pop("sac", {}))
-        known = {f.name for f in fields(cls)}
-        return cls(sac=sac, **{k: v for k, v in d.items() if k in known})
+        sac = {k: v for k, v in d.pop("sac", {}).items() if not (k in RETIRED_SAC and v == RETIRED_SAC[k])}
+        return recipe.from_mapping(cls, {**d, "sac": sac}, source)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "TrainConfig":
+        """A recipe file (YAML, or a run's config.json): fields not in it keep their defaults."""
+        return cls.from_dict(recipe.read_mapping(path), str(path))
+
+    def with_values(self, values: dict) -> "TrainConfig":
+        """A copy with ``values`` ({field: value}, ``sac.<field>`` for SAC's) set."""
+        sac = {k[4:]: v for k, v in values.items() if k.startswith("sac.")}
+        return replace(self, **{k: v for k, v in values.items() if not k.startswith("sac.")},
+                       sac=replace(self.sac, **sac))
+
+    def problem(self, label=lambda name: name) -> str | None:
+        """What is wrong with this config's values, or None; ``label(field)`` names a field."""
+        values = {**asdict(self), **{f"sac.{k}": v for k, v in asdict(self.sac).items()}}
+        for name, value in values.items():
+            if isinstance(value, float) and not math.isfinite(value):
+                return f"{label(name)} must be a finite number, got {value}"
+        checks = [(name, getattr(self, name) >= 1, ">= 1") for name in (
+            "episodes", "envs", "updates_per_step", "learning_starts", "max_steps", "layouts", "tasks_per_layout",
+            "route_steps", "checkpoint_every", "threads")]
+        checks += [(name, getattr(self, name) >= 0, ">= 0") for name in (
+            "critic_warmup", "bc_steps", "demo_envs", "warmup_hold", "max_updates", "time_limit_min", "time_penalty",
+            "realise_weight", "prior_weight", "warmup_noise")]
+        checks += [(name, 0.0 <= getattr(self, name) <= 1.0, "a share in [0, 1]") for name in (
+            "route_frac", "structure", "difficulty", "demo_until")]
+        checks += [(name, getattr(self, name) is None or getattr(self, name) >= 0, ">= 0 (or null)")
+                   for name in ("yaw_weight", "min_dwell")]
+        checks += [("mode", self.mode in MODES, f"one of {', '.join(MODES)}"),
+                   ("warmup", self.warmup in WARMUPS, f"one of {', '.join(WARMUPS)}"),
+                   ("seed", 0 <= self.seed <= SEED_MAX, f"in [0, {SEED_MAX}]"),
+                   ("init_std", self.init_std >= 2 * SIGMA_MIN, f">= {2 * SIGMA_MIN:g} (twice the actor's least std)"),
+                   ("sac.init_alpha", self.sac.init_alpha > 0, "> 0")]
+        for name, ok, bound in checks:  # (NaN fails every bound)
+            if not ok:
+                value = self.sac.init_alpha if name == "sac.init_alpha" else getattr(self, name)
+                return f"{label(name)} must be {bound}, got {value}"
+        if self.init_actor is None and (self.prior_weight or self.init_std != TrainConfig.init_std):
+            return f"{label('init_std')} and {label('prior_weight')} need {label('init_actor')}"
+        return None
+
+
+MODES = ("hierarchical", "pure")
+WARMUPS = ("demo", "random", "policy")
+RETIRED_SAC = {"residual": None, "mode_hidden": 0}  # SACConfig fields gone with the experiments' actors: inert values
+
+
+def adopt_init_actor(cfg: TrainConfig, label=lambda name: name) -> str | None:
+    """With ``cfg.init_actor``: check that actor fits the run, and take its state variant and
+    let it drive the warm-up (no demonstrator); what is wrong, or None. ``cfg`` is changed."""
+    if cfg.init_actor is None:
+        return None
+    try:
+        meta = Policy.load(cfg.init_actor).meta
+    except PolicyError as exc:
+        return f"{label('init_actor')}: {exc}"
+    if int(meta.get("hidden", 512)) != cfg.sac.hidden:
+        return f"{label('init_actor')}: {cfg.init_actor} has {meta.get('hidden')} hidden units, SAC here {cfg.sac.hidden}"
+    if meta.get("action_mode", "hierarchical") != cfg.mode:
+        return f"{label('init_actor')}: {cfg.init_actor} is a {meta.get('action_mode')} policy, this run is {cfg.mode}"
+    cfg.velocity_in_state = bool(meta.get("velocity_in_state", False))  # the actor's state variant
+    cfg.steer_in_state = bool(meta.get("steer_in_state", False))
+    cfg.warmup, cfg.demo_envs = "policy", 0  # the actor explores from the start, no demonstrator
+    return None
 
 
 RUN_FILES = ("config.json", "metrics.csv", "checkpoint.pt", "policy.pt", "policy.json", "curves.png", "summary.json")

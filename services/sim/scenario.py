@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from services.common.recipe import read_yaml
 from services.common.robot import ConfigError
 
 SCENARIO_DIR = Path(__file__).with_name("scenarios")
@@ -289,10 +290,4 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     p = Path(name_or_path)
     if str(name_or_path) in SHIPPED:
         p = SCENARIO_DIR / f"{name_or_path}.yaml"
-    if not p.is_file():
-        raise ConfigError(f"{p}: scenario not found (shipped: {', '.join(SHIPPED)}, or a YAML path)")
-    try:
-        raw = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{p}: cannot parse YAML: {exc}") from exc
-    return parse_scenario(raw, str(p))
+    return parse_scenario(read_yaml(p, f"scenario not found (shipped: {', '.join(SHIPPED)}, or a YAML path)"), str(p))

@@ -6,11 +6,13 @@ import copy
 import json
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+import experiments.imitation.imitate as imitate
 from experiments.imitation.imitate import ImitateConfig, bc_loss, collect, fit, label_modes, main, run
 from experiments.imitation.relabel import perturb, relabel
 from experiments.imitation.variants import HEAD_SIGN, VariantActor, head_masks, load_policy
@@ -445,3 +447,30 @@ def test_imitate_relabels_saved_data_for_its_last_fit(sector_route, tmp_path, ca
     np.savez(bad, obs=obs[:10, :41], act=act[:10])  # recorded without the twist: does not fit the state
     assert main(["--out", str(tmp_path / "never"), "--from-data", str(bad), *common]) == 2
     assert "do not fit a 48-value state" in capsys.readouterr().err
+
+
+RECIPE = Path(__file__).resolve().parents[3] / "services" / "policy" / "recipes" / "clone.yaml"
+
+
+def test_the_clone_recipe_is_the_shipped_clones_config_and_the_makefiles_old_flags(monkeypatch, tmp_path, capsys):
+    """recipes/clone.yaml gives run() the config `make policy`'s ten options gave it, and every
+    setting the shipped clone logged (services/policy/trained/clone.json); options override it,
+    unknown keys are refused."""
+    seen = []
+    monkeypatch.setattr(imitate, "run", lambda cfg, out, progress=True, save_data=False: seen.append(cfg))
+    assert main(["--config", str(RECIPE), "--out", str(tmp_path / "a")]) == 0
+    assert main(["--out", str(tmp_path / "b"), "--velocity-in-state", "--steer-in-state", "--shield", "--dagger", "6",
+                 "--steps", "8000", "--seed", "0", "--expert-margin", "0.25", "--mode-head", "--select", "3"]) == 0
+    assert seen[0] == seen[1]
+    logged = json.loads((RECIPE.parents[1] / "trained" / "clone.json").read_text())["config"]
+    assert {k: getattr(seen[0], k) for k in logged} == logged
+    assert main(["--config", str(RECIPE), "--out", str(tmp_path / "c"), "--dagger", "2"]) == 0
+    assert seen[2] == replace(seen[0], dagger=2)
+    bad = tmp_path / "bad.yaml"
+    for text, message in (("dager: 2\n", "unknown key(s) dager"), ("steps: 1.5\n", "steps must be an integer"),
+                          ("soft: 0.03\n", "need the state-only expert")):
+        bad.write_text(text)
+        with pytest.raises(SystemExit) as exc:
+            main(["--config", str(bad), "--out", str(tmp_path / "d")])
+        assert exc.value.code == 2 and message in capsys.readouterr().err
+    assert len(seen) == 3
