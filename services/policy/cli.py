@@ -150,7 +150,7 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def run_ablation(args: argparse.Namespace) -> int:
-    from services.policy.ablation import run_ablation as run
+    from services.policy.ablation import run_ablation as run  # torch: only to train, not to build the parser
 
     try:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]

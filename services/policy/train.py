@@ -33,13 +33,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from services.common import atomic, recipe
+from services.common import kinematics as kin
 from services.common.args import SEED_MAX
-from services.fuzzy.controller import ControllerSettings
+from services.common.robot import default_robot
+from services.fuzzy.controller import ControllerSettings, target_wheels_batch
 from services.planner.follower import LOOKAHEAD
 from services.policy.networks import SIGMA_MIN, Policy, PolicyError
-from services.policy.sac import SAC, ReplayBuffer, SACConfig
+from services.policy.sac import SAC, ReplayBuffer, SACConfig, critic_loss, soft_update
 from services.task.vector import FastVecNav, PoolConfig, layout_pool
 from services.task.observation import TaskConfig
 
@@ -207,12 +210,12 @@ class Trainer:
         self.task_cfg = TaskConfig(max_steps=cfg.max_steps, velocity_in_state=cfg.velocity_in_state,
                                    steer_in_state=cfg.steer_in_state,
                                    w_time=cfg.time_penalty, w_yaw=cfg.yaw_weight, w_realise=cfg.realise_weight)
-        pool = layout_pool(_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
+        pool = layout_pool(default_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
                                                          cfg.seed, cfg.difficulty, structure=cfg.structure),
                            progress=progress)
         routes = None
         if cfg.route_frac > 0:  # other layouts than the point-goal pool, with longer tasks
-            routes = layout_pool(_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.route_min, cfg.route_max),
+            routes = layout_pool(default_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.route_min, cfg.route_max),
                                                       cfg.seed + 1, cfg.difficulty, structure=cfg.structure),
                                   progress=progress)
         self.env = FastVecNav(cfg.envs, cfg.mode, pool=pool, task_config=self.task_cfg, seed=cfg.seed,
@@ -424,8 +427,6 @@ class Trainer:
                 loss.backward()
                 opt.step()
         if cfg.critic_warmup > 0:
-            from services.policy.sac import critic_loss, soft_update
-
             a = self.agent
             for _ in range(cfg.critic_warmup):
                 lq, _ = critic_loss(a.q1, a.q2, a.q1_t, a.q2_t, a.actor, a.alpha, cfg.sac.gamma,
@@ -484,20 +485,11 @@ def demo_action(env: FastVecNav, obs: np.ndarray, rng: np.random.Generator, nois
     if env.act_dim == 3:
         act = twist / robot.limits
     else:
-        from services.common import kinematics as kin
-        from services.fuzzy.controller import target_wheels_batch
-
         _, _, steer, speed, _ = target_wheels_batch(env.mapper.fuzzy.selector, twist)
         steer, speed = kin.optimise_steering(steer, speed, env.world.steer, robot.steer_range)
         act = np.concatenate([steer / robot.steer_range, speed / robot.wheel_speed_max], axis=1)
     act = act + rng.normal(0.0, noise, act.shape)
     return np.clip(act, -1.0, 1.0).astype(np.float32)
-
-
-def _robot():
-    from services.common.robot import default_robot
-
-    return default_robot()
 
 
 class _NullWriter:
@@ -510,15 +502,13 @@ class _NullWriter:
 
 def _tensorboard(path: Path):
     try:
-        from torch.utils.tensorboard import SummaryWriter
+        from torch.utils.tensorboard import SummaryWriter  # optional: tensorboard may be missing
     except ImportError:  # tensorboard not installed: keep training, skip the logs
         return _NullWriter()
     return SummaryWriter(str(path))
 
 
 def _progress(total: int, initial: int, enabled: bool):
-    from tqdm import tqdm
-
     return tqdm(total=total, initial=initial, desc="episodes", disable=not enabled, dynamic_ncols=True)
 
 
@@ -554,7 +544,7 @@ def smooth(x: np.ndarray, window: int = 50) -> np.ndarray:
 
 def plot_curves(csv_path: str | Path, out: str | Path, title: str = "training") -> None:
     """PNG of return, success rate, Q estimate and entropy temperature per episode."""
-    import matplotlib
+    import matplotlib  # only to draw the curves, at the end of a run
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
