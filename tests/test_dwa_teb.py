@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from services.common.robot import ConfigError, default_robot
+from services.planner import band as elastic
 from services.planner import clearance, dwa, teb
 from services.planner.local import (
     LocalContext,
@@ -158,7 +159,7 @@ def test_local_planner_interface(name):
 
 def test_parameter_files_load_and_reject_unknown_keys(tmp_path):
     assert dwa.DWAParams.load() == dwa.DWAParams()  # the YAML holds the documented defaults
-    assert teb.TEBParams.load() == teb.TEBParams()
+    assert elastic.TEBParams.load() == elastic.TEBParams()
     assert dwa.DWAParams.load(horizon=3.0).horizon == 3.0
     bad = tmp_path / "bad.yaml"
     bad.write_text("horizon: 2.0\nhorizn: 3.0\n")
@@ -218,18 +219,18 @@ def test_dwa_footprint_clearance_matches_the_lidar_model():
 def test_teb_jacobian_matches_finite_differences(movers):
     """With movers, the nearest point of a circle moves with its pose's time, so the rows
     have derivatives in every earlier dt too."""
-    p = teb.TEBParams.load()
+    p = elastic.TEBParams.load()
     rng = np.random.default_rng(2)
-    band = teb.init_band(ROBOT, p, np.array([4.0, 1.0]))
+    band = elastic.init_band(ROBOT, p, np.array([4.0, 1.0]))
     band.poses[1:] += rng.normal(0, 0.1, band.poses[1:].shape)
     band.dts *= rng.uniform(0.3, 1.5, band.dts.shape)
     pts = rng.uniform([-1, -2], [6, 2], (60, 2))
     moving = rng.uniform([1, -3], [4, -1], (movers, 2))  # south of the band, walking north into it
     vel = np.tile([0.1, 0.8], (movers, 1))
-    prob = teb._Problem(ROBOT, p, band.n, pts, np.array([0.3, 0.1, -0.1]), moving, vel)
+    prob = elastic.Problem(ROBOT, p, band.n, pts, np.array([0.3, 0.1, -0.1]), moving, vel)
     if movers:
         with_movers = prob.residuals(prob.pack(band), want_jac=False)[0]
-        static = teb._Problem(ROBOT, p, band.n, pts, np.array([0.3, 0.1, -0.1])).residuals(prob.pack(band),
+        static = elastic.Problem(ROBOT, p, band.n, pts, np.array([0.3, 0.1, -0.1])).residuals(prob.pack(band),
                                                                                           want_jac=False)[0]
         assert with_movers @ with_movers > static @ static + 1.0  # the movers come near the band
     z = prob.pack(band)
@@ -237,7 +238,7 @@ def test_teb_jacobian_matches_finite_differences(movers):
     free = prob.free
     colmap = np.full(prob.n_full, -1)
     colmap[free] = np.arange(len(free))
-    _, g = teb._normal_equations(blocks, r, colmap, np.ones(len(free)), len(free))
+    _, g = elastic._normal_equations(blocks, r, colmap, np.ones(len(free)), len(free))
 
     def cost(v):
         rr = prob.residuals(v, want_jac=False)[0]
@@ -271,16 +272,16 @@ def test_teb_band_respects_limits_after_optimisation():
 
 
 def test_teb_warm_start_keeps_the_band_in_the_world():
-    band = teb.Band(np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.1], [0.6, 0.1, 0.2], [0.9, 0.2, 0.3]]),
+    band = elastic.Band(np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.1], [0.6, 0.1, 0.2], [0.9, 0.2, 0.3]]),
                     np.array([0.3, 0.3, 0.3]))
     motion = np.array([0.05, 0.0, 0.02])
-    moved = teb.shift_band(band, motion, elapsed=0.1)
+    moved = elastic.shift_band(band, motion, elapsed=0.1)
     world_before = to_world(np.zeros(3), band.poses[1:, :2])
     world_after = to_world(motion, moved.poses[1:, :2])
     assert np.allclose(world_before, world_after)
     assert np.allclose(moved.poses[0], 0.0)
     assert moved.dts[0] == pytest.approx(0.2) and np.allclose(moved.dts[1:], 0.3)
-    passed = teb.shift_band(band, np.array([0.35, 0.0, 0.1]), elapsed=0.35)  # beyond pose 1
+    passed = elastic.shift_band(band, np.array([0.35, 0.0, 0.1]), elapsed=0.35)  # beyond pose 1
     assert passed.n == 3 and passed.dts[0] == pytest.approx(0.25)
 
 
@@ -302,7 +303,7 @@ def test_teb_sends_a_twist_the_low_level_drives_as_scored():
 
     planner = teb.TEBPlanner(ROBOT)
     th = np.linspace(0.0, 1.2, 6)
-    spin = teb.Band(np.column_stack([np.zeros(6), np.zeros(6), th]), np.full(5, 0.3))
+    spin = elastic.Band(np.column_stack([np.zeros(6), np.zeros(6), th]), np.full(5, 0.3))
     for twist in (np.zeros(3), np.array([0.0, 0.0, 0.2]), np.array([0.1, 0.05, 0.1])):
         cmd = planner._track(spin, np.zeros((0, 2)), twist, DT)
         mode, _, _, _, driven = (a[0] for a in target_wheels_batch(planner.selector, cmd[None]))
@@ -310,7 +311,7 @@ def test_teb_sends_a_twist_the_low_level_drives_as_scored():
         assert np.all(np.abs(cmd - twist) <= ACC * DT + 1e-9)  # inside the dynamic window
     # a wall 0.3 m ahead of the front bumper: no sent twist drives into it
     wall = wall_points([((ROBOT.footprint_length / 2 + 0.3, -3.0), (ROBOT.footprint_length / 2 + 0.3, 3.0))])
-    ahead = teb.init_band(ROBOT, planner.params, np.array([4.0, 0.0]))
+    ahead = elastic.init_band(ROBOT, planner.params, np.array([4.0, 0.0]))
     cmd = planner._track(ahead, wall, np.array([0.3, 0.0, 0.0]), DT)
     driven = target_wheels_batch(planner.selector, cmd[None])[4][0]
     assert driven[0] * 1.0 < 0.3  # one second of it stays short of the wall
@@ -407,7 +408,7 @@ def test_teb_brakes_beside_a_wall_unless_a_mover_would_reach_the_braking_robot()
     dodge = planner._brake(points, twist, DT)
     assert not np.allclose(dodge, stop) and dodge[1] <= 0.0  # away from the cart, not into the wall
     with pytest.raises(ValueError, match="mover_vel must match"):
-        teb.band_clearance(teb.init_band(ROBOT, planner.params, np.array([3.0, 0.0])), points,
+        elastic.band_clearance(elastic.init_band(ROBOT, planner.params, np.array([3.0, 0.0])), points,
                            planner.half, movers=cart)
 
 
