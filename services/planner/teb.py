@@ -174,7 +174,7 @@ class TEBPlanner:
 
         With no collision-free candidate it brakes (or dodges a mover, :meth:`_brake`).
         """
-        p = self.params
+        p, robot = self.params, self.robot
         first = clip_twist(robot, self._first_twist(band), twist, dt)
         lo, hi, grid = self._window(twist, dt)
         cmds = np.vstack([first, grid, np.clip(np.zeros(3), lo, hi)])
@@ -275,7 +275,7 @@ class TEBPlanner:
         clearance, which puts the band in a collision-free homotopy class when the
         straight band is blocked.
         """
-        p = self.params
+        p, robot = self.params, self.robot
         bands = [init_band(robot, p, goal)]
         if len(self.movers[0]):  # the same way, slowly: a start from which the band can wait for a mover
             slow = bands[0].copy()
