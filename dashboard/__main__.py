@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import uvicorn
-import viser
 import zenoh
 
 from services.common.args import integer, robots
