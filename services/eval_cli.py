@@ -42,7 +42,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="[m] dwa: least footprint clearance of an admissible trajectory (default: dwa.yaml's, 0.1)")
     p.add_argument("--dwa-view", choices=("points", "sectors"), default="points",
                    help="dwa: plan on the LiDAR points, or only on the policy's 36 sector clearances (what the "
-                        "policy sees; the expert of `imitate --expert-view sectors`)")
+                        "policy sees; the imitation experiments' state-only expert)")
     p.add_argument("--dock", type=float, default=None, metavar="S",
                    help="[s] after arriving, the final approach onto the goal for up to S s (to 0.05 m), then brake; "
                         "PP is measured at rest (default: EvalConfig's, 3; 0: brake on arrival)")

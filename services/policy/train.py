@@ -252,7 +252,7 @@ class Trainer:
         return Policy(self.agent.actor, meta)
 
     def _init_actor(self, directory: str) -> None:
-        """Start from a trained actor (e.g. the DWA clone of ``imitate``); its sampling std set to ``init_std``.
+        """Start from a trained actor (e.g. the DWA clone of ``python -m experiments.imitation clone``); its sampling std set to ``init_std``.
 
         The std head gets zero weights and the bias softplus^-1(init_std), so exploration
         starts as a small, state-independent noise around the actor's deterministic action
