@@ -691,13 +691,18 @@ def test_mutating_calls_are_rate_limited_per_address_but_never_the_estop(remote)
     with httpx.Client(base_url=remote.far, verify=remote.ca, timeout=5.0) as far, \
             httpx.Client(base_url=remote.api, verify=remote.ca, timeout=5.0) as near:
         t0 = time.monotonic()
-        statuses = [far.post("/robots/1/cancel", headers=op) for _ in range(BURST + 30)]
+        # Cancels and goals in turn: one bucket per address, whatever the path (checked within
+        # the burst: a call after it may find the bucket refilled on a slow machine).
+        calls = [("cancel", far.post("/robots/1/cancel", headers=op)) if i % 2 else
+                 ("goal", far.post("/robots/1/goal", json={"x": 3.0, "y": 1.8}, headers=op))
+                 for i in range(BURST + 30)]
         elapsed = time.monotonic() - t0
+        statuses = [r for _, r in calls]
         limited = [r for r in statuses if r.status_code == 429]
         assert limited and int(limited[0].headers["Retry-After"]) >= 1 and "too many calls" in limited[0].text
         assert {r.status_code for r in statuses} == {202, 429}
         assert sum(r.status_code == 202 for r in statuses) <= BURST + RATE * elapsed + 1
-        assert far.post("/robots/1/goal", json={"x": 3.0, "y": 1.8}, headers=op).status_code == 429
+        assert {path for path, r in calls if r.status_code == 429} == {"cancel", "goal"}
         assert far.post("/robots/1/estop").status_code == 202  # never limited
         assert near.post("/robots/1/cancel", headers=op).status_code == 202  # another address has its own bucket
         time.sleep(1.5)
