@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import socket
 import subprocess
 import sys
 import threading
@@ -39,8 +40,6 @@ RELAY_IN, RELAY_MID, RELAY_OUT = "swervenav/bench/ping", "swervenav/bench/relay"
 
 
 def _free_port() -> int:
-    import socket
-
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -60,8 +59,16 @@ class _Stack:
 
     def __enter__(self) -> _Stack:
         self.start("-m", "services.common.router", "--listen", self.endpoint, "--log-level", "WARNING")
-        time.sleep(0.5)
-        return self
+        port = int(self.endpoint.rsplit(":", 1)[1])
+        end = time.monotonic() + 30.0
+        while True:  # a router takes 0.2 s to several seconds to listen on a loaded machine
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+                return self
+            except OSError:
+                if time.monotonic() > end or self.procs[0].poll() is not None:
+                    raise RuntimeError(f"the router did not listen on {self.endpoint}") from None
+                time.sleep(0.1)
 
     def __exit__(self, *exc: object) -> None:
         for p in reversed(self.procs):

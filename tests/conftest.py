@@ -115,6 +115,21 @@ def processes(tmp_path):
         procs.stop()
 
 
+def wait_listening(endpoint: str, timeout: float = 30.0) -> None:
+    """Wait until something accepts TCP connections on ``tcp/<host>:<port>`` (a router process
+    takes from 0.2 s to several seconds to listen on a loaded machine)."""
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+
+    def accepts() -> bool:
+        try:
+            socket.create_connection((host, int(port)), timeout=0.5).close()
+            return True
+        except OSError:
+            return False
+
+    wait_for(accepts, timeout, f"a listener on {endpoint}", interval=0.1)
+
+
 def wait_for(pred, timeout: float, what: str, interval: float = 0.05):
     """Poll ``pred()`` until it returns something truthy (returned), or fail after ``timeout`` s."""
     end = time.monotonic() + timeout

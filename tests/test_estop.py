@@ -20,9 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import math
-import os
 import sys
-import signal
 import threading
 import time
 
@@ -30,11 +28,10 @@ import httpx
 import pytest
 import viser
 import websockets
-from conftest import Bus, Processes, free_loopback_port, wait_for
+from conftest import Bus, Processes, free_loopback_port, wait_for, wait_listening
 from dashboard_harness import AUTH, MONITOR_AUTH, start_dashboard, stop_process
 from test_services import policy_inputs
 
-from services.common import msgs
 from services.common.latch import LatchTable
 from services.common.msgs import CmdVel, Control, EStop, Odom, WheelCmd, WheelState, encode, key
 from services.common.robot import default_robot
@@ -138,7 +135,7 @@ class Robot:
         self.procs = procs
         self.endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
         procs.start("router", [sys.executable, "-m", "services.common.router", "--listen", self.endpoint])
-        time.sleep(0.5)
+        wait_listening(self.endpoint)
         self.sim = procs.service("sim", "services.sim", self.endpoint, "--scenario", "S1")
         self.fuzzy = self.start_fuzzy()
         self.session = open_session(mode="client", connect=(self.endpoint,))
@@ -155,7 +152,7 @@ class Robot:
         return o.x, o.y
 
     def latch(self, service: str) -> bool:
-        return f"estop=True" in self.bus.status(service).detail
+        return "estop=True" in self.bus.status(service).detail
 
     def estop(self, engaged: bool) -> None:
         self.bus.put(key("0", "estop"), EStop(time.time(), engaged, "test" if engaged else "released"))

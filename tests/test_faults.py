@@ -26,7 +26,7 @@ import time
 
 import msgpack
 import pytest
-from conftest import Bus, Processes, free_loopback_port, wait_for
+from conftest import Bus, Processes, free_loopback_port, wait_for, wait_listening
 from fuzz_corpus import payloads
 
 from services.common import msgs
@@ -61,7 +61,7 @@ class FaultStack:
         from services.common.bus import open_session
 
         self.start_router()
-        time.sleep(0.5)
+        wait_listening(self.endpoint)
         r = str(RATE)
         self.proc["sim"] = self.procs.service("sim", "services.sim", self.endpoint, "--scenario", "S1", "--rate", r)
         self.proc["fuzzy"] = self.procs.service("fuzzy", "services.fuzzy", self.endpoint, "--time-scale", r)
