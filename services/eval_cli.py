@@ -14,6 +14,7 @@ from services.common.robot import ConfigError
 from services.evaluate import (METHODS, EvalConfig, compare_table, driver_names, evaluate, format_table, plot_trials,
                                save_json)
 from services.planner.astar import PlanningError
+from services.sim.scenario import base_name, load_scenario
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -49,9 +50,30 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     if len(driver_names()) > 1:  # drivers registered by an experiment (python -m experiments.imitation eval)
         p.add_argument("--driver", choices=driver_names(), default="policy",
                        help="proposed: drive a registered driver in the policy's place (a diagnostic, not the method)")
-    p.add_argument("--compare", action="store_true", help="all four methods on all scenarios, Markdown table")
+    p.add_argument("--compare", action="store_true",
+                   help="all four methods on all scenarios (S3 also with blind movers), Markdown table")
+    p.add_argument("--movers", choices=("reactive", "blind", "both"), default=None,
+                   help="workers and carts: reactive (the scenario's default), blind (they follow their loops "
+                        "whatever stands there), or both as separate rows (default with --compare)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
+
+
+def with_movers(scenarios: list[str], movers: str | None) -> list[str]:
+    """The scenario references to run: ``S3:blind`` for blind movers; ``both`` adds a blind
+    run after each scenario that has movers."""
+    if movers is None:
+        return scenarios
+    out = []
+    for ref in scenarios:
+        has = bool(load_scenario(ref).dynamic)
+        if movers == "blind" and has:
+            out.append(f"{base_name(ref)}:blind")
+        elif movers == "both" and has:
+            out += [base_name(ref), f"{base_name(ref)}:blind"]
+        else:
+            out.append(ref)
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -61,6 +83,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: --trials must be > 0, got {args.trials}", file=sys.stderr)
         return 2
     scenarios = ["S1", "S2", "S3"] if args.scenario == "all" or args.compare else [args.scenario]
+    try:
+        scenarios = with_movers(scenarios, args.movers or ("both" if args.compare else None))
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     cfg = EvalConfig(backend=args.backend)
     if args.policy:
         cfg.policy = args.policy

@@ -34,10 +34,12 @@ Metrics (the method's definitions):
   sum_t |v_measured(t)|_1 / sum_t |v_commanded(t)|_1 over a trial (the fuzzy layer
   projects a command onto one mode and holds the wheels while they re-steer; NaN for
   ``pure``, whose commands are wheel commands).
-- struck: collisions with a moving obstacle that closed on the robot faster than the
-  robot closed on it (S3's workers and carts follow their loops blind and run into a
-  robot standing in their way): along n = (p_robot - p_mover) / |p_robot - p_mover|,
-  struck when v_mover . n > -v_robot . n (both velocities over the last control step).
+- struck: collisions that were the other body's doing: the robot at rest or moving away
+  along the contact normal while a worker, a cart or another robot closed on it
+  (:func:`services.sim.movers.struck`). A success has no collision of either kind.
+- movers: ``reactive`` (default: workers keep their distance and walk around, carts stop
+  for the robot) or ``blind`` (they follow their loops whatever stands there), per
+  scenario file or for a whole evaluation (:mod:`services.sim.movers`).
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ from services.policy import DEFAULT_POLICY
 from services.rollout import Recorder, Rollout
 from services.sim.fast import FastSingle
 from services.sim.lidar import LidarConfig
-from services.sim.scenario import SHIPPED, Scenario, load_scenario
+from services.sim.scenario import SHIPPED, Scenario, base_name, load_scenario
 from services.task.observation import TaskConfig, policy_state
 
 METHODS = ("proposed", "pure", "dwa", "teb")
@@ -127,7 +129,7 @@ class Trial:
     modes: dict[str, float] = field(default_factory=dict)
     trajectory: list[list[float]] = field(default_factory=list)  # [x, y, mode index]
     realised: float = float("nan")  # share of the commanded |twist| the robot executed
-    struck: bool = False  # the collision was a moving obstacle running into the robot (see struck_by_mover)
+    struck: bool = False  # the collision was the other body's doing (services.sim.movers.struck)
     overshoot: bool = False  # arrived, but came to rest outside the goal tolerance
 
 
@@ -335,23 +337,31 @@ def evaluate(method: str, scenarios: list[str], trials: int | None = None, seed:
 
 
 def format_table(results: dict[str, dict]) -> str:
-    rows = ["| Env | Method | PP (m) | AS (m/s) | PE (%) | SR (%) | failures: collision (struck) / timeout | drag (m/s) | "
+    rows = ["| Env | Method | PP (m) | AS (m/s) | PE (%) | SR (%) | failures: hit / struck / timeout | drag (m/s) | "
             "jerk (m/s^3) | realised (%) | SM/OM/LM/RM (%) |",
             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for env, r in results.items():
         modes = "/".join(f"{100 * r['modes'][m]:.0f}" for m in MODE_NAMES)
         over = f" + {r['overshoots']} overshot" if r.get("overshoots") else ""  # rested outside the tolerance
         rows.append(f"| {env} | {r['method']} | {r['PP']:.3f} | {r['AS']:.3f} | {r['PE']:.1f} | "
-                    f"{r['SR']:.1f} ({r['successes']}/{r['trials']}) | {r['collisions']} ({r.get('struck', 0)}) / {r['timeouts']}{over} | "
+                    f"{r['SR']:.1f} ({r['successes']}/{r['trials']}) | {_hit_struck(r)} / {r['timeouts']}{over} | "
                     f"{r['drag']:.4f} | {r['jerk']:.2f} | {100 * r['realised']:.0f} | {modes} |")
     return "\n".join(rows)
 
 
+def _hit_struck(r: dict) -> str:
+    """``hit / struck``: collisions that were the robot's doing, and the other body's."""
+    return f"{r['collisions'] - r.get('struck', 0)} / {r.get('struck', 0)}"
+
+
 def compare_table(all_results: dict[str, dict[str, dict]]) -> str:
-    """Markdown table like the method's, with the paper's figures beside ours."""
-    rows = ["| Env | Method | PP (m) ours / paper | AS (m/s) ours / paper | PE (%) ours / paper | SR (%) ours / paper |",
-            "|---|---|---|---|---|---|"]
-    for env in SHIPPED:
+    """Markdown table like the method's, with the paper's figures beside ours; ``S3:blind``
+    rows are S3 with movers that follow their loops blind (the paper has no such row)."""
+    rows = ["| Env | Method | PP (m) ours / paper | AS (m/s) ours / paper | PE (%) ours / paper | SR (%) ours / paper "
+            "| collisions: hit / struck |",
+            "|---|---|---|---|---|---|---|"]
+    envs = list(dict.fromkeys(e for res in all_results.values() for e in res))
+    for env in sorted(envs, key=lambda e: (SHIPPED.index(base_name(e)) if base_name(e) in SHIPPED else 99, e)):
         for method in METHODS:
             r = all_results.get(method, {}).get(env)
             if r is None:
@@ -359,7 +369,8 @@ def compare_table(all_results: dict[str, dict[str, dict]]) -> str:
             p = PAPER.get((env, method))
             ps = [f"{v:.3f}" if i < 2 else f"{v:.1f}" for i, v in enumerate(p)] if p else ["-"] * 4
             rows.append(f"| {env} | {method} | {r['PP']:.3f} / {ps[0]} | {r['AS']:.3f} / {ps[1]} | "
-                        f"{r['PE']:.1f} / {ps[2]} | {r['SR']:.1f} ({r['successes']}/{r['trials']}) / {ps[3]} |")
+                        f"{r['PE']:.1f} / {ps[2]} | {r['SR']:.1f} ({r['successes']}/{r['trials']}) / {ps[3]} | "
+                        f"{_hit_struck(r)} |")
     return "\n".join(rows)
 
 
@@ -374,7 +385,7 @@ def plot_trials(trials: list[Trial], out_dir: Path, all_results: dict[str, dict[
     out_dir.mkdir(parents=True, exist_ok=True)
     colours = {0: "tab:blue", 1: "tab:green", 2: "tab:orange", 3: "tab:red", -1: "tab:grey"}
     for (scn_name, method) in sorted({(t.scenario, t.method) for t in trials}):
-        scn = load_scenario(scn_name) if scn_name in SHIPPED else None
+        scn = load_scenario(scn_name) if base_name(scn_name) in SHIPPED else None
         fig, ax = plt.subplots(figsize=(9, 6.5))
         if scn is not None:
             for b in scn.boxes():
@@ -399,7 +410,7 @@ def plot_trials(trials: list[Trial], out_dir: Path, all_results: dict[str, dict[
         plt.close(fig)
     if all_results:
         fig, axes = plt.subplots(1, 4, figsize=(16, 4))
-        envs = list(SHIPPED)
+        envs = list(dict.fromkeys(e for res in all_results.values() for e in res))
         for ax, key in zip(axes, ("SR", "AS", "PE", "PP")):
             w = 0.8 / max(len(all_results), 1)
             for k, (method, res) in enumerate(all_results.items()):

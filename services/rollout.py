@@ -40,25 +40,6 @@ from services.task.observation import TaskConfig, goal_polar, make_obs
 Recorder = Callable[[np.ndarray, np.ndarray, LocalContext], None]  # (state, action over the limits, context)
 
 
-def struck_by_mover(robot_xy, robot_vel, mover_xy, mover_vel) -> bool:
-    """True when the mover closed the gap faster than the robot did (world frame, m and m/s).
-
-    n = (p_r - p_m) / |p_r - p_m|;  struck  <=>  v_m . n  >  -v_r . n
-    """
-    d = np.asarray(robot_xy, dtype=float) - np.asarray(mover_xy, dtype=float)
-    n = d / max(float(np.hypot(*d)), 1e-9)
-    return bool(np.dot(mover_vel, n) > -np.dot(robot_vel, n))
-
-
-def _struck(scn: Scenario, name: str, t: float, dt: float, robot_xy, prev_xy) -> bool:
-    """Whether a collision with ``name`` at time t [s] was a mover running into the robot."""
-    mover = next((d for d in scn.dynamic if d.name == name), None)
-    if mover is None:  # a static obstacle (or another robot): the robot did it
-        return False
-    now, before = np.array(mover.pose_at(t)[:2]), np.array(mover.pose_at(t - dt)[:2])
-    return struck_by_mover(robot_xy, (np.asarray(robot_xy) - prev_xy) / dt, now, (now - before) / dt)
-
-
 class Rollout:
     """One task driven in closed loop; its state and running sums are attributes.
 
@@ -90,7 +71,7 @@ class Rollout:
         self.mode_counts = np.zeros(len(MODE_NAMES))  # steps per motion mode
         self.trajectory: list[list[float]] = [[self.state.x, self.state.y, 0]]  # [x, y, mode index]
         self.collision: str | None = None  # what the robot hit, once it has
-        self.struck = False  # ... and whether a mover ran into it (struck_by_mover)
+        self.struck = False  # ... and whether it was the other body's doing (services.sim.movers.struck)
         self.arrived = False  # set by navigate()
 
     @property
@@ -156,7 +137,7 @@ class Rollout:
         self.trajectory.append([round(state.x, 3), round(state.y, 3), m])
         if state.collision is not None:
             self.collision = state.collision
-            self.struck = _struck(self.scenario, state.collision, self.steps * dt, dt, (state.x, state.y), prev_xy)
+            self.struck = state.struck
 
     # ---- the phases of a task ----------------------------------------------------------
     def navigate(self, limit: float, goal_tol: float) -> bool:

@@ -13,7 +13,6 @@ from services.evaluate import (EvalConfig, PolicyPlanner, Trial, aggregate, comp
                                make_method, run_trial)
 from services.fuzzy.controller import ControllerSettings
 from services.policy.networks import Actor, Policy
-from services.rollout import struck_by_mover
 from services.sim.scenario import Dynamic, Scenario, Task, load_scenario
 
 
@@ -33,28 +32,28 @@ def test_metrics_by_hand():
     assert r["collisions"] == 1 and r["timeouts"] == 1
     assert set(r["modes"]) == {"SM", "OM", "LM", "RM"}
     assert r["struck"] == 0
-    assert "| 50.0 (2/4) | 1 (0) / 1 |" in format_table({"S1": r})  # the failures, by kind
+    assert "| 50.0 (2/4) | 1 / 0 / 1 |" in format_table({"S1": r})  # the failures, by kind
     assert math.isnan(r["realised"])  # hand-made trials carry no commands
 
 
-def test_struck_by_mover_by_hand():
-    # robot at rest at the origin, a worker 0.5 m to its left walking at it at 0.6 m/s
-    assert struck_by_mover((0, 0), (0, 0), (0, 0.5), (0, -0.6))
-    # the robot drives into a worker standing still: the robot did it
-    assert not struck_by_mover((0, 0), (0, 0.5), (0, 0.5), (0, 0))
-    # both close in, the robot faster
-    assert not struck_by_mover((0, 0), (0.7, 0), (1, 0), (-0.3, 0))
-    # a cart passing sideways while the robot backs away: the cart closed, the robot did not
-    assert struck_by_mover((0, 0), (-0.2, 0), (1, 0), (-0.3, 0.5))
-
-
-def test_a_cart_running_into_the_robot_counts_as_struck():
-    """A cart at 3 m/s drives down a corridor at a robot that is asked to go sideways."""
+def _corridor(movers: str) -> Scenario:
+    """A cart at 3 m/s drives down a corridor at a robot that is asked to go aside, away from it."""
     cart = Dynamic("cart", ((1.0, 3.0), (19.0, 3.0)), speed=3.0, size=(1.0, 0.7), name="cart_x")
-    scn = Scenario("corridor", (0.0, 0.0, 20.0, 8.0), [], [cart], [Task((10.0, 3.0, 0.0), (10.0, 6.5))], "test")
-    t = run_trial(scn, 0, "dwa", EvalConfig(backend="fast"), seed=0)
-    assert t.collision == "cart_x" and t.struck
-    assert aggregate([t], "dwa")["struck"] == 1
+    scn = Scenario("corridor", (0.0, 0.0, 20.0, 8.0), [], [cart], [Task((10.0, 3.0, 0.0), (13.0, 6.5))], "test")
+    return scn.with_movers(movers)
+
+
+@pytest.mark.parametrize("backend", ["fast", "pybullet"])
+def test_a_blind_cart_running_into_the_robot_counts_as_struck(backend):
+    t = run_trial(_corridor("blind"), 0, "dwa", EvalConfig(backend=backend), seed=0)
+    assert t.collision == "cart_x" and t.struck and not t.success
+    r = aggregate([t], "dwa")
+    assert r["struck"] == 1 and "| 0 / 1 / 0 |" in format_table({"corridor": r})
+
+
+def test_a_reactive_cart_stops_for_the_robot_it_would_have_hit():
+    t = run_trial(_corridor("reactive"), 0, "dwa", EvalConfig(backend="fast"), seed=0)
+    assert t.collision is None and t.success
 
 
 def test_realised_share_of_the_command_from_a_real_trial():

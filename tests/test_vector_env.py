@@ -24,7 +24,9 @@ REFERENCE = Path(__file__).parent / "data" / "fast_vec_rollout.json"
 
 
 def _pool(seed: int = 3, layouts: int = 4, dist_range=(1.5, 6.0)):
-    return layout_pool(ROBOT, PoolConfig(layouts=layouts, tasks_per_layout=3, dist_range=dist_range, seed=seed))
+    """Blind movers: the rollouts pinned here are those of before movers could react."""
+    return layout_pool(ROBOT, PoolConfig(layouts=layouts, tasks_per_layout=3, dist_range=dist_range, seed=seed,
+                                         movers="blind"))
 
 
 # ---- pinned rollouts ------------------------------------------------------------------
@@ -97,7 +99,7 @@ def test_rollouts_are_bit_identical_to_those_before_the_vector_env(name):
         assert roll[k].any(), f"{name}: no {k} in the rollout"
     want = json.loads(REFERENCE.read_text())[name]
     got = {k: _digest(v) for k, v in roll.items()}
-    assert got.keys() == want.keys()
+    assert want.keys() <= got.keys()  # entries added later (struck, movers) are not pinned
     assert [k for k in want if got[k] != want[k]] == []
 
 

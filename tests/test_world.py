@@ -243,7 +243,7 @@ def test_collision_names_the_box(robot):
 
 def test_dynamic_obstacles_move_and_are_seen(robot):
     worker = Dynamic("worker", ((4.0, -3.0), (4.0, 3.0)), 0.8, 0.3, name="walker")
-    scn = Scenario("movers", (-15.0, -15.0, 15.0, 15.0), [], [worker])
+    scn = Scenario("movers", (-15.0, -15.0, 15.0, 15.0), [], [worker]).with_movers("blind")  # on its loop
     with PybulletWorld(robot, scn, lidar=EXACT, seed=0) as w:
         w.reset((0.0, 0.0, 0.0))
         origins, dirs = beams_body(robot, EXACT)

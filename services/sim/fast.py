@@ -17,10 +17,13 @@ The same world as :mod:`services.sim.world` (pybullet) without rigid-body dynami
   for a ray o + t d and segment a + u e, t = ((a - o) x e) / (d x e),
   u = ((a - o) x d) / (d x e), hit when t > 0 and 0 <= u <= 1.
 - **Collision**: the footprint rectangle against boxes (separating axis test)
-  and circles (distance from the circle centre to the rectangle).
+  and circles (distance from the circle centre to the rectangle)
+  (:mod:`services.sim.geometry`); each says whether it was the robot's doing or the
+  other body's (:func:`services.sim.movers.struck`).
 
-World i may each have its own scenario (padded arrays); dynamic obstacles move along
-their loops and are cast and collided like the static ones.
+World i may each have its own scenario (padded arrays); workers and carts
+(:mod:`services.sim.movers`) see the robot at the start of each step, move, and are
+cast and collided like the static ones.
 """
 
 from __future__ import annotations
@@ -31,7 +34,9 @@ import numpy as np
 
 from services.common import kinematics as kin
 from services.common.robot import RobotConfig
+from services.sim import geometry as geo
 from services.sim.lidar import LidarConfig, beams_body
+from services.sim.movers import Movers, struck
 from services.sim.scenario import Box, Scenario
 from services.sim.state import RobotState
 
@@ -88,7 +93,10 @@ class FastWorld:
         self.drag = np.zeros((self.n, 4))
         self.time = np.zeros(self.n)
         self.collided = np.zeros(self.n, dtype=bool)
+        self._seen = self.pose.copy()  # poses at the start of the last step
+        self.struck = np.zeros(self.n, dtype=bool)  # ... by a mover (not the robot's doing)
         self.rejected_commands = 0
+        self.movers: Movers | None = None
         self._build()
 
     # ---- geometry ------------------------------------------------------------------
@@ -102,10 +110,16 @@ class FastWorld:
         self._circ = _pad(circ, 3, [_FAR, _FAR, 0.0])
         self._circ_names = [[c.name for c in s.cylinders()] for s in self.scenarios]
         self._has_dynamic = any(s.dynamic for s in self.scenarios)
+        old, self.movers = self.movers, None
+        if self._has_dynamic:
+            self.movers = Movers([s.dynamic for s in self.scenarios], [s.movers for s in self.scenarios],
+                                 self._half_footprint(), self._seg, self._circ)
+            if old is not None:
+                self.movers.keep_state(old, [i for i in range(self.n) if old.dynamic[i] == self.movers.dynamic[i]])
         self._update_dynamic()
 
     def set_scenario(self, i: int, scenario: Scenario) -> None:
-        """Replace world i's scenario (e.g. a new random layout per episode)."""
+        """Replace world i's scenario (e.g. a new random layout per episode); reset it after."""
         self.scenarios[i] = scenario
         self._build()
 
@@ -113,33 +127,52 @@ class FastWorld:
         self.scenarios = list(scenarios)
         self._build()
 
+    def _half_footprint(self) -> tuple[float, float]:
+        return self.robot.footprint_length / 2, self.robot.footprint_width / 2
+
     def _update_dynamic(self) -> None:
-        """Dynamic obstacles at the current time: workers as circles, carts as boxes."""
-        if not self._has_dynamic:
+        """The movers now: workers as circles (N, M, 3), carts as boxes (N, M, 5), far away
+        where a world has fewer."""
+        m = self.movers
+        if m is None:
             self._dyn_circ = np.tile([_FAR, _FAR, 0.0], (self.n, 1, 1))
             self._dyn_box = np.tile([_FAR, _FAR, 0.0, 0.0, 0.0], (self.n, 1, 1))
-            self._dyn_names: list[tuple[list[str], list[str]]] = [([], [])] * self.n
             return
-        circ, box, names = [], [], []
-        for i, s in enumerate(self.scenarios):
-            c, b, nc, nb = [], [], [], []
-            for d in s.dynamic:
-                x, y, h = d.pose_at(float(self.time[i]))
-                if d.type == "worker":
-                    c.append([x, y, d.radius])
-                    nc.append(d.name)
-                else:
-                    b.append([x, y, d.size[0] / 2, d.size[1] / 2, h])
-                    nb.append(d.name)
-            circ.append(c)
-            box.append(b)
-            names.append((nc, nb))
-        self._dyn_circ = _pad(circ, 3, [_FAR, _FAR, 0.0])
-        self._dyn_box = _pad(box, 5, [_FAR, _FAR, 0.0, 0.0, 0.0])
-        self._dyn_names = names
+        circ = np.concatenate([m.pos, m.radius[..., None]], axis=-1)
+        box = np.concatenate([m.pos, m.half, m.heading[..., None]], axis=-1)
+        self._dyn_circ = np.where((m.valid & m.worker)[..., None], circ, [_FAR, _FAR, 0.0])
+        self._dyn_box = np.where((m.valid & ~m.worker)[..., None], box, [_FAR, _FAR, 0.0, 0.0, 0.0])
+
+    def movers_state(self, k: int = 4) -> np.ndarray:
+        """The k nearest movers of each robot, (N, k, 5): position and velocity relative to the
+        robot in its body frame, R(-th) (p_m - p), R(-th) (v_m - v), and 1 where a mover is
+        (0 rows pad). What a driver needs to avoid them: privileged (no sensor gives it),
+        for a critic that trains with it."""
+        out = np.zeros((self.n, k, 5))
+        m = self.movers
+        if m is None:
+            return out
+        c, s = np.cos(self.pose[:, 2])[:, None], np.sin(self.pose[:, 2])[:, None]
+        v_w = np.stack([self.twist[:, 0] * c[:, 0] - self.twist[:, 1] * s[:, 0],
+                        self.twist[:, 0] * s[:, 0] + self.twist[:, 1] * c[:, 0]], axis=-1)
+        d = m.pos - self.pose[:, None, :2]
+        dv = m.vel - v_w[:, None, :]
+        dist = np.where(m.valid, np.hypot(d[..., 0], d[..., 1]), np.inf)
+        order = np.argsort(dist, axis=1, kind="stable")[:, :k]
+        take = lambda a: np.take_along_axis(a, order[..., None], axis=1)  # noqa: E731
+        d, dv, present = take(d), take(dv), np.take_along_axis(m.valid, order, axis=1)
+        rel = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1],
+                        c * dv[..., 0] + s * dv[..., 1], -s * dv[..., 0] + c * dv[..., 1]], axis=-1)
+        j = order.shape[1]
+        out[:, :j, :4] = np.where(present[..., None], rel, 0.0)
+        out[:, :j, 4] = present
+        return out
 
     def dynamic_poses(self, i: int = 0) -> list[tuple[str, float, float, float]]:
-        return [(d.name, *d.pose_at(float(self.time[i]))) for d in self.scenarios[i].dynamic]
+        """(name, x [m], y [m], heading [rad]) of world i's movers now."""
+        if self.movers is None:
+            return []
+        return [(name, *map(float, p)) for name, p in zip(self.movers.names[i], self.movers.poses(i))]
 
     # ---- episodes ------------------------------------------------------------------
     def reset(self, idx: np.ndarray | list[int], starts: np.ndarray) -> None:
@@ -150,7 +183,9 @@ class FastWorld:
             arr[idx] = 0.0
         self.time[idx] = 0.0
         self.collided[idx] = False
-        if self._has_dynamic:
+        self.struck[idx] = False
+        if self.movers is not None:
+            self.movers.reset(idx)
             self._update_dynamic()
 
     # ---- stepping ------------------------------------------------------------------
@@ -168,6 +203,7 @@ class FastWorld:
         speed_cmd = np.clip(speed_cmd, -self.robot.wheel_speed_max, self.robot.wheel_speed_max)
         h = dt / self.substeps
         v0 = self.twist.copy()
+        seen = self._seen = self.pose.copy()  # what the movers see this step
         drag = np.zeros_like(self.drag)
         for _ in range(self.substeps):
             ds = self.robot.steer_rate * h
@@ -188,9 +224,13 @@ class FastWorld:
         self.accel = np.stack([dvx - w * self.twist[:, 1], dvy + w * self.twist[:, 0]], axis=1)
         self.drag = drag  # averaged over the substeps: a wheel re-steering while it rolls scrubs mid-step
         self.time += dt
-        if self._has_dynamic:
+        if self.movers is not None:
+            self.movers.step(dt, seen[:, None, :])
             self._update_dynamic()
         self.collided = self.collisions()
+        self.struck[:] = False
+        for i in np.flatnonzero(self.collided):
+            self.struck[i] = self._struck(i)
 
     # ---- sensing -------------------------------------------------------------------
     def _world_beams(self) -> tuple[np.ndarray, np.ndarray]:
@@ -226,34 +266,53 @@ class FastWorld:
 
     def collisions(self) -> np.ndarray:
         """(N,) True where the footprint overlaps a box or a circle."""
-        a, b = self.robot.footprint_length / 2, self.robot.footprint_width / 2
+        a, b = self._half_footprint()
         boxes = np.concatenate([self._boxes, self._dyn_box], axis=1)
-        hit = _rect_boxes(self.pose, a, b, boxes).any(axis=1)
+        hit = geo.rects_overlap(geo.robot_boxes(self.pose, a, b)[:, None], boxes).any(axis=1)
         circ = np.concatenate([self._circ, self._dyn_circ], axis=1)
-        return hit | _rect_circles(self.pose, a, b, circ).any(axis=1)
+        return hit | geo.rect_circles_overlap(self.pose, a, b, circ).any(axis=1)
+
+    def _touching(self, i: int) -> tuple[str, int | None] | None:
+        """(name, mover index or None) of an obstacle robot i touches, or None."""
+        a, b = self._half_footprint()
+        p = self.pose[i : i + 1]
+        nb = len(self._box_names[i])
+        hb = geo.rects_overlap(geo.robot_boxes(p, a, b)[:, None], self._boxes[i : i + 1, :nb])[0]
+        if hb.any():
+            return self._box_names[i][int(np.argmax(hb))], None
+        nc = len(self._circ_names[i])
+        hc = geo.rect_circles_overlap(p, a, b, self._circ[i : i + 1, :nc])[0]
+        if hc.any():
+            return self._circ_names[i][int(np.argmax(hc))], None
+        if self.movers is not None:
+            hm = geo.rect_circles_overlap(p, a, b, self._dyn_circ[i : i + 1])[0] | \
+                geo.rects_overlap(geo.robot_boxes(p, a, b)[:, None], self._dyn_box[i : i + 1])[0]
+            if hm.any():
+                j = int(np.argmax(hm))
+                return self.movers.names[i][j], j
+        return None
 
     def collision_name(self, i: int) -> str | None:
         """Name of an obstacle robot i touches, or None."""
-        a, b = self.robot.footprint_length / 2, self.robot.footprint_width / 2
-        p = self.pose[i : i + 1]
-        nb = len(self._box_names[i])
-        hb = _rect_boxes(p, a, b, self._boxes[i : i + 1, :nb])[0]
-        if hb.any():
-            return self._box_names[i][int(np.argmax(hb))]
-        nc = len(self._circ_names[i])
-        hc = _rect_circles(p, a, b, self._circ[i : i + 1, :nc])[0]
-        if hc.any():
-            return self._circ_names[i][int(np.argmax(hc))]
-        dyn_c, dyn_b = self._dyn_names[i]
-        if dyn_c:
-            hc = _rect_circles(p, a, b, self._dyn_circ[i : i + 1, : len(dyn_c)])[0]
-            if hc.any():
-                return dyn_c[int(np.argmax(hc))]
-        if dyn_b:
-            hb = _rect_boxes(p, a, b, self._dyn_box[i : i + 1, : len(dyn_b)])[0]
-            if hb.any():
-                return dyn_b[int(np.argmax(hb))]
-        return None
+        hit = self._touching(i)
+        return hit[0] if hit else None
+
+    def _struck(self, i: int) -> bool:
+        """Whether robot i's collision was a mover closing on it (a static one: never).
+
+        Judged where both were at the start of the step: a whole step's overlap (a cart at
+        3 m/s goes 0.3 m) no longer says from which side it came."""
+        hit = self._touching(i)
+        if hit is None or hit[1] is None:
+            return False
+        j = hit[1]
+        kind, shape = self.movers.shape(i, j)
+        shape[:2] = self.movers.prev[i, j]
+        yaw = self._seen[i, 2]
+        vx, vy, wz = self.twist[i]
+        c, s = math.cos(yaw), math.sin(yaw)
+        return struck(self._seen[i], (vx * c - vy * s, vx * s + vy * c, wz), self._half_footprint(), kind, shape,
+                      self.movers.vel[i, j])
 
     def state(self, i: int = 0) -> RobotState:
         x, y, yaw = self.pose[i]
@@ -261,7 +320,7 @@ class FastWorld:
         return RobotState(float(x), float(y), float(yaw), float(vx), float(vy), float(wz),
                           float(self.accel[i, 0]), float(self.accel[i, 1]), self.steer[i].copy(),
                           self.speed[i].copy(), self.drag[i].copy(),
-                          self.collision_name(i) if self.collided[i] else None)
+                          self.collision_name(i) if self.collided[i] else None, bool(self.struck[i]))
 
 
 def _cross(ax, ay, bx, by):
@@ -308,34 +367,6 @@ def _ray_circles(o: np.ndarray, d: np.ndarray, circ: np.ndarray, rmax: float) ->
         t = p - np.sqrt(disc)
     ok = (disc >= 0) & (t > 0) & (r > 0)
     return np.where(ok, t, rmax).min(axis=2)
-
-
-def _rect_boxes(pose: np.ndarray, a: float, b: float, boxes: np.ndarray) -> np.ndarray:
-    """Separating-axis overlap of the robot rectangle with boxes (N, K, 5) -> (N, K)."""
-    th = pose[:, 2][:, None]
-    r1 = np.stack([np.cos(th), np.sin(th)], axis=-1)  # robot x axis (N, 1, 2)
-    r2 = np.stack([-np.sin(th), np.cos(th)], axis=-1)
-    phi = boxes[..., 4]
-    b1 = np.stack([np.cos(phi), np.sin(phi)], axis=-1)  # (N, K, 2)
-    b2 = np.stack([-np.sin(phi), np.cos(phi)], axis=-1)
-    hx, hy = boxes[..., 2], boxes[..., 3]
-    dist = boxes[..., :2] - pose[:, None, :2]
-    sep = np.zeros(boxes.shape[:2], dtype=bool)
-    for u in (np.broadcast_to(r1, b1.shape), np.broadcast_to(r2, b1.shape), b1, b2):
-        dot = lambda v: np.abs(np.sum(u * v, axis=-1))  # noqa: E731
-        proj_robot = a * dot(np.broadcast_to(r1, b1.shape)) + b * dot(np.broadcast_to(r2, b1.shape))
-        proj_box = hx * dot(b1) + hy * dot(b2)
-        sep |= dot(dist) > proj_robot + proj_box
-    return ~sep & (hx > 0)
-
-
-def _rect_circles(pose: np.ndarray, a: float, b: float, circ: np.ndarray) -> np.ndarray:
-    """Overlap of the robot rectangle with circles (N, K, 3) -> (N, K)."""
-    c, s = np.cos(pose[:, 2])[:, None], np.sin(pose[:, 2])[:, None]
-    dx, dy = circ[..., 0] - pose[:, 0:1], circ[..., 1] - pose[:, 1:2]
-    lx, ly = c * dx + s * dy, -s * dx + c * dy
-    gap = np.hypot(np.maximum(np.abs(lx) - a, 0), np.maximum(np.abs(ly) - b, 0))
-    return (gap < circ[..., 2]) & (circ[..., 2] > 0)
 
 
 class FastSingle:

@@ -12,9 +12,14 @@ A scenario is a YAML file (see ``scenarios/S1.yaml``)::
     dynamic:                                    # kinematic bodies looping over waypoints
       - {type: worker, radius: 0.3, waypoints: [[x, y], ...], speed: 0.8}   # cylinder
       - {type: cart, size: [1.2, 0.8], waypoints: [[x, y], ...], speed: 0.5} # box
+    movers: reactive                            # or blind, or {mode: reactive, worker: {...}, cart: {...}}
     tasks:                                      # start pose [x, y, yaw(rad)], goal [x, y]
       - {start: [x, y, yaw], goal: [x, y]}
     map: S1_map.yaml                            # optional ROS map_server map (YAML + PGM)
+
+``movers`` says how workers and carts move (:mod:`services.sim.movers`): ``reactive``
+(default) workers keep their distance from the robot and carts stop for it; ``blind``
+ones follow their loops whatever stands in the way (a stress setting).
 
 Every geometric primitive becomes, for ray casting and collision checks, a set of
 segments (box and wall outlines) or circles; :meth:`Scenario.geometry` returns them.
@@ -23,7 +28,7 @@ segments (box and wall outlines) or circles; :meth:`Scenario.geometry` returns t
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +37,8 @@ import yaml
 
 from services.common.recipe import read_yaml
 from services.common.robot import ConfigError
+from services.sim.movers import MODES as MOVER_MODES
+from services.sim.movers import MoverSettings
 
 SCENARIO_DIR = Path(__file__).with_name("scenarios")
 MAX_SIDE = 500.0  # [m] longest floor side accepted: far above S1-S3 (<= 30 m) and any one factory hall;
@@ -125,6 +132,11 @@ class Scenario:
     description: str = ""
     map: str | None = None
     source: str = "<memory>"
+    movers: MoverSettings = field(default_factory=MoverSettings)
+
+    def with_movers(self, mode: str) -> "Scenario":
+        """This scenario with its movers ``reactive`` or ``blind`` (their parameters kept)."""
+        return replace(self, movers=replace(self.movers, mode=mode))
 
     # ---- geometry ------------------------------------------------------------------
     def boxes(self, with_boundary: bool = True) -> list[Box]:
@@ -173,6 +185,7 @@ class Scenario:
             "bounds": list(self.bounds),
             "static": [prim(o) for o in self.static],
             "dynamic": [asdict(d) for d in self.dynamic],
+            **({"movers": self.movers.to_dict()} if self.movers != MoverSettings() else {}),
             "tasks": [{"start": list(t.start), "goal": list(t.goal)} for t in self.tasks],
             **({"map": self.map} if self.map else {}),
         }
@@ -281,13 +294,32 @@ def parse_scenario(raw: Any, source: str = "<dict>") -> Scenario:
     mp = raw.get("map")
     if mp is not None and not isinstance(mp, str):
         raise r.fail("scenario.map", "must be a file name")
+    try:
+        movers = MoverSettings.parse(raw.get("movers"))
+    except ValueError as e:
+        raise r.fail("scenario", str(e)) from None
     return Scenario(str(raw.get("name", Path(source).stem)), bounds, static, dynamic, tasks,
-                    str(raw.get("description", "")), mp, source)
+                    str(raw.get("description", "")), mp, source, movers)
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
-    """Load a shipped scenario by name (S1, S2, S3) or any scenario YAML file."""
-    p = Path(name_or_path)
-    if str(name_or_path) in SHIPPED:
-        p = SCENARIO_DIR / f"{name_or_path}.yaml"
-    return parse_scenario(read_yaml(p, f"scenario not found (shipped: {', '.join(SHIPPED)}, or a YAML path)"), str(p))
+    """Load a shipped scenario by name (S1, S2, S3) or any scenario YAML file; a suffix
+    ``:blind`` or ``:reactive`` sets its movers (and names it so: ``S3:blind``)."""
+    ref, mode = str(name_or_path), None
+    base, sep, tail = ref.rpartition(":")
+    if sep and tail in MOVER_MODES:
+        ref, mode = base, tail
+    p = Path(ref)
+    if ref in SHIPPED:
+        p = SCENARIO_DIR / f"{ref}.yaml"
+    scn = parse_scenario(read_yaml(p, f"scenario not found (shipped: {', '.join(SHIPPED)}, or a YAML path)"), str(p))
+    if mode is not None:
+        scn = scn.with_movers(mode)
+        scn.name = f"{scn.name}:{mode}"
+    return scn
+
+
+def base_name(ref: str) -> str:
+    """``S3`` of ``S3:blind``: the scenario a reference names, without its movers' mode."""
+    base, sep, tail = str(ref).rpartition(":")
+    return base if sep and tail in MOVER_MODES else str(ref)

@@ -390,7 +390,7 @@ class SimNode:
             (key(rid, "wheel_state"), WheelState(stamp, state.steer, state.speed)),
         ]
         if state.collision is not None and state.collision != slot.touching:
-            out.append((key(rid, "collision"), Collision(stamp, state.collision)))
+            out.append((key(rid, "collision"), Collision(stamp, state.collision, state.struck)))
             self.counters.add("collisions")
             log.warning("robot %s: collision with %s", rid, state.collision)
         slot.touching = state.collision

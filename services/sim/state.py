@@ -23,6 +23,7 @@ class RobotState:
     speed: np.ndarray = field(default_factory=lambda: np.zeros(4))  # [m/s] measured rim speeds
     drag: np.ndarray = field(default_factory=lambda: np.zeros(4))  # [m/s] kinematics.drag per wheel
     collision: str | None = None  # name of the obstacle touched this step, if any
+    struck: bool = False  # ... and it was the other body's doing (services.sim.movers.struck)
 
     @property
     def pose(self) -> np.ndarray:

@@ -6,8 +6,9 @@ several worlds coexist in one process. Contents of the physics client:
 - a floor plane (``floor``), static boxes and walls (``scenario.boxes()``, boundary
   walls included) and cylinders, each a mass-0 multibody with a name;
 - dynamic obstacles (workers: cylinders 1.7 m high; carts: boxes 1.0 m high) moved
-  kinematically every physics substep with ``resetBasePositionAndOrientation`` along
-  :meth:`Dynamic.pose_at`;
+  kinematically every physics substep with ``resetBasePositionAndOrientation``: blind
+  ones along :meth:`Dynamic.pose_at`, reactive ones (:mod:`services.sim.movers`) stepped
+  once per control step with the robots' poses in view and placed in between;
 - the robot (or ``robots`` of them, one body each, chassis colliding with each other)
   from :func:`services.sim.urdf.robot_urdf`. Its wheels (sphere contacts)
   touch only the floor; obstacles touch the chassis, whose footprint holds the wheels
@@ -34,7 +35,8 @@ which is what a chassis-mounted accelerometer reads without gravity (differencin
 world velocities and then rotating includes the rotating-frame term w x v_b that
 d v_b / dt alone would miss); measured steering angles and rim speeds
 s_i = r_w q_dot_i; drag = :func:`kinematics.drag` of the *measured* wheels; the first
-non-floor body touching the robot during the step.
+non-floor body touching the robot during the step, and whether that was the other
+body's doing (:func:`services.sim.movers.struck`, judged at the substep of contact).
 
 LiDAR: the beams of :func:`lidar.beams_body` are cast from 0.3 m above the floor in
 one ``rayTestBatch`` in a second, sensor-only client that holds the obstacles (and,
@@ -73,6 +75,7 @@ import pybullet as p
 from services.common import kinematics
 from services.common.robot import WHEELS, RobotConfig
 from services.sim.lidar import LidarConfig, beams_body
+from services.sim.movers import Movers, struck
 from services.sim.scenario import Box, Cylinder, Dynamic, Scenario
 from services.sim.state import RobotState
 from services.sim.urdf import STEER_TORQUE, chassis_height, urdf_file, wheel_torque
@@ -165,6 +168,11 @@ class PybulletWorld:
                 self._add_obstacle(shape, name)
             self._loops = [_Loop(d) for d in scenario.dynamic]
             self._movers = [self._add_obstacle(shape, name) for shape, name in _dynamic_shapes(scenario)]
+            self._field = None  # blind movers: the loops, exactly at each substep's time
+            if scenario.dynamic and scenario.movers.mode == "reactive":
+                self._field = Movers([scenario.dynamic], [scenario.movers],
+                                     (robot.footprint_length / 2, robot.footprint_width / 2),
+                                     scenario.segments()[None], scenario.circles()[None])
             for b in self.bodies:
                 self._add_robot(b)
         except BaseException:
@@ -248,16 +256,22 @@ class PybulletWorld:
             b.sensor_body = p.createMultiBody(0.0, mesh, -1, [0.0, 0.0, -10.0], physicsClientId=s)
 
     # ---- dynamic obstacles --------------------------------------------------------
-    def _place_movers(self, t: float, client: int, which: int) -> None:
-        """Move every dynamic obstacle to its loop pose at time t [s] (which: 0 physics, 1 sensor)."""
-        for loop, ids in zip(self._loops, self._movers):
-            x, y, yaw = loop.pose(t)
+    def _place_movers(self, t: float, client: int, which: int, f: float = 1.0) -> None:
+        """Move every dynamic obstacle to its pose at time t [s] (blind), or a fraction f of
+        the last control step on (reactive); which: 0 physics, 1 sensor."""
+        poses = self._mover_poses(t, f)
+        for (x, y, yaw), loop, ids in zip(poses, self._loops, self._movers):
             quat = [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
             p.resetBasePositionAndOrientation(ids[which], [x, y, loop.z], quat, physicsClientId=client)
 
+    def _mover_poses(self, t: float, f: float = 1.0) -> list[tuple[float, float, float]]:
+        if self._field is None:
+            return [loop.pose(t) for loop in self._loops]
+        return [tuple(map(float, q)) for q in self._field.pose_between(0, f)]
+
     def dynamic_poses(self) -> list[tuple[str, float, float, float]]:
         """(name, x [m], y [m], yaw [rad]) of every dynamic obstacle now."""
-        return [(self.names[ids[0]], *loop.pose(self.time)) for loop, ids in zip(self._loops, self._movers)]
+        return [(self.names[ids[0]], *q) for q, ids in zip(self._mover_poses(self.time), self._movers)]
 
     # ---- episode ------------------------------------------------------------------
     def reset(self, start: tuple[float, float, float]) -> RobotState:
@@ -287,9 +301,11 @@ class PybulletWorld:
             b.v_world = np.zeros(2)
         self.time, self._ticks = 0.0, 0
         self._sensor_time = -1.0
+        if self._field is not None:
+            self._field.reset([0])
         self._place_movers(0.0, c, 0)
         for b in self.bodies:
-            b.state = self._read_state(b, 0.0, np.zeros(2), None)
+            b.state = self._read_state(b, 0.0, np.zeros(2), None, False)
         return self.states
 
     def step(self, steer: np.ndarray, speed: np.ndarray, dt: float = 0.1) -> RobotState:
@@ -310,22 +326,26 @@ class PybulletWorld:
         max_delta = self.robot.steer_rate * h  # [rad] per substep
         v_before = [b.v_world.copy() for b in self.bodies]
         collision: list[str | None] = [None] * len(self.bodies)
+        hit_by = [False] * len(self.bodies)
+        if self._field is not None:  # the movers see the robots where they are now
+            self._field.step(n * h, np.array([[b.pose for b in self.bodies]]))
         for b, (_, speed_cmd) in zip(self.bodies, cmds):
             self._command_wheels(b, speed_cmd)
-        for _ in range(n):
+        for k in range(n):
             for b, (steer_cmd, _) in zip(self.bodies, cmds):
                 delta = np.clip(steer_cmd - b.target, -max_delta, max_delta)
                 b.target = b.target + delta
                 self._command_steering(b, b.target, delta / h)
             self._ticks += 1
             self.time = self._ticks / self.physics_hz
-            self._place_movers(self.time, self.client, 0)
+            self._place_movers(self.time, self.client, 0, (k + 1) / n)
             p.stepSimulation(physicsClientId=self.client)
             for i, b in enumerate(self.bodies):
                 if collision[i] is None:
                     collision[i] = self._contact_name(b)
-        for b, v0, hit in zip(self.bodies, v_before, collision):
-            b.state = self._read_state(b, n * h, v0, hit)
+                    hit_by[i] = collision[i] is not None and self._struck(b, collision[i], (k + 1) / n)
+        for b, v0, hit, by in zip(self.bodies, v_before, collision, hit_by):
+            b.state = self._read_state(b, n * h, v0, hit, by)
         return self.states
 
     def _single(self, what: str) -> None:
@@ -372,7 +392,39 @@ class PybulletWorld:
                 return self.names.get(cp[2], f"body_{cp[2]}")
         return None
 
-    def _read_state(self, b: _Body, dt: float, v_before: np.ndarray, collision: str | None) -> RobotState:
+    def _struck(self, b: _Body, name: str, f: float) -> bool:
+        """Whether robot ``b`` touching ``name`` (at a fraction f of this step) was that body's
+        doing: a mover or another robot closing on it (static obstacles never are)."""
+        c = self.client
+        pos, quat = p.getBasePositionAndOrientation(b.body, physicsClientId=c)
+        lin, ang = p.getBaseVelocity(b.body, physicsClientId=c)
+        pose = np.array([pos[0], pos[1], _yaw(quat)])
+        foot = (self.robot.footprint_length / 2, self.robot.footprint_width / 2)
+        names = [self.names[ids[0]] for ids in self._movers]
+        if name in names:
+            j = names.index(name)
+            x, y, yaw = self._mover_poses(self.time, f)[j]
+            d = self.scenario.dynamic[j]
+            if d.type == "worker":
+                kind, shape = "circle", np.array([x, y, d.radius])
+            else:
+                kind, shape = "box", np.array([x, y, d.size[0] / 2, d.size[1] / 2, yaw])
+            if self._field is not None:
+                vel = self._field.vel[0, j]
+            else:  # blind: the loop's velocity over the last physics substep
+                dt = 1.0 / self.physics_hz
+                vel = (np.array([x, y]) - self._loops[j].pose(self.time - dt)[:2]) / dt
+            return struck(pose, (lin[0], lin[1], ang[2]), foot, kind, shape, vel)
+        other = next((o for o in self.bodies if self.names[o.body] == name), None)
+        if other is None:
+            return False
+        opos, oquat = p.getBasePositionAndOrientation(other.body, physicsClientId=c)
+        olin, _ = p.getBaseVelocity(other.body, physicsClientId=c)
+        shape = np.array([opos[0], opos[1], foot[0], foot[1], _yaw(oquat)])
+        return struck(pose, (lin[0], lin[1], ang[2]), foot, "box", shape, np.array(olin[:2]))
+
+    def _read_state(self, b: _Body, dt: float, v_before: np.ndarray, collision: str | None,
+                    hit_by: bool) -> RobotState:
         c = self.client
         pos, quat = p.getBasePositionAndOrientation(b.body, physicsClientId=c)
         lin, ang = p.getBaseVelocity(b.body, physicsClientId=c)
@@ -387,7 +439,7 @@ class PybulletWorld:
         b.v_world = v_w
         b.pose = (pos[0], pos[1], yaw)
         return RobotState(pos[0], pos[1], yaw, vx, vy, ang[2], ax, ay, steer, speed,
-                          kinematics.drag(self.robot, steer, speed), collision)
+                          kinematics.drag(self.robot, steer, speed), collision, hit_by)
 
     # ---- sensors ------------------------------------------------------------------
     @property

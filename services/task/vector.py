@@ -17,6 +17,11 @@ R_progress is the distance left along the path,
     d_route = |p - carrot| + (L - s_carrot)        (= |p - goal| once the carrot is the goal)
 
 so the reward pays progress along the route; success is the final goal within 0.2 m.
+
+``info["struck"]`` marks collisions that were a mover's doing; ``info["movers"]`` (N, 4, 5)
+holds the nearest movers' relative positions and velocities in the body frame (privileged:
+:meth:`services.sim.fast.FastWorld.movers_state`), and :meth:`FastVecNav.movers` the same
+for the observation returned (a critic may train with it; no actor may act on it).
 """
 
 from __future__ import annotations
@@ -54,6 +59,7 @@ class PoolConfig:
     difficulty: float = 1.0
     structure: float = 0.0  # share of floors with an industrial structure (rows, doors, pillar grid)
     extra: dict = field(default_factory=dict)
+    movers: str = "reactive"  # the layouts' workers and carts: reactive or blind (services.sim.movers)
 
 
 def layout_pool(robot: RobotConfig, cfg: PoolConfig, progress: bool = False) -> list[Scenario]:
@@ -64,7 +70,7 @@ def layout_pool(robot: RobotConfig, cfg: PoolConfig, progress: bool = False) -> 
 
         it = tqdm(it, desc="random layouts", leave=False)
     return [random_layout(rng, robot, n_tasks=cfg.tasks_per_layout, dist_range=cfg.dist_range,
-                          difficulty=cfg.difficulty, structure=cfg.structure) for _ in it]
+                          difficulty=cfg.difficulty, structure=cfg.structure).with_movers(cfg.movers) for _ in it]
 
 
 class FastVecNav(VectorEnv):
@@ -193,6 +199,10 @@ class FastVecNav(VectorEnv):
         self._reset_idx(np.arange(self.n))
         return self.observe()[0], {}
 
+    def movers(self) -> np.ndarray:
+        """(N, 4, 5) the nearest movers relative to each robot now (privileged, see the module)."""
+        return self.world.movers_state()
+
     def step(self, action: np.ndarray):
         """-> obs (N, obs_dim), reward (N,), terminated (N,), truncated (N,), info (dict of (N, ...) arrays).
 
@@ -215,7 +225,7 @@ class FastVecNav(VectorEnv):
         info = {**terms, "is_success": success, "collision": collision,
                 "drag": np.sqrt(np.sum(self.world.drag**2, axis=1)), "mode": self.mapper.last_mode.copy(),
                 "twist": self.world.twist.copy(), "accel": self.world.accel.copy(), "final_obs": obs.copy(),
-                "route": route}
+                "route": route, "struck": self.world.struck.copy(), "movers": self.world.movers_state()}
         done = terminated | truncated
         info["_final_obs"] = done
         if done.any():

@@ -193,11 +193,13 @@ class ModeMsg(Message):
 
 @dataclass(frozen=True)
 class Collision(Message):
-    """The robot touched something (``other``: an obstacle name, ``wall``, a robot id)."""
+    """The robot touched something (``other``: an obstacle name, ``wall``, a robot id);
+    ``struck``: it was the other body's doing (services.sim.movers.struck)."""
 
     TYPE: ClassVar[str] = "collision"
     stamp: float = _stamp()
     other: str
+    struck: bool = False
 
     def _validate(self) -> None:
         if not self.other:
