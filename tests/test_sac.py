@@ -47,8 +47,8 @@ def test_critic_target_by_hand():
     q1, q2, q1t, q2t = ConstQ(3.0), ConstQ(5.0), ConstQ(2.0), ConstQ(4.0)
     obs = torch.zeros(2, 2)
     act = torch.zeros(2, 1)
-    loss, q_mean = critic_loss(q1, q2, q1t, q2t, FixedActor(-1.0), torch.tensor(0.5), 0.9, obs, act,
-                               torch.ones(2), obs, torch.tensor([0.0, 1.0]))
+    loss, q_mean = critic_loss(q1, q2, q1t, q2t, FixedActor(-1.0), torch.tensor(0.5), obs, act,
+                               torch.ones(2), obs, torch.tensor([0.0, 1.0]), torch.full((2,), 0.9))
     y = torch.tensor([3.25, 1.0])  # the second transition is terminal: y = r
     expected = ((3.0 - y) ** 2).mean() + ((5.0 - y) ** 2).mean()
     assert loss.item() == pytest.approx(float(expected))

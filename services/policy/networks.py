@@ -21,7 +21,11 @@ mode cannot drive,
 so SAC's sampling, squashing and losses above stay as they are around m(s).
 
 Critic: Q(s, a): (s, a) -> 512 -> 512 (ReLU) -> 1; SAC uses two (twin) and their
-targets.
+targets. Width and depth may differ from the actor's, and DroQ's regularisation (Hiraoka
+et al. 2022, "Dropout Q-functions for doubly efficient reinforcement learning") puts
+dropout and layer normalisation in every hidden layer, Linear -> Dropout(p) -> LayerNorm
+-> ReLU, which keeps twin critics stable at update-to-data ratios up to 20. Critics are
+never deployed.
 """
 
 from __future__ import annotations
@@ -42,10 +46,17 @@ SIGMA_MIN = 1e-4
 LOG2 = math.log(2.0)
 
 
-def mlp(inp: int, hidden: int, layers: int = 2) -> nn.Sequential:
+def mlp(inp: int, hidden: int, layers: int = 2, layernorm: bool = False, dropout: float = 0.0) -> nn.Sequential:
+    """``layers`` hidden layers of ``hidden`` units: Linear [-> Dropout(dropout) if dropout > 0]
+    [-> LayerNorm if layernorm] -> ReLU (DroQ's order)."""
     mods: list[nn.Module] = []
     for i in range(layers):
-        mods += [nn.Linear(inp if i == 0 else hidden, hidden), nn.ReLU()]
+        mods.append(nn.Linear(inp if i == 0 else hidden, hidden))
+        if dropout > 0:
+            mods.append(nn.Dropout(dropout))
+        if layernorm:
+            mods.append(nn.LayerNorm(hidden))
+        mods.append(nn.ReLU())
     return nn.Sequential(*mods)
 
 
@@ -114,9 +125,13 @@ def squash(u: torch.Tensor, mu: torch.Tensor, std: torch.Tensor) -> tuple[torch.
 
 
 class Critic(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512):
+    """Q(s, a) -> (B,): ``layers`` hidden layers of ``hidden`` units, each with DroQ's dropout
+    and LayerNorm when asked (none by default: the method's critic)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512, layers: int = 2, layernorm: bool = False,
+                 dropout: float = 0.0):
         super().__init__()
-        self.body = mlp(obs_dim + act_dim, hidden)
+        self.body = mlp(obs_dim + act_dim, hidden, layers, layernorm, dropout)
         self.out = nn.Linear(hidden, 1)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:

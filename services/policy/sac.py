@@ -1,12 +1,20 @@
 """Soft Actor-Critic (Haarnoja et al. 2018, with automatic entropy tuning), as the method uses it.
 
-For a batch (s, a, r, s', done) and temperature alpha = exp(log_alpha):
+For a batch (s, a, R, s', done, discount) and temperature alpha = exp(log_alpha):
 
-    y      = r + gamma (1 - done) [ min_j Q'_j(s', a') - alpha log pi(a'|s') ],  a' ~ pi(.|s')
+    y      = R + discount (1 - done) [ min_j Q'_j(s', a') - alpha log pi(a'|s') ],  a' ~ pi(.|s')
     L_Q    = sum_j mean (Q_j(s, a) - y)^2
     L_pi   = mean [ alpha log pi(a~|s) - min_j Q_j(s, a~) ],                 a~ ~ pi(.|s)
     L_alpha = mean [ -log_alpha (log pi(a~|s) + H_target) ],  H_target = -dim(A)
     Q'_j  <- tau Q_j + (1 - tau) Q'_j
+
+A transition is one step (R = r, discount = gamma: the method's) or, with ``n_step`` > 1,
+an n-step return from :class:`NStep`: R = sum_{k<m} gamma^k r_{t+k}, s' = s_{t+m},
+discount = gamma^m, with m = n or fewer where the episode ended first.
+
+The critics may be wider, deeper or DroQ-regularised (Hiraoka et al. 2022: dropout and
+LayerNorm in every hidden layer, :class:`services.policy.networks.Critic`) for high
+update-to-data ratios; the actor is the deployed network and stays as it is.
 
 Optionally (fine-tuning a cloned actor, ``SAC.prior``) the actor loss also keeps the
 deterministic action near a frozen prior actor's, scaled by the critic's magnitude as
@@ -22,6 +30,7 @@ from __future__ import annotations
 import copy
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -31,7 +40,7 @@ from services.policy.networks import Actor, Critic
 
 @dataclass
 class SACConfig:
-    hidden: int = 512  # units in each of the 2 hidden layers
+    hidden: int = 512  # units in each of the actor's 2 hidden layers (and the critics', unless critic_hidden)
     gamma: float = 0.99  # discount
     tau: float = 0.005  # target smoothing coefficient
     lr_actor: float = 3e-4  # actor learning rate
@@ -42,29 +51,90 @@ class SACConfig:
     init_alpha: float = 0.2  # initial entropy temperature
     autotune: bool = True  # automatic entropy tuning
     modes: int = 0  # the actor's motion-mode head (networks.Actor): 4, or 0 for the method's plain actor
+    n_step: int = 1  # rewards summed before the target bootstraps (NStep); 1: the method's one-step target
+    critic_hidden: int | None = None  # units in each critic hidden layer (None: hidden, the actor's)
+    critic_layers: int = 2  # hidden layers of each critic
+    critic_layernorm: bool = False  # LayerNorm in each critic hidden layer (DroQ)
+    critic_dropout: float = 0.0  # dropout probability in each critic hidden layer (DroQ: 0.01; 0 = none)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-class ReplayBuffer:
-    """Ring buffer in preallocated tensors (no Python lists)."""
+class NStep:
+    """n-step transitions from N parallel envs: one window of up to n pending steps per env.
 
-    def __init__(self, obs_dim: int, act_dim: int, capacity: int):
-        self.capacity = capacity
+    The step taken at t leaves the window as
+
+        (s_t, a_t, R = sum_{k<m} gamma^k r_{t+k}, s_{t+m}, done = terminated at t+m, discount = gamma^m)
+
+    with m = n once the window holds n steps; when an episode ends (terminated or
+    truncated) every step still in its window leaves with the m it has, bootstrapping from
+    the episode's last observation: done = 1 after a termination (no bootstrap), 0 after a
+    truncation (the time limit is not the task's end). n = 1 gives the one-step transitions
+    (s, a, r, s', terminated, gamma) in env order.
+    """
+
+    def __init__(self, envs: int, obs_dim: int, act_dim: int, n: int, gamma: float):
+        if n < 1:
+            raise ValueError(f"n-step returns need n >= 1, got {n}")
+        self.n, self.gamma = n, gamma
+        self.obs = np.zeros((envs, n, obs_dim), dtype=np.float32)  # window slot 0: the oldest pending step
+        self.act = np.zeros((envs, n, act_dim), dtype=np.float32)
+        self.rew = np.zeros((envs, n))
+        self.count = np.zeros(envs, dtype=int)  # steps pending per env
+        lag = np.arange(n)[None, :] - np.arange(n)[:, None]  # [j, k]: k - j
+        self.weights = np.where(lag >= 0, gamma ** lag.clip(min=0), 0.0)  # [j, k]: gamma^(k-j) for k >= j
+
+    def step(self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, next_obs: np.ndarray, terminated: np.ndarray,
+             truncated: np.ndarray) -> tuple[np.ndarray, ...]:
+        """One vectorised step, (N, .) each (``next_obs``: the finished episode's last observation
+        where done); the transitions it completes, (obs, act, R, next_obs, done, discount), by env
+        then by time."""
+        rows = np.arange(len(rew))
+        self.obs[rows, self.count], self.act[rows, self.count], self.rew[rows, self.count] = obs, act, rew
+        self.count += 1
+        held = np.arange(self.n)[None, :] < self.count[:, None]  # [i, j]: env i holds a step in slot j
+        ended = np.asarray(terminated | truncated, dtype=bool)
+        full = self.count == self.n
+        emit = held & ended[:, None]  # an episode's end: every held step leaves
+        emit[:, 0] |= full  # a full window: its oldest step leaves
+        env, slot = np.nonzero(emit)  # by env, then by time
+        ret = np.where(held, self.rew, 0.0) @ self.weights.T  # [i, j] = sum_{j <= k < count_i} gamma^(k-j) r_k
+        m = self.count[env] - slot  # steps summed: n, or those up to the episode's end
+        out = (self.obs[env, slot], self.act[env, slot], ret[env, slot], next_obs[env],
+               np.asarray(terminated, dtype=np.float32)[env], self.gamma ** m)
+        slide = full & ~ended  # the window moves on by one step
+        self.obs[slide, :-1], self.act[slide, :-1], self.rew[slide, :-1] = \
+            self.obs[slide, 1:], self.act[slide, 1:], self.rew[slide, 1:]
+        self.count[slide] -= 1
+        self.count[ended] = 0
+        return out
+
+
+class ReplayBuffer:
+    """Ring buffer in preallocated tensors (no Python lists) of (s, a, R, s', done, discount).
+
+    ``gamma`` is a one-step transition's discount: what :meth:`add` stores when given none,
+    and what a checkpoint from before the discount column is filled with.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int, gamma: float = SACConfig.gamma):
+        self.capacity, self.gamma = capacity, gamma
         self.obs = torch.zeros((capacity, obs_dim))
         self.next_obs = torch.zeros((capacity, obs_dim))
         self.act = torch.zeros((capacity, act_dim))
         self.rew = torch.zeros(capacity)
         self.done = torch.zeros(capacity)
+        self.discount = torch.zeros(capacity)
         self.pos = 0
         self.full = False
 
     def __len__(self) -> int:
         return self.capacity if self.full else self.pos
 
-    def add(self, obs, act, rew, next_obs, done) -> None:
-        """Add a batch of transitions (N, .) (numpy or torch)."""
+    def add(self, obs, act, rew, next_obs, done, discount=None) -> None:
+        """Add a batch of transitions (N, .) (numpy or torch); ``discount`` None: gamma each."""
         n = len(rew)
         idx = (torch.arange(n) + self.pos) % self.capacity
         self.obs[idx] = torch.as_tensor(obs, dtype=torch.float32)
@@ -72,33 +142,41 @@ class ReplayBuffer:
         self.rew[idx] = torch.as_tensor(rew, dtype=torch.float32)
         self.next_obs[idx] = torch.as_tensor(next_obs, dtype=torch.float32)
         self.done[idx] = torch.as_tensor(done, dtype=torch.float32)
+        self.discount[idx] = self.gamma if discount is None else torch.as_tensor(discount, dtype=torch.float32)
         self.full = self.full or self.pos + n >= self.capacity
         self.pos = (self.pos + n) % self.capacity
 
     def sample(self, batch: int, generator: torch.Generator | None = None):
+        """(obs, act, R, next_obs, done, discount) of ``batch`` transitions drawn uniformly."""
         idx = torch.randint(0, len(self), (batch,), generator=generator)
-        return self.obs[idx], self.act[idx], self.rew[idx], self.next_obs[idx], self.done[idx]
+        return self.obs[idx], self.act[idx], self.rew[idx], self.next_obs[idx], self.done[idx], self.discount[idx]
 
     def state_dict(self) -> dict:
         n = len(self)
         return {"obs": self.obs[:n].clone(), "act": self.act[:n].clone(), "rew": self.rew[:n].clone(),
-                "next_obs": self.next_obs[:n].clone(), "done": self.done[:n].clone(), "pos": self.pos,
-                "full": self.full}
+                "next_obs": self.next_obs[:n].clone(), "done": self.done[:n].clone(),
+                "discount": self.discount[:n].clone(), "pos": self.pos, "full": self.full}
 
     def load_state_dict(self, d: dict) -> None:
+        """Restore :meth:`state_dict`'s buffer; one without a discount column held one-step transitions (gamma)."""
         n = len(d["rew"])
         for k in ("obs", "act", "rew", "next_obs", "done"):
             getattr(self, k)[:n] = d[k]
+        self.discount[:n] = d["discount"] if "discount" in d else self.gamma
         self.pos, self.full = int(d["pos"]), bool(d["full"])
 
 
 def critic_loss(q1: nn.Module, q2: nn.Module, q1_t: nn.Module, q2_t: nn.Module, actor: Actor, alpha: torch.Tensor,
-                gamma: float, obs, act, rew, next_obs, done) -> tuple[torch.Tensor, torch.Tensor]:
-    """(L_Q, mean Q estimate) - the soft Bellman target uses the twin minimum."""
+                obs, act, rew, next_obs, done, discount) -> tuple[torch.Tensor, torch.Tensor]:
+    """(L_Q, mean Q estimate) for a batch as :meth:`ReplayBuffer.sample` draws it: the soft
+    Bellman target with the twin minimum and each transition's own discount (gamma^m),
+
+        y = R + discount (1 - done) [ min_j Q'_j(s', a') - alpha log pi(a'|s') ],  a' ~ pi(.|s').
+    """
     with torch.no_grad():
         a2, logp2 = actor.sample(next_obs)
         q_next = torch.min(q1_t(next_obs, a2), q2_t(next_obs, a2)) - alpha * logp2
-        y = rew + gamma * (1.0 - done) * q_next
+        y = rew + discount * (1.0 - done) * q_next
     p1, p2 = q1(obs, act), q2(obs, act)
     return F.mse_loss(p1, y) + F.mse_loss(p2, y), p1.detach().mean()
 
@@ -143,7 +221,9 @@ class SAC:
     def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig = SACConfig()):
         self.cfg = cfg
         self.actor = Actor(obs_dim, act_dim, cfg.hidden, cfg.modes)
-        self.q1, self.q2 = Critic(obs_dim, act_dim, cfg.hidden), Critic(obs_dim, act_dim, cfg.hidden)
+        width = cfg.hidden if cfg.critic_hidden is None else cfg.critic_hidden
+        self.q1, self.q2 = (Critic(obs_dim, act_dim, width, cfg.critic_layers, cfg.critic_layernorm,
+                                   cfg.critic_dropout) for _ in range(2))
         self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
         for p in (*self.q1_t.parameters(), *self.q2_t.parameters()):
             p.requires_grad_(False)
@@ -161,9 +241,11 @@ class SAC:
         return self.log_alpha.exp().detach()
 
     def update(self, batch) -> dict[str, float]:
-        obs, act, rew, next_obs, done = batch
+        """One critic, actor and temperature step and the target update on ``batch``
+        (:meth:`ReplayBuffer.sample`'s six tensors); the step's losses and estimates."""
+        obs, act, rew, next_obs, done, discount = batch
         lq, q_mean = critic_loss(self.q1, self.q2, self.q1_t, self.q2_t, self.actor, self.alpha,
-                                 self.cfg.gamma, obs, act, rew, next_obs, done)
+                                 obs, act, rew, next_obs, done, discount)
         self.opt_critic.zero_grad(set_to_none=True)
         lq.backward()
         self.opt_critic.step()

@@ -42,7 +42,7 @@ from services.common.robot import default_robot
 from services.fuzzy.controller import ControllerSettings, target_wheels_batch
 from services.planner.follower import LOOKAHEAD
 from services.policy.networks import SIGMA_MIN, Policy, PolicyError
-from services.policy.sac import SAC, ReplayBuffer, SACConfig, critic_loss, soft_update
+from services.policy.sac import SAC, NStep, ReplayBuffer, SACConfig, critic_loss, soft_update
 from services.task.vector import FastVecNav, PoolConfig, layout_pool
 from services.task.observation import TaskConfig
 
@@ -140,10 +140,14 @@ class TrainConfig:
                    ("warmup", self.warmup in WARMUPS, f"one of {', '.join(WARMUPS)}"),
                    ("seed", 0 <= self.seed <= SEED_MAX, f"in [0, {SEED_MAX}]"),
                    ("init_std", self.init_std >= 2 * SIGMA_MIN, f">= {2 * SIGMA_MIN:g} (twice the actor's least std)"),
-                   ("sac.init_alpha", self.sac.init_alpha > 0, "> 0")]
+                   ("sac.init_alpha", self.sac.init_alpha > 0, "> 0"),
+                   ("sac.n_step", self.sac.n_step >= 1, ">= 1"),
+                   ("sac.critic_layers", self.sac.critic_layers >= 1, ">= 1"),
+                   ("sac.critic_hidden", self.sac.critic_hidden is None or self.sac.critic_hidden >= 1, ">= 1 (or null)"),
+                   ("sac.critic_dropout", 0.0 <= self.sac.critic_dropout < 1.0, "a probability in [0, 1)")]
         for name, ok, bound in checks:  # (NaN fails every bound)
             if not ok:
-                value = self.sac.init_alpha if name == "sac.init_alpha" else getattr(self, name)
+                value = values[name]
                 return f"{label(name)} must be {bound}, got {value}"
         if self.init_actor is None and (self.prior_weight or self.init_std != TrainConfig.init_std):
             return f"{label('init_std')} and {label('prior_weight')} need {label('init_actor')}"
@@ -227,7 +231,7 @@ class Trainer:
         self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac)
         if cfg.init_actor and not resume:
             self._init_actor(cfg.init_actor)
-        self.buffer = ReplayBuffer(self.env.obs_dim, self.env.act_dim, cfg.sac.buffer_size)
+        self.buffer = ReplayBuffer(self.env.obs_dim, self.env.act_dim, cfg.sac.buffer_size, cfg.sac.gamma)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.episode = 0
@@ -321,6 +325,7 @@ class Trainer:
         bar = _progress(cfg.episodes, self.episode, self.progress)
         self._apply_level()
         obs, _ = self.env.reset()
+        nstep = NStep(n, self.env.obs_dim, self.env.act_dim, cfg.sac.n_step, cfg.sac.gamma)  # this run's open windows
         steps0 = self.env_steps
         interrupted = False
 
@@ -355,7 +360,7 @@ class Trainer:
                 next_obs, rew, term, trunc, info = self.env.step(act)
                 done = term | trunc
                 real_next = np.where(done[:, None], info["final_obs"], next_obs)
-                self.buffer.add(obs, act, rew, real_next, term.astype(np.float32))
+                self.buffer.add(*nstep.step(obs, act, rew, real_next, term, trunc))
                 obs = next_obs
                 self.env_steps += n
                 ep_ret += rew
@@ -429,7 +434,7 @@ class Trainer:
         if cfg.critic_warmup > 0:
             a = self.agent
             for _ in range(cfg.critic_warmup):
-                lq, _ = critic_loss(a.q1, a.q2, a.q1_t, a.q2_t, a.actor, a.alpha, cfg.sac.gamma,
+                lq, _ = critic_loss(a.q1, a.q2, a.q1_t, a.q2_t, a.actor, a.alpha,
                                     *self.buffer.sample(cfg.sac.batch_size, self.gen))
                 a.opt_critic.zero_grad(set_to_none=True)
                 lq.backward()

@@ -70,5 +70,10 @@ sac:
   init_alpha: 0.01            # initial entropy temperature (the method's is 0.2)
   autotune: true
   modes: 0                    # (the run takes init_actor's mode head: 4)
+  n_step: 1                   # one-step targets (the method's)
+  critic_hidden: null         # critics as wide and deep as the actor ...
+  critic_layers: 2
+  critic_layernorm: false     # ... without DroQ's LayerNorm or dropout
+  critic_dropout: 0.0
 
 train_scenarios: random procedural layouts only (S1, S2, S3 are held out for evaluation)
