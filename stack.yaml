@@ -60,7 +60,7 @@ services:
     module: services.policy
     args: [--method, "{method}", --policy, "{policy}", --robots, "{robots}", --rate, "{rate}", --shield, "{shield}"]
     publishes: [cmd_vel]
-    subscribes: [scan, points, imu, odom, waypoint, wheel_state, cancel, estop, reset]
+    subscribes: [scan, points, imu, odom, waypoint, wheel_state, mode, cancel, estop, reset]
 
   dashboard:
     module: dashboard

@@ -10,9 +10,9 @@ as named attributes. Each :meth:`Rollout.step` is driven by one of:
 - ``brake``: a zero command, so the fuzzy controller's ramps bring the robot to rest.
 
 Each step builds the policy state from the scan, the carrot, the IMU and (for the state
-variants) the measured twist and wheel angles, asks the driver for an action, maps it
-to wheel commands (:class:`~services.task.env.WheelMapper`: the fuzzy controller, or
-the wheels directly for ``pure``) and steps the world by one period.
+variants) the measured twist and wheel angles and the fuzzy controller's state, asks the
+driver for an action, maps it to wheel commands (:class:`~services.task.env.WheelMapper`:
+the fuzzy controller, or the wheels directly for ``pure``) and steps the world by one period.
 
 An optional ``recorder(obs, action, ctx)`` sees every ``local`` step before arrival:
 the state, the action over the limits and the planner's context (data collection, e.g.
@@ -35,7 +35,7 @@ from services.planner.local import LocalContext, LocalPlanner, to_body
 from services.sim.lidar import LidarConfig, beams_body, reduce_scan
 from services.sim.scenario import Scenario, Task
 from services.task.env import ACTION_DIMS, WheelMapper
-from services.task.observation import TaskConfig, goal_polar, make_obs
+from services.task.observation import FuzzyState, TaskConfig, goal_polar, make_obs
 
 Recorder = Callable[[np.ndarray, np.ndarray, LocalContext], None]  # (state, action over the limits, context)
 
@@ -97,7 +97,8 @@ class Rollout:
         d, b = goal_polar(state.pose, local_goal)
         twist = np.asarray(state.twist)[None] if task_cfg.velocity_in_state else None
         steer = np.asarray(state.steer)[None] if task_cfg.steer_in_state else None
-        obs = make_obs(robot, lidar, task_cfg, sectors, d, b, self.world.imu(), twist, steer)[0]
+        fuzzy = FuzzyState.of(self.mapper.fuzzy) if task_cfg.fuzzy_in_state else None
+        obs = make_obs(robot, lidar, task_cfg, sectors, d, b, self.world.imu(), twist, steer, fuzzy)[0]
         hit = ranges < lidar.max_range - 1e-6
         points = (self.origins + ranges[:, None] * self.dirs)[hit]
         if driver == "dock":

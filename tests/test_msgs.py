@@ -46,6 +46,8 @@ SAMPLES: list[msgs.Message] = [
     msgs.ScanPoints(12.0, [(1.5, -0.25), (0.0, 2.0)]),
     msgs.Progress(12.5, 3, "active", 4.2, 3.9, 1, "replanned: stuck"),
 ]
+MODE_STATE = msgs.ModeMsg(6.0, "OM", MEMBERSHIPS, 0.25, 0.5, (0.4, -0.2, 0.1))  # with the fuzzy layer's state
+SAMPLES.append(MODE_STATE)
 
 
 def wire(msg: msgs.Message, **changes) -> dict:
@@ -175,6 +177,27 @@ def test_rejects_out_of_range_and_wrong_lengths():
     # far-off coordinates overflow the planner's grid maths (found by the fuzzer: 1e308)
     assert reason(msgpack.packb(wire(obstacles, circles=[[1e308, 0.0, 0.5]])), msgs.Obstacles) == "range"
     assert reason(msgpack.packb(wire(obstacles, boxes=[[0.0, -2e4, 1.0, 1.0, 0.0]])), msgs.Obstacles) == "range"
+
+
+def test_a_mode_message_without_its_optional_fields_decodes_with_their_defaults():
+    """dwell_left, min_dwell and command came later: an older fuzzy service leaves them out."""
+    new = MODE_STATE
+    old = wire(new)
+    for name in ("dwell_left", "min_dwell", "command"):
+        del old[name]
+    got = decode(msgs.ModeMsg, msgpack.packb(old), limits=LIMITS)
+    assert got == msgs.ModeMsg(6.0, "OM", MEMBERSHIPS)
+    assert (got.dwell_left, got.min_dwell, got.command) == (0.0, 0.0, (0.0, 0.0, 0.0))
+    del old["memberships"]  # a required field stays required
+    assert reason(msgpack.packb(old), msgs.ModeMsg) == "fields"
+    assert reason(msgpack.packb(wire(new, command=[0.1, 0.0])), msgs.ModeMsg) == "length"
+    assert reason(msgpack.packb(wire(new, dwell_left=-0.1)), msgs.ModeMsg) == "range"
+    assert reason(msgpack.packb(wire(new, min_dwell=math.inf)), msgs.ModeMsg) == "nonfinite"
+    fast = wire(new, command=[0.0, 0.0, -LIMITS.wz_max * 2])
+    assert decode(msgs.ModeMsg, msgpack.packb(fast)).command[2] == -LIMITS.wz_max * 2  # robot independent
+    assert reason(msgpack.packb(fast), msgs.ModeMsg, LIMITS) == "range"
+    with pytest.raises(TypeError, match="needs a default"):
+        msgs.spec(optional=True)
 
 
 def test_robot_limits_apply_with_a_tolerance():

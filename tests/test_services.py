@@ -18,6 +18,7 @@ from services.common.msgs import (
     Cancel,
     Goal,
     Imu,
+    ModeMsg,
     Odom,
     Progress,
     Reset,
@@ -576,6 +577,44 @@ def test_policy_service_feeds_a_steer_variant_policy_the_wheel_angles(tmp_path):
     Policy(Actor(48, 3, 32), {"obs_dim": 48, "act_dim": 3, "hidden": 32, "action_mode": "hierarchical",
                               "velocity_in_state": True}).save(tmp_path)  # 48 values but only the twist variant
     with pytest.raises(Exception, match="needs the hierarchical 44 -> 3"):
+        load_policy(tmp_path)
+
+
+def test_policy_service_feeds_a_markov_policy_the_fuzzy_layers_state(tmp_path):
+    """A 56-value policy (twist, wheel angles and the fuzzy layer) waits for the fuzzy
+    service's mode and reads its mode, dwell left and rate-limited command; a mode message
+    of an older fuzzy service (without them) reads as free to switch and at rest."""
+    from services.policy.networks import Actor, Policy
+    from services.policy.service import load_policy
+
+    import torch
+
+    torch.manual_seed(0)
+    meta = {"obs_dim": 56, "act_dim": 3, "hidden": 32, "action_mode": "hierarchical",
+            "velocity_in_state": True, "steer_in_state": True, "fuzzy_in_state": True}
+    Policy(Actor(56, 3, 32), meta).save(tmp_path)
+    node = PolicyNode(PolicyServiceConfig(method="proposed", policy=str(tmp_path)), ROBOT)
+    assert node.task == TaskConfig.markov() and "mode" in node.needs
+    policy_inputs(node, "0", 0.0)
+    node.handle(key("0", "wheel_state"), encode(WheelState(1.0, (0.0,) * 4, (0.0,) * 4)), 0.0)
+    assert node.tick(0.05, 1.0) == [] and node.counters.get("stale.mode") == 1  # no mode yet: no command
+    memberships = {"SM": 0.2, "OM": 0.9, "LM": 0.0, "RM": 0.1}
+    command = (0.2, -0.1, 0.05)
+    node.handle(key("0", "mode"), encode(ModeMsg(1.0, "OM", memberships, 0.3, 0.5, command)), 0.0)
+    inputs = {t: m for t, (m, _) in node.robots["0"].latest.items()}
+    obs = node.observation(inputs)
+    assert obs.shape == (1, 56)
+    assert obs[0, 48:] == pytest.approx([0, 1, 0, 0, 0.6, *(np.array(command) / ROBOT.limits)], abs=1e-6)
+    assert node.tick(0.06, 1.1)  # now it commands
+    old = msgpack.unpackb(encode(ModeMsg(1.2, "LM", memberships)))
+    for name in ("dwell_left", "min_dwell", "command"):
+        del old[name]
+    assert node.handle(key("0", "mode"), msgpack.packb(old), 0.07) is not None
+    inputs = {t: m for t, (m, _) in node.robots["0"].latest.items()}
+    assert node.observation(inputs)[0, 48:] == pytest.approx([0, 0, 1, 0, 0, 0, 0, 0])
+    assert load_policy(tmp_path).obs_dim == 56
+    Policy(Actor(56, 3, 32), {**meta, "fuzzy_in_state": False}).save(tmp_path)  # 56 values but not the fuzzy variant
+    with pytest.raises(Exception, match="needs the hierarchical 48 -> 3"):
         load_policy(tmp_path)
 
 

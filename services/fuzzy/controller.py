@@ -318,8 +318,20 @@ class FuzzyController:
         self.mode = Mode.SM
         self._dwell = math.inf
         self.switches = 0
-        self.twist = (0.0, 0.0, 0.0)  # last (rate-limited) command
+        self.twist = (0.0, 0.0, 0.0)  # last rate-limited command [m/s, m/s, rad/s] (0 without the accel limit)
         self._dv = (robot.ax_max, robot.ay_max, robot.awz_max)
+
+    @property
+    def dwell_left(self) -> float:
+        """[s] time before the dwell lets the controller leave its mode: max(min_dwell - dwell, 0).
+
+        0 once free to switch: after a reset (dwell = inf), with ``min_dwell`` 0, or
+        ``paper_exact`` (no dwell). The next :meth:`step` adds its dt first, so it may
+        switch when this is at most that dt (and the hysteresis margin is met).
+        """
+        if self.settings.paper_exact:
+            return 0.0
+        return max(self.settings.min_dwell - self._dwell, 0.0)
 
     def reset(self, steer: np.ndarray | None = None) -> None:
         self.mode, self._dwell, self.switches = Mode.SM, math.inf, 0
@@ -386,10 +398,17 @@ class BatchFuzzyController:
         self.robot, self.n, self.settings = robot, n, settings
         self.selector = ModeSelector(robot, fuzzy)
         self.supervisor = TransitionSupervisor(robot, settings.supervisor, n)
-        self.mode = np.zeros(n, dtype=int)
+        self.mode = np.zeros(n, dtype=int)  # each robot's mode (a Mode value)
         self._dwell = np.full(n, np.inf)
-        self.twist = np.zeros((n, 3))
+        self.twist = np.zeros((n, 3))  # as FuzzyController.twist, per robot
         self._dv = np.array([robot.ax_max, robot.ay_max, robot.awz_max])
+
+    @property
+    def dwell_left(self) -> np.ndarray:
+        """(N,) [s] :attr:`FuzzyController.dwell_left` of every robot (a copy)."""
+        if self.settings.paper_exact:
+            return np.zeros(self.n)
+        return np.maximum(self.settings.min_dwell - self._dwell, 0.0)
 
     def reset(self, idx: np.ndarray) -> None:
         self.mode[idx] = int(Mode.SM)

@@ -16,7 +16,8 @@
 - :meth:`FuzzyNode.tick` runs :class:`FuzzyController` on that command, or, with no
   fresh command, the WATCHDOG's protective stop: every wheel speed 0, the wheel angles
   kept where they are (``FuzzyController.stop``). Fresh measured wheel angles
-  (``wheel_state``) feed the transition supervisor.
+  (``wheel_state``) feed the transition supervisor. Every tick's ``mode`` message also
+  carries the controller's dwell left and rate-limited command (a Markov policy's state).
 - the e-stop latch (:class:`services.common.latch.LatchTable`): while it is engaged (or,
   in the service, not read from the bus yet) every tick is a protective stop.
 """
@@ -45,7 +46,7 @@ from services.common.msgs import (
 )
 from services.common.latch import LatchTable
 from services.common.robot import RobotConfig
-from services.fuzzy.controller import ControllerSettings, FuzzyController
+from services.fuzzy.controller import ControllerSettings, FuzzyController, WheelCommand
 
 log = logging.getLogger(__name__)
 
@@ -227,16 +228,20 @@ class FuzzyNode:
         self.counters.add("mode_switches", self.controller.switches - switches)
         self.counters.add("ticks")
         self.stopped, self.active_source = False, cmd.source
-        mode = out.mode.name
-        return TickOutput(WheelCmd(stamp, out.steer, out.speed, mode, cmd.source, cmd.origin),
-                          ModeMsg(stamp, mode, out.memberships), False)
+        return TickOutput(WheelCmd(stamp, out.steer, out.speed, out.mode.name, cmd.source, cmd.origin),
+                          self.mode_msg(stamp, out), False)
 
     def stop_output(self, stamp: float) -> TickOutput:
         """Protective stop: every wheel speed 0, the wheel angles kept (no state change)."""
         out = self.controller.stop()
-        mode = out.mode.name
-        return TickOutput(WheelCmd(stamp, out.steer, out.speed, mode, "watchdog"),
-                          ModeMsg(stamp, mode, out.memberships), True)
+        return TickOutput(WheelCmd(stamp, out.steer, out.speed, out.mode.name, "watchdog"),
+                          self.mode_msg(stamp, out), True)
+
+    def mode_msg(self, stamp: float, out: WheelCommand) -> ModeMsg:
+        """The mode and memberships of ``out``, and what the controller carries to the next
+        command: the dwell left [s] of its min_dwell and its rate-limited twist."""
+        c = self.controller
+        return ModeMsg(stamp, out.mode.name, out.memberships, c.dwell_left, c.settings.min_dwell, c.twist)
 
     # ---- health ------------------------------------------------------------------
     @property

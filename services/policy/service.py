@@ -9,6 +9,8 @@ subscribes      swervenav/<robot>/scan               Scan: the 36 sectors of the
                 swervenav/<robot>/imu                Imu: the state's last three values
                 swervenav/<robot>/odom               Odom: pose (goal polar) and twist
                 swervenav/<robot>/waypoint           Waypoint: the local goal (planner)
+                swervenav/<robot>/wheel_state        WheelState: wheel angles (steer_in_state)
+                swervenav/<robot>/mode               ModeMsg: the fuzzy layer (fuzzy_in_state)
                 swervenav/<robot>/cancel             Cancel: forget the waypoint at once
                 swervenav/<robot>/estop              EStop: the latch (no command while engaged)
                 swervenav/world/reset                Reset: the robots served
@@ -34,8 +36,11 @@ waypoint gets:
 - ``proposed``: the 41-value state of :func:`services.task.observation.make_obs` (the
   scan's sectors back in metres with :func:`services.sim.lidar.denormalise`, the goal
   polar of the waypoint from the odometry, the IMU), one batched ``Policy.act`` for all
-  robots, twist = action x (vx_max, vy_max, wz_max); with ``--shield`` each twist then
-  passes :class:`services.planner.shield.SafetyShield` on the robot's hit points
+  robots, twist = action x (vx_max, vy_max, wz_max); a variant state's values come from
+  the odometry's twist, ``wheel_state``'s angles and the newest ``mode`` message (the
+  fuzzy service's mode, dwell left and rate-limited command), as its ``policy.json``
+  says; with ``--shield`` each twist then passes
+  :class:`services.planner.shield.SafetyShield` on the robot's hit points
   (``points`` becomes a needed input; changed commands counted as ``shield.interventions``;
   ``--shield dwa``: DWA drives for shield.yaml's ``hold`` after a command fails the check);
 - ``dwa`` / ``teb``: :func:`services.planner.local.make_local_planner` on the waypoint
@@ -75,7 +80,9 @@ from services.common.msgs import (
     DropCounter,
     EStop,
     Imu,
+    MODE_NAMES,
     Message,
+    ModeMsg,
     Odom,
     Reset,
     Scan,
@@ -94,16 +101,17 @@ from services.planner.local import LocalContext, make_local_planner, to_body, to
 from services.planner.shield import SHIELD_MODES, shield_wanted
 from services.policy import DEFAULT_POLICY
 from services.sim.lidar import LidarConfig, denormalise
-from services.task.observation import TaskConfig, goal_polar, make_obs, obs_dim, policy_state
+from services.task.observation import FuzzyState, TaskConfig, goal_polar, make_obs, obs_dim, policy_state
 
 log = logging.getLogger(__name__)
 
 SERVICE = "policy"
 METHODS = ("proposed", "dwa", "teb")
 TRIGGERS = ("scan", "timer")
-SUBSCRIBES = ("scan", "points", "imu", "odom", "waypoint", "wheel_state", "cancel", "estop", "reset")
+SUBSCRIBES = ("scan", "points", "imu", "odom", "waypoint", "wheel_state", "mode", "cancel", "estop", "reset")
 PUBLISHES = ("cmd_vel",)
-INPUTS = ("scan", "points", "imu", "odom", "waypoint", "wheel_state")  # per-robot data kept with its receive time
+# per-robot data kept with its receive time
+INPUTS = ("scan", "points", "imu", "odom", "waypoint", "wheel_state", "mode")
 NEEDS = {"proposed": ("scan", "imu", "odom"), "dwa": ("scan", "points", "odom"), "teb": ("scan", "points", "odom")}
 INBOX_SIZE = 1024
 
@@ -190,10 +198,12 @@ class PolicyNode:
         if config.method == "proposed" and policy is None:
             self.policy = load_policy(config.policy)
         self.needs = NEEDS[config.method]
-        if self.policy is not None:  # a variant state: + the odometry's twist, + the wheels' angles
+        if self.policy is not None:  # a variant state: + the odometry's twist, + the wheels' angles, + the fuzzy layer
             self.task = policy_state(self.policy.meta, self.task)
             if self.task.steer_in_state:
                 self.needs = self.needs + ("wheel_state",)
+            if self.task.fuzzy_in_state:
+                self.needs = self.needs + ("mode",)
         self.shielded = shield_wanted(config.shield)
         if self.shielded and config.method != "proposed":
             raise ConfigError(f"--shield applies to --method proposed, not {config.method}")
@@ -344,7 +354,7 @@ class PolicyNode:
         r.driving, r.why = driving, why
 
     def observation(self, inputs: dict[str, Message]) -> np.ndarray:
-        """The policy's 41-value state (1, 41) from the bus messages."""
+        """The policy's state (1, obs_dim) from the bus messages: the 41 values, and its variant's."""
         scan: Scan = inputs["scan"]  # type: ignore[assignment]
         odom: Odom = inputs["odom"]  # type: ignore[assignment]
         imu = np.asarray(inputs["imu_mean"] if "imu_mean" in inputs else
@@ -355,8 +365,15 @@ class PolicyNode:
         d, b = goal_polar(np.array([odom.x, odom.y, odom.yaw]), np.array([wp.x, wp.y]))
         twist = np.array([[odom.vx, odom.vy, odom.wz]]) if self.task.velocity_in_state else None
         steer = np.asarray(inputs["wheel_state"].steer)[None] if self.task.steer_in_state else None  # type: ignore[union-attr]
+        fuzzy = self.fuzzy_state(inputs["mode"]) if self.task.fuzzy_in_state else None  # type: ignore[arg-type]
         return make_obs(self.robot, lidar, self.task, sectors[None], np.atleast_1d(d), np.atleast_1d(b), imu[None],
-                        twist, steer)
+                        twist, steer, fuzzy)
+
+    @staticmethod
+    def fuzzy_state(msg: ModeMsg) -> FuzzyState:
+        """The fuzzy layer's state of one robot from its fuzzy service's newest ``mode``."""
+        return FuzzyState(np.array([MODE_NAMES.index(msg.mode)]), np.array([msg.dwell_left]), msg.min_dwell,
+                          np.array([msg.command]))
 
     def imu_mean(self, r: RobotInputs) -> np.ndarray:
         """The IMU over the last control period: the mean of the samples stamped within it.

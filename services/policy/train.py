@@ -73,6 +73,7 @@ class TrainConfig:
     warmup_hold: int = 10  # random warm-up actions are held this many steps (temporally correlated)
     velocity_in_state: bool = False  # variant: the state also holds the measured body twist (44 values)
     steer_in_state: bool = False  # variant: the state also holds the measured wheel steering angles (+4)
+    fuzzy_in_state: bool = False  # variant: ... and the fuzzy layer's mode, dwell left, internal command (+8)
     route_frac: float = 0.0  # share of episodes that are A* routes with a carrot (the evaluation's task); 0 = off
     route_min: float = 3.0  # [m] straight-line start-goal distance of a route
     route_max: float = 12.0
@@ -174,6 +175,7 @@ def adopt_init_actor(cfg: TrainConfig, label=lambda name: name) -> str | None:
         return f"{label('init_actor')}: {cfg.init_actor} is a {meta.get('action_mode')} policy, this run is {cfg.mode}"
     cfg.velocity_in_state = bool(meta.get("velocity_in_state", False))  # the actor's state variant
     cfg.steer_in_state = bool(meta.get("steer_in_state", False))
+    cfg.fuzzy_in_state = bool(meta.get("fuzzy_in_state", False))
     cfg.warmup, cfg.demo_envs = "policy", 0  # the actor explores from the start, no demonstrator
     return None
 
@@ -212,7 +214,7 @@ class Trainer:
         torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
         self.task_cfg = TaskConfig(max_steps=cfg.max_steps, velocity_in_state=cfg.velocity_in_state,
-                                   steer_in_state=cfg.steer_in_state,
+                                   steer_in_state=cfg.steer_in_state, fuzzy_in_state=cfg.fuzzy_in_state,
                                    w_time=cfg.time_penalty, w_yaw=cfg.yaw_weight, w_realise=cfg.realise_weight)
         pool = layout_pool(default_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
                                                          cfg.seed, cfg.difficulty, structure=cfg.structure),
@@ -252,6 +254,7 @@ class Trainer:
                 "action_mode": self.cfg.mode, "episodes": self.episode, "env_steps": self.env_steps,
                 "updates": self.agent.updates, "seed": self.cfg.seed,
                 "velocity_in_state": self.cfg.velocity_in_state, "steer_in_state": self.cfg.steer_in_state,
+                "fuzzy_in_state": self.cfg.fuzzy_in_state,
                 "min_dwell": self.cfg.min_dwell, "init_actor": self.cfg.init_actor, **self.agent.actor.shape_meta()}
         return Policy(self.agent.actor, meta)
 

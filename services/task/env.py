@@ -1,6 +1,7 @@
 """Gymnasium navigation environment ``swervenav/Nav-v0`` and the action-to-wheels mapping.
 
-- Observation: the 41-value state of :mod:`services.task.observation`, Box float32.
+- Observation: the 41-value state of :mod:`services.task.observation` (or a variant of
+  ``task_config``'s, the fuzzy layer's state read from this env's controller), Box float32.
 - ``action_mode="hierarchical"`` (default): a in [-1, 1]^3, twist = a * (vx_max, vy_max,
   wz_max), through the fuzzy mode controller (with its transition supervisor) to the
   8 wheel commands. ``action_mode="pure"``: a in [-1, 1]^8, steering angles
@@ -30,7 +31,7 @@ from services.sim.fast import FastSingle
 from services.sim.layouts import random_layout
 from services.sim.lidar import LidarConfig, reduce_scan
 from services.sim.scenario import Scenario, load_scenario
-from services.task.observation import TaskConfig, goal_polar, make_obs, obs_bounds, reward_terms
+from services.task.observation import FuzzyState, TaskConfig, goal_polar, make_obs, obs_bounds, reward_terms
 
 ACTION_DIMS = {"hierarchical": 3, "pure": 8}
 
@@ -125,7 +126,8 @@ class NavEnv(gym.Env):
         d, b = goal_polar(state.pose, self.goal)
         twist = np.asarray(self._state.twist)[None] if self.cfg.velocity_in_state else None
         steer = np.asarray(self._state.steer)[None] if self.cfg.steer_in_state else None
-        obs = make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu(), twist, steer)[0]
+        fuzzy = FuzzyState.of(self.mapper.fuzzy) if self.cfg.fuzzy_in_state else None
+        obs = make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu(), twist, steer, fuzzy)[0]
         return obs, float(d), float(np.min(r_obs))
 
     # ---- gym API -------------------------------------------------------------------

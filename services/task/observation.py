@@ -8,6 +8,21 @@ State layout (float32), the one definition every user (env, policy service) shar
     [38:40] IMU ax, ay     a / A clipped to [-1, 1], A = ``accel_scale`` [m/s^2]
     [40]    IMU yaw rate   wz / wz_max clipped to [-1, 1]
 
+Variants (not the method's state) append, in this order, each only when its flag is on:
+
+    +3  ``velocity_in_state``  measured body twist     clip(v / v_max, -1, 1)
+    +4  ``steer_in_state``     measured wheel angles   clip(d / d_range, -1, 1)    (fl, fr, rl, rr)
+    +8  ``fuzzy_in_state``     the fuzzy layer's state (:class:`FuzzyState`):
+        +4  current motion mode, one-hot in the order of ``MODE_NAMES`` (SM, OM, LM, RM)
+        +1  dwell left         clip((min_dwell - dwell) / min_dwell, 0, 1)   (0: free to switch)
+        +3  internal command   clip(u / v_max, -1, 1), u the rate-limited twist it drives
+
+All three (:meth:`TaskConfig.markov`, 56 values) hold what the low level carries from one
+command to the next, but for the wheels' rim speeds: where the wheels point, the mode the
+fuzzy controller is held in and for how long, and how far its acceleration limit lags the
+command, so the same state and action move the robot alike whichever mode it is held in
+(what that buys a one-step model: experiments/state/LOG.md).
+
 Reward (Wang et al.), per step:
 
     R_progress  =  l_p (d_prev - d)                     l_p  = 0.5
@@ -49,11 +64,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from services.common.kinematics import wrap_angle
+from services.common.kinematics import MODE_NAMES, wrap_angle
 from services.common.robot import RobotConfig
+from services.fuzzy.controller import BatchFuzzyController, FuzzyController
 from services.sim.lidar import N_SECTORS, LidarConfig, normalise
 
 OBS_DIM = N_SECTORS + 5
+FUZZY_DIM = len(MODE_NAMES) + 1 + 3  # mode one-hot, dwell left, internal command
 
 
 @dataclass(frozen=True)
@@ -73,15 +90,54 @@ class TaskConfig:
     r_collision: float = -15.0  # terminal penalty on collision (our reading)
     velocity_in_state: bool = False  # variant: append the measured body twist (44 values, not the method's 41)
     steer_in_state: bool = False  # variant: append the measured wheel steering angles (4 more values)
+    fuzzy_in_state: bool = False  # variant: append the fuzzy layer's mode, dwell left and internal command (8 more)
     w_time: float = 0.0  # shaping (not the method's): cost per step, against dawdling (0 = off)
     w_yaw: float | None = None  # shaping: weight of |wz| in R_stability (None = l_st, the method's)
     w_realise: float = 0.0  # shaping: cost of the part of a command the chosen motion mode cannot drive (0 = off)
 
+    @classmethod
+    def markov(cls, **kw) -> "TaskConfig":
+        """The Markov state: twist, wheel angles and the fuzzy layer's state, 41 + 3 + 4 + 8 = 56 values."""
+        return cls(**{"velocity_in_state": True, "steer_in_state": True, "fuzzy_in_state": True, **kw})
+
+
+STATE_FLAGS = ("velocity_in_state", "steer_in_state", "fuzzy_in_state")  # the variants a policy.json records
+
 
 def policy_state(meta: dict, task: TaskConfig = TaskConfig()) -> TaskConfig:
     """``task`` with the state variant a trained policy's ``policy.json`` (``meta``) names."""
-    return replace(task, velocity_in_state=bool(meta.get("velocity_in_state", False)),
-                   steer_in_state=bool(meta.get("steer_in_state", False)))
+    return replace(task, **{flag: bool(meta.get(flag, False)) for flag in STATE_FLAGS})
+
+
+@dataclass(frozen=True)
+class FuzzyState:
+    """What the fuzzy controller carries from one command to the next, for N robots.
+
+    ``mode`` (N,) the current motion mode (a :class:`services.common.kinematics.Mode`
+    value), ``dwell_left`` (N,) [s] the time before the minimum dwell lets it switch
+    (0: free), ``min_dwell`` [s] that minimum, ``command`` (N, 3) [m/s, m/s, rad/s] the
+    rate-limited twist it drives (the acceleration limit's state).
+    """
+
+    mode: np.ndarray
+    dwell_left: np.ndarray
+    min_dwell: float
+    command: np.ndarray
+
+    @classmethod
+    def of(cls, controller: FuzzyController | BatchFuzzyController) -> "FuzzyState":
+        """The state of a controller now (one robot's, or a batch's)."""
+        return cls(np.atleast_1d(np.asarray(controller.mode, dtype=int)), np.atleast_1d(controller.dwell_left),
+                   float(controller.settings.min_dwell), np.atleast_2d(np.asarray(controller.twist, dtype=float)))
+
+    def values(self, robot: RobotConfig) -> np.ndarray:
+        """(N, 8) the state's values: one-hot mode (4), dwell left over min_dwell (1), command over the limits (3)."""
+        out = np.zeros((len(self.mode), FUZZY_DIM))
+        out[np.arange(len(self.mode)), self.mode] = 1.0
+        if self.min_dwell > 0:
+            out[:, 4] = np.clip(np.asarray(self.dwell_left, dtype=float) / self.min_dwell, 0.0, 1.0)
+        out[:, 5:] = np.clip(self.command / robot.limits, -1.0, 1.0)
+        return out
 
 
 def goal_polar(pose: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -92,7 +148,7 @@ def goal_polar(pose: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 def make_obs(robot: RobotConfig, lidar: LidarConfig, task: TaskConfig, sectors: np.ndarray,
              dist: np.ndarray, bearing: np.ndarray, imu: np.ndarray, twist: np.ndarray | None = None,
-             steer: np.ndarray | None = None) -> np.ndarray:
+             steer: np.ndarray | None = None, fuzzy: FuzzyState | None = None) -> np.ndarray:
     """Assemble the (N, 41) float32 state from sector clearances (N, 36) [m] and the rest.
 
     With ``task.velocity_in_state`` (a variant, not the method's state) three more values
@@ -101,6 +157,9 @@ def make_obs(robot: RobotConfig, lidar: LidarConfig, task: TaskConfig, sectors: 
     wheel steering angles over the mechanical range, clip(d / d_range, -1, 1), from
     ``steer`` (N, 4) [rad] (fl, fr, rl, rr): where the wheels point is the low level's
     state, and a command they do not point along is held until they have re-steered.
+    With ``task.fuzzy_in_state`` the eight values of :meth:`FuzzyState.values` from
+    ``fuzzy`` end the state: the mode the next command starts in, whether the dwell
+    still holds it there, and the twist the acceleration limit ramps from.
     """
     sectors = np.atleast_2d(sectors)
     n = sectors.shape[0]
@@ -111,27 +170,39 @@ def make_obs(robot: RobotConfig, lidar: LidarConfig, task: TaskConfig, sectors: 
     imu = np.atleast_2d(imu)
     out[:, 38:40] = np.clip(imu[:, :2] / task.accel_scale, -1.0, 1.0)
     out[:, 40] = np.clip(imu[:, 2] / robot.wz_max, -1.0, 1.0)
+    k = OBS_DIM  # where the next variant's values start
     if task.velocity_in_state:
         if twist is None:
             raise ValueError("this state holds the body twist (velocity_in_state): pass twist")
-        out[:, 41:44] = np.clip(np.atleast_2d(twist) / robot.limits, -1.0, 1.0)
+        out[:, k:k + 3] = np.clip(np.atleast_2d(twist) / robot.limits, -1.0, 1.0)
+        k += 3
     if task.steer_in_state:
         if steer is None:
             raise ValueError("this state holds the wheel steering angles (steer_in_state): pass steer")
-        out[:, -4:] = np.clip(np.atleast_2d(steer) / robot.steer_range, -1.0, 1.0)
+        out[:, k:k + 4] = np.clip(np.atleast_2d(steer) / robot.steer_range, -1.0, 1.0)
+        k += 4
+    if task.fuzzy_in_state:
+        if fuzzy is None:
+            raise ValueError("this state holds the fuzzy layer's state (fuzzy_in_state): pass fuzzy")
+        out[:, k:k + FUZZY_DIM] = fuzzy.values(robot)
     return out
 
 
 def obs_dim(task: TaskConfig) -> int:
-    """Length of the state: 41 (the method's), +3 with ``velocity_in_state``, +4 with ``steer_in_state``."""
-    return OBS_DIM + 3 * bool(task.velocity_in_state) + 4 * bool(task.steer_in_state)
+    """Length of the state: 41 (the method's), +3 with ``velocity_in_state``, +4 with
+    ``steer_in_state``, +8 with ``fuzzy_in_state``."""
+    return (OBS_DIM + 3 * bool(task.velocity_in_state) + 4 * bool(task.steer_in_state)
+            + FUZZY_DIM * bool(task.fuzzy_in_state))
 
 
 def obs_bounds(task: TaskConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Documented bounds of the state (low, high)."""
+    """Documented bounds of the state (low, high): [0, 1] for the sectors, the goal
+    distance, the mode one-hot and the dwell left, [-1, 1] for the rest."""
     n = obs_dim(task) if task is not None else OBS_DIM
     low = np.zeros(n, dtype=np.float32)
     low[37:] = -1.0
+    if task is not None and task.fuzzy_in_state:
+        low[n - FUZZY_DIM:n - 3] = 0.0  # one-hot mode and dwell left
     return low, np.ones(n, dtype=np.float32)
 
 

@@ -45,7 +45,8 @@ from services.sim.lidar import LidarConfig, reduce_scan
 from services.sim.occupancy import distance_field
 from services.sim.scenario import Scenario
 from services.task.env import ACTION_DIMS, WheelMapper, realise_cost
-from services.task.observation import TaskConfig, goal_polar, make_obs, obs_bounds, obs_dim, reward_terms
+from services.task.observation import (FuzzyState, TaskConfig, goal_polar, make_obs, obs_bounds, obs_dim,
+                                       reward_terms)
 
 
 @dataclass
@@ -186,7 +187,8 @@ class FastVecNav(VectorEnv):
         d, b = goal_polar(self.world.pose, target)  # the state holds the carrot's polar, as in the evaluation
         twist = self.world.twist if self.cfg.velocity_in_state else None
         steer = self.world.steer if self.cfg.steer_in_state else None
-        obs = make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu(), twist, steer)
+        fuzzy = FuzzyState.of(self.mapper.fuzzy) if self.cfg.fuzzy_in_state else None
+        obs = make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu(), twist, steer, fuzzy)
         return obs, d_reward, r_obs
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:

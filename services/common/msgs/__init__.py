@@ -28,8 +28,8 @@ swervenav/<robot>/control              Control     dashboard   fuzzy, dashboard 
 swervenav/<robot>/wheel_cmd            WheelCmd    fuzzy       sim, dashboard        50 Hz       stamp, steer[4], speed[4], mode, source, origin
 swervenav/<robot>/wheel_state          WheelState  sim         fuzzy, dashboard,     40 Hz       stamp, steer[4], speed[4]
                                                                policy
-swervenav/<robot>/mode                 ModeMsg     fuzzy       dashboard, policy,    50 Hz       stamp, mode, memberships{SM, OM, LM, RM}
-                                                               launcher
+swervenav/<robot>/mode                 ModeMsg     fuzzy       dashboard, policy,    50 Hz       stamp, mode, memberships{SM, OM, LM, RM},
+                                                               launcher                          dwell_left, min_dwell, command[3] (optional)
 swervenav/<robot>/collision            Collision   sim         dashboard, launcher,  on event    stamp, other
                                                                planner
 swervenav/<robot>/progress             Progress    planner     launcher, dashboard   10 Hz       stamp, goal_id, state, remaining, distance, replans,

@@ -183,12 +183,25 @@ class WheelState(Message):
 
 @dataclass(frozen=True)
 class ModeMsg(Message):
-    """The fuzzy controller's motion mode and the membership degree of every mode."""
+    """The fuzzy controller's motion mode and the membership degree of every mode, and what
+    it carries to the next command (a Markov policy's state, services.task.observation):
+    the time ``dwell_left`` before its ``min_dwell`` lets it leave the mode, and the
+    rate-limited twist ``command`` it drives (the acceleration limit's state). These three
+    are optional on the wire: a payload without them (an older fuzzy service) decodes as
+    free to switch and at rest."""
 
     TYPE: ClassVar[str] = "mode"
     stamp: float = _stamp()
     mode: ModeName
     memberships: dict[str, float] = spec(0.0, 1.0, keys=MODE_NAMES)
+    dwell_left: float = spec(lo=0.0, default=0.0, optional=True)  # [s] 0: free to switch
+    min_dwell: float = spec(lo=0.0, default=0.0, optional=True)  # [s] the controller's minimum time in a mode
+    command: tuple[float, ...] = spec(length=3, default=(0.0, 0.0, 0.0), optional=True)  # [m/s, m/s, rad/s]
+
+    def check_limits(self, limits: Limits) -> None:
+        k = limits.tolerance
+        for name, v, bound in zip(("vx", "vy", "wz"), self.command, (limits.vx_max, limits.vy_max, limits.wz_max)):
+            _check_abs(f"mode.command.{name}", v, bound * k)
 
 
 @dataclass(frozen=True)

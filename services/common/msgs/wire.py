@@ -65,13 +65,16 @@ class Limits:
 # ---- field validation ----------------------------------------------------------------
 def spec(lo: float | None = None, hi: float | None = None, *, length: int | None = None,
          max_len: int | None = None, keys: tuple[str, ...] | None = None,
-         default: Any = dataclasses.MISSING) -> Any:
+         default: Any = dataclasses.MISSING, optional: bool = False) -> Any:
     """A message field with a range: ``lo``/``hi`` bound the value, or every element and
     map value; ``length`` is an exact list length, ``max_len`` a maximum; ``keys`` the
     exact key set of a map. A ``default`` only helps producers: on the wire every field
-    is required."""
-    return field(default=default,
-                 metadata={"lo": lo, "hi": hi, "length": length, "max_len": max_len, "keys": keys})
+    is required, except an ``optional`` one (with a default): a field added to a message
+    later, which a payload of an older producer leaves out and decodes as the default."""
+    if optional and default is dataclasses.MISSING:
+        raise TypeError("an optional message field needs a default")  # a schema bug
+    return field(default=default, metadata={"lo": lo, "hi": hi, "length": length, "max_len": max_len,
+                                            "keys": keys, "optional": optional})
 
 
 def _bad_type(where: str, expected: str, value: Any) -> BadMessage:
@@ -275,13 +278,15 @@ def unpack(payload: Any) -> dict[str, Any]:
 
 
 def from_wire(cls: type[_M], obj: dict[str, Any], limits: Limits | None) -> _M:
-    """The ``cls`` message of an unpacked map: its type tag, exactly its fields, valid values."""
+    """The ``cls`` message of an unpacked map: its type tag, exactly its fields (the
+    ``optional`` ones may be left out), valid values."""
     kind = obj.get("type")
     if kind != cls.TYPE:
         raise BadMessage("kind", f"message type {kind!r}, expected {cls.TYPE!r}")
-    names = [f.name for f in dataclasses.fields(cls)]
+    fields = dataclasses.fields(cls)
+    names = [f.name for f in fields]
     body = {k: v for k, v in obj.items() if k not in ("v", "type")}
-    missing = [n for n in names if n not in body]
+    missing = [f.name for f in fields if f.name not in body and not f.metadata.get("optional")]
     extra = sorted(str(k) for k in body if k not in names)
     if missing or extra:
         raise BadMessage("fields", f"{cls.TYPE}: missing {missing}, extra {extra}")
