@@ -2,7 +2,9 @@
 
 Each figure is full 10 Hz control steps of the navigation env (fuzzy controller,
 physics or kinematics, both LiDARs reduced to 36 sectors, IMU, reward): one env on
-each backend, and a batch of 64 envs on the fast backend (``FastVecNav``).
+each backend, and a batch of 64 envs on the fast backend (``FastVecNav``). The movers'
+cost: one fast env on S3 with reactive workers and carts (services/sim/movers.py)
+against the same with blind ones, which only look their loop pose up.
 """
 
 from __future__ import annotations
@@ -17,8 +19,8 @@ from services.task.env import NavEnv
 from services.task.vector import FastVecNav, PoolConfig, layout_pool
 
 
-def _env_rate(backend: str, steps: int) -> float:
-    env = NavEnv("S2", task=0, backend=backend, max_steps=10**6)
+def _env_rate(backend: str, steps: int, scenario: str = "S2") -> float:
+    env = NavEnv(scenario, task=0, backend=backend, max_steps=10**6)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     acts = rng.uniform(-1, 1, (steps, 3)) * 0.3
@@ -52,8 +54,11 @@ def measure(quick: bool = False) -> dict:
     fast = _env_rate("fast", 2000 // k)
     pyb = _env_rate("pybullet", 1000 // k)
     batch = _batch_rate(64, 100 // k)
+    reactive = _env_rate("fast", 1000 // k, "S3")
+    blind = _env_rate("fast", 1000 // k, "S3:blind")
     return {"fast_steps_per_s": fast, "fast_batch_steps_per_s": batch, "pybullet_steps_per_s": pyb,
-            "fast_vs_pybullet": fast / pyb, "batch_vs_pybullet": batch / pyb}
+            "fast_vs_pybullet": fast / pyb, "batch_vs_pybullet": batch / pyb,
+            "s3_reactive_steps_per_s": reactive, "s3_blind_steps_per_s": blind, "reactive_vs_blind": reactive / blind}
 
 
 def render(f: dict) -> str:
@@ -62,5 +67,7 @@ def render(f: dict) -> str:
          f"{f['fast_vs_pybullet']:.1f}x"),
         ("64 envs [steps/s]", f"{f['fast_batch_steps_per_s']:.0f} (fast)", f"{f['pybullet_steps_per_s']:.0f} (pybullet, 1 env)",
          f"{f['batch_vs_pybullet']:.1f}x"),
+        ("S3, 1 env [steps/s]", f"{f['s3_reactive_steps_per_s']:.0f} (reactive movers)",
+         f"{f['s3_blind_steps_per_s']:.0f} (blind)", f"{f['reactive_vs_blind']:.2f}x"),
     ]
     return table(rows, "swervenav bench sim (10 Hz control steps, LiDAR + IMU + fuzzy + reward)")

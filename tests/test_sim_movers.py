@@ -41,8 +41,8 @@ def _walk(scn: Scenario, robot=(7.0, 2.0, 0.0), steps: int = 300):
         m.step(0.1, robot[None, None])
         path.append(m.pos[0, 0].copy())
         least = min(least, _gap_to_robot(m, robot))
-        g, _ = m._gaps(m.pos, robot[None, None])
-        least_wall = min(least_wall, float(g[0, 0, 1:].min()))
+        g, _ = m._static_gap(m.pos[0, :1], m.radius[0, :1], np.zeros(1, dtype=int))
+        least_wall = min(least_wall, float(g.min()))
     return np.array(path), least, least_wall
 
 

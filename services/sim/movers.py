@@ -263,74 +263,94 @@ class Movers:
         return np.concatenate([p, self.heading[i, :m, None]], axis=1)
 
     # ---- workers -----------------------------------------------------------------------
-    def _gaps(self, p: np.ndarray, robots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Gaps (N, M, R + S + C) from workers at p (N, M, 2) to every robot footprint and
-        static shape, and the unit normals (..., 2) from each towards the worker."""
-        r = self.radius[..., None]
-        gr, nr = geo.rect_point_gap(robots[:, None, :, :], self.a, self.b, p[:, :, None, :])
-        gs, vs = geo.segment_point_gap(self.segments[:, None], p[:, :, None, :])
-        dc = p[:, :, None, :] - self.circles[:, None, :, :2]
+    def _robot_gap(self, p: np.ndarray, r: np.ndarray, robots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gaps (K, R) from K workers at p (K, 2) of radii r (K,) to their world's robot
+        footprints robots (K, R, 3), and the unit normals (K, R, 2) from each towards the worker."""
+        gap, n = geo.rect_point_gap(robots, self.a, self.b, p[:, None, :])
+        return gap - r[:, None], n
+
+    def _static_gap(self, p: np.ndarray, r: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gaps (K, S + C) from K workers at p (K, 2) of radii r (K,) in worlds w (K,) to the
+        static outlines and circles, and the unit normals (K, S + C, 2) towards the worker."""
+        gs, vs = geo.segment_point_gap(self.segments[w], p[:, None, :])
+        circ = self.circles[w]
+        dc = p[:, None, :] - circ[..., :2]
         gc = np.hypot(dc[..., 0], dc[..., 1])
-        ns = np.concatenate([vs / np.maximum(gs, 1e-9)[..., None], dc / np.maximum(gc, 1e-9)[..., None]], axis=2)
-        gap = np.concatenate([gr - r, gs - r, gc - self.circles[:, None, :, 2] - r], axis=2)
-        return gap, np.concatenate([nr, ns], axis=2)
+        n = np.concatenate([vs / np.maximum(gs, 1e-9)[..., None], dc / np.maximum(gc, 1e-9)[..., None]], axis=1)
+        return np.concatenate([gs - r[:, None], gc - circ[..., 2] - r[:, None]], axis=1), n
 
     def _step_workers(self, dt: float, robots: np.ndarray, mask: np.ndarray) -> None:
-        wp, nr = self.worker_params, robots.shape[1]
-        p, v, v0 = self.pos.copy(), self.vel.copy(), self.v0[..., None]
-        h = dt / wp.substeps
-        for _ in range(wp.substeps):
-            tgt = np.take_along_axis(self.wp, self.target[..., None, None], axis=2)[:, :, 0]
-            close = mask & (np.hypot(*np.moveaxis(tgt - p, -1, 0)) < wp.reach)
-            self.target = np.where(close, (self.target + 1) % self.count, self.target)
-            tgt = np.take_along_axis(self.wp, self.target[..., None, None], axis=2)[:, :, 0]
-            to = tgt - p
-            e = to / np.maximum(np.hypot(to[..., 0], to[..., 1]), 1e-9)[..., None]
-            gap, n = self._gaps(p, robots)
-            # the robots: a detour around one ahead, and repulsion weighted by where they are
-            g_r, n_r = gap[:, :, :nr], n[:, :, :nr]
-            cos_phi = -np.sum(n_r * e[:, :, None], axis=-1)
-            rel = robots[:, None, :, :2] - p[:, :, None, :]  # (N, M, R, 2) to each robot's centre
-            left = e[:, :, None, 0] * rel[..., 1] - e[:, :, None, 1] * rel[..., 0] >= 0  # robot left of the way
-            aside = np.where(left[..., None], 1.0, -1.0) * np.stack([e[..., 1], -e[..., 0]], axis=-1)[:, :, None]
-            ahead = np.maximum(cos_phi, 0.0) * np.exp(np.minimum((wp.personal - g_r) / wp.detour_range, 50.0))
-            e = e + wp.sidestep * np.sum(ahead[..., None] * aside, axis=2)
-            e = e / np.maximum(np.hypot(e[..., 0], e[..., 1]), 1e-9)[..., None]
-            force = (v0 * e - v) / wp.tau
-            w = wp.anisotropy + (1 - wp.anisotropy) * (1 + cos_phi) / 2
-            rep = wp.strength * np.exp(np.minimum((wp.personal - g_r) / wp.range, 50.0)) * w
-            force += np.sum(rep[..., None] * n_r, axis=2)
-            # walls and pillars within a metre
-            g_w = gap[:, :, nr:]
-            rep_w = np.where(g_w < 1.0, wp.wall_strength * np.exp(np.minimum((wp.wall_distance - g_w) / wp.wall_range,
-                                                                              50.0)), 0.0)
-            force += np.sum(rep_w[..., None] * n[:, :, nr:], axis=2)
-            v_new = v + h * force
-            spd = np.hypot(v_new[..., 0], v_new[..., 1])
-            v_new *= np.minimum(1.0, wp.max_speed * self.v0 / np.maximum(spd, 1e-9))[..., None]
-            v_new = self._keep_clear(p, v_new, h, robots, gap)
-            v = np.where(mask[..., None], v_new, v)
-            p = np.where(mask[..., None], p + h * v, p)
-        self.pos, self.vel = p, np.where(mask[..., None], v, self.vel)
-        moving = mask & (np.hypot(v[..., 0], v[..., 1]) > 0.05)
-        self.heading = np.where(moving, np.arctan2(v[..., 1], v[..., 0]), self.heading)
+        """The social force step of every live worker (the K of ``mask``), ``substeps`` of h.
 
-    def _keep_clear(self, p: np.ndarray, v: np.ndarray, h: float, robots: np.ndarray,
-                    gap_now: np.ndarray) -> np.ndarray:
+        The static gaps are computed once per step and carried to the substeps linearly,
+        g(p) = g(p_0) + (p - p_0) . n (exact along a wall's face): the walls are the costly
+        part (S + C shapes per worker), the robots are few."""
+        wp = self.worker_params
+        w, j = np.nonzero(mask)
+        p0, v, v0, r = self.pos[w, j], self.vel[w, j], self.v0[w, j], self.radius[w, j]
+        bots = robots[w]  # (K, R, 3)
+        target, count, wps = self.target[w, j], self.count[w, j], self.wp[w, j]
+        g_s0, n_s = self._static_gap(p0, r, w)
+        near = g_s0 < 1.0  # walls and pillars within a metre push
+        g_s0, n_s = np.where(near, g_s0, np.inf), np.where(near[..., None], n_s, 0.0)
+        p = p0.copy()
+        h = dt / wp.substeps
+        rows = np.arange(len(w))
+        for _ in range(wp.substeps):
+            close = np.hypot(*(wps[rows, target] - p).T) < wp.reach
+            target = np.where(close, (target + 1) % count, target)
+            to = wps[rows, target] - p
+            e = to / np.maximum(np.hypot(to[:, 0], to[:, 1]), 1e-9)[:, None]
+            g_r, n_r = self._robot_gap(p, r, bots)
+            # the robots: a detour around one ahead, and repulsion weighted by where they are
+            cos_phi = -np.einsum("krd,kd->kr", n_r, e)
+            rel = bots[..., :2] - p[:, None, :]  # (K, R, 2) to each robot's centre
+            left = e[:, None, 0] * rel[..., 1] - e[:, None, 1] * rel[..., 0] >= 0  # robot left of the way
+            aside = np.where(left[..., None], 1.0, -1.0) * np.stack([e[:, 1], -e[:, 0]], axis=-1)[:, None]
+            ahead = np.maximum(cos_phi, 0.0) * np.exp(np.minimum((wp.personal - g_r) / wp.detour_range, 50.0))
+            e = e + wp.sidestep * np.einsum("kr,krd->kd", ahead, aside)
+            e = e / np.maximum(np.hypot(e[:, 0], e[:, 1]), 1e-9)[:, None]
+            force = (v0[:, None] * e - v) / wp.tau
+            aniso = wp.anisotropy + (1 - wp.anisotropy) * (1 + cos_phi) / 2
+            rep = wp.strength * np.exp(np.minimum((wp.personal - g_r) / wp.range, 50.0)) * aniso
+            force += np.einsum("kr,krd->kd", rep, n_r)
+            # walls and pillars
+            g_s = g_s0 + np.einsum("ksd,kd->ks", n_s, p - p0)
+            rep_w = wp.wall_strength * np.exp(np.minimum((wp.wall_distance - g_s) / wp.wall_range, 50.0))
+            force += np.einsum("ks,ksd->kd", rep_w, n_s)
+            v = v + h * force
+            spd = np.hypot(v[:, 0], v[:, 1])
+            v *= np.minimum(1.0, wp.max_speed * v0 / np.maximum(spd, 1e-9))[:, None]
+            v = self._keep_clear(p, v, h, r, bots, g_r, g_s, n_s)
+            p = p + h * v
+        self.pos[w, j], self.vel[w, j], self.target[w, j] = p, v, target
+        moving = np.hypot(v[:, 0], v[:, 1]) > 0.05
+        self.heading[w, j] = np.where(moving, np.arctan2(v[:, 1], v[:, 0]), self.heading[w, j])
+
+    def _keep_clear(self, p: np.ndarray, v: np.ndarray, h: float, r: np.ndarray, bots: np.ndarray,
+                    g_r: np.ndarray, g_s: np.ndarray, n_s: np.ndarray) -> np.ndarray:
         """v with the part of the step towards any robot, wall or pillar closer than
-        ``min_gap`` removed, v <- v - min(v . n, 0) n; zero where a gap still shrinks."""
+        ``min_gap`` removed, v <- v - min(v . n, 0) n; zero where a gap still shrinks.
+        (K workers; robot gaps g_r (K, R), static gaps g_s (K, S + C) with normals n_s.)"""
         g = self.worker_params.min_gap
-        reach = g + h * np.hypot(v[..., 0], v[..., 1])[..., None]
-        if not (gap_now < reach).any():  # nothing within a step of the limit (almost always)
+        reach = g + h * np.hypot(v[:, 0], v[:, 1])[:, None]
+        if not ((g_r < reach).any() or (g_s < reach).any()):  # nothing within a step of the limit (almost always)
             return v
+
+        def after(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            gr, nr = self._robot_gap(p + h * v, r, bots)
+            gs = g_s + h * np.einsum("ksd,kd->ks", n_s, v)
+            return np.concatenate([gr, gs], axis=1), np.concatenate([nr, n_s], axis=1)
+
+        now = np.concatenate([g_r, g_s], axis=1)
         for _ in range(2):  # a corner: two shapes at once
-            gap, n = self._gaps(p + h * v, robots)
-            vn = np.sum(v[:, :, None] * n, axis=-1)
+            gap, n = after(v)
+            vn = np.einsum("kmd,kd->km", n, v)
             cut = np.where((gap < g) & (vn < 0), vn, 0.0)
-            v = v - np.sum(cut[..., None] * n, axis=2)
-        gap, _ = self._gaps(p + h * v, robots)
-        blocked = ((gap < g) & (gap < gap_now - 1e-9)).any(axis=2)
-        return np.where(blocked[..., None], 0.0, v)
+            v = v - np.einsum("km,kmd->kd", cut, n)
+        gap, _ = after(v)
+        blocked = ((gap < g) & (gap < now - 1e-9)).any(axis=1)
+        return np.where(blocked[:, None], 0.0, v)
 
     # ---- carts -------------------------------------------------------------------------
     def fields(self) -> tuple[np.ndarray, np.ndarray]:
@@ -352,8 +372,10 @@ class Movers:
         cp = self.cart_params
         stop, warn = self.fields()
         feet = geo.robot_boxes(robots, self.a, self.b)[:, None]  # (N, 1, R, 5)
-        state = np.where(geo.rects_overlap(warn[:, :, None], feet).any(axis=2), 1, 0)
-        state = np.where(geo.rects_overlap(stop[:, :, None], feet).any(axis=2), 2, state)
+        warned = mask & geo.rects_overlap(warn[:, :, None], feet).any(axis=2)
+        state = warned.astype(int)
+        if warned.any():  # the stop field lies inside the warning field
+            state = np.where(warned & geo.rects_overlap(stop[:, :, None], feet).any(axis=2), 2, state)
         target = np.choose(state, [self.v0, cp.creep * self.v0, np.zeros_like(self.v0)])
         v = self.speed
         v_new = v + np.clip(target - v, -cp.brake * dt, cp.accel * dt)
