@@ -69,7 +69,7 @@ from services.rollout import Recorder, Rollout
 from services.sim.fast import FastSingle
 from services.sim.lidar import LidarConfig
 from services.sim.scenario import SHIPPED, Scenario, base_name, load_scenario
-from services.task.observation import TaskConfig, policy_state
+from services.task.observation import ROUTE_BASE_TIME, ROUTE_TIME_PER_M, TaskConfig, policy_state
 
 METHODS = ("proposed", "pure", "dwa", "teb")
 PAPER = {  # Wang et al., Table (PP m, AS m/s, PE %, SR %)
@@ -85,8 +85,8 @@ PAPER = {  # Wang et al., Table (PP m, AS m/s, PE %, SR %)
 class EvalConfig:
     backend: str = "pybullet"  # pybullet | fast
     lookahead: float = LOOKAHEAD  # [m] local goal distance along the A* path (the policies' route carrot)
-    base_time: float = 20.0  # [s] time limit T = base_time + time_per_m * L*
-    time_per_m: float = 4.0  # [s/m]
+    base_time: float = ROUTE_BASE_TIME  # [s] time limit T = base_time + time_per_m * L* (route_time_limit)
+    time_per_m: float = ROUTE_TIME_PER_M  # [s/m]
     goal_tol: float = 0.2  # [m] arrived within this distance of the goal
     dock_time: float = 3.0  # [s] after arriving, the final approach (services/planner/dock.py) for at most this long
     dock: DockSettings = field(default_factory=DockSettings)  # ... to within dock.tol, then braking to rest (PP there)

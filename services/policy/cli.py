@@ -35,6 +35,9 @@ FIELD_OPTIONS = (
     ("--fuzzy-in-state", "fuzzy_in_state", dict(action="store_true", help=(
         "variant: append the fuzzy layer's mode, dwell left and rate-limited command to the state (8 more values; "
         "with both options above: the 56-value Markov state)"))),
+    ("--reward", "reward", dict(choices=("paper", "arrival"), help=(
+        "paper: the method's weights (default); arrival: the same terms weighed so that arriving is the best "
+        "return (docs/training.md)"))),
     ("--routes", "route_frac", dict(type=float, metavar="FRAC", help=(
         "share of episodes that are A* routes with a 2 m carrot, the evaluation's task "
         "(default 0; with --resume: change it for the rest of the run)"))),
@@ -59,7 +62,7 @@ FIELD_OPTIONS = (
 )
 FLAGS = {name: flag for flag, name, _ in FIELD_OPTIONS}
 RESUMABLE = ("episodes", "route_frac", "updates_per_step", "time_limit_min", "max_updates")  # may change on --resume
-FIXED_ON_RESUME = ("velocity_in_state", "steer_in_state", "fuzzy_in_state", "min_dwell", "structure", "init_actor",
+FIXED_ON_RESUME = ("reward", "velocity_in_state", "steer_in_state", "fuzzy_in_state", "min_dwell", "structure", "init_actor",
                    "init_std", "prior_weight", "critic_warmup", "learning_starts",
                    "sac.init_alpha")  # the run's state and reward
 

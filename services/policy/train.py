@@ -44,7 +44,7 @@ from services.planner.follower import LOOKAHEAD
 from services.policy.networks import SIGMA_MIN, Policy, PolicyError
 from services.policy.sac import SAC, NStep, ReplayBuffer, SACConfig, critic_loss, soft_update
 from services.task.vector import FastVecNav, PoolConfig, layout_pool
-from services.task.observation import TaskConfig
+from services.task.observation import REWARDS, TaskConfig
 
 METRIC_FIELDS = ("episode", "env_steps", "updates", "wall_s", "level", "demo", "route", "return", "success", "collision",
                  "length",
@@ -77,8 +77,9 @@ class TrainConfig:
     route_frac: float = 0.0  # share of episodes that are A* routes with a carrot (the evaluation's task); 0 = off
     route_min: float = 3.0  # [m] straight-line start-goal distance of a route
     route_max: float = 12.0
-    route_steps: int = 300  # steps per route episode
+    route_steps: int = 300  # steps per route episode (0: each route's evaluation limit, T = 20 s + 4 s/m L*)
     route_lookahead: float = LOOKAHEAD  # [m] carrot distance along the path (the evaluation's)
+    reward: str = "paper"  # paper (the method's weights) or arrival (services.task.observation.REWARDS)
     time_penalty: float = 0.0  # reward shaping: cost per step (0 = the method's reward)
     realise_weight: float = 0.0  # reward shaping: cost of the command's part the motion mode drops (0 = off)
     yaw_weight: float | None = None  # reward shaping: weight of |wz| (None = l_st = 0.5, the method's)
@@ -129,15 +130,19 @@ class TrainConfig:
                 return f"{label(name)} must be a finite number, got {value}"
         checks = [(name, getattr(self, name) >= 1, ">= 1") for name in (
             "episodes", "envs", "updates_per_step", "learning_starts", "max_steps", "layouts", "tasks_per_layout",
-            "route_steps", "checkpoint_every", "threads")]
+            "checkpoint_every", "threads")]
         checks += [(name, getattr(self, name) >= 0, ">= 0") for name in (
-            "critic_warmup", "bc_steps", "demo_envs", "warmup_hold", "max_updates", "time_limit_min", "time_penalty",
+            "route_steps", "critic_warmup", "bc_steps", "demo_envs", "warmup_hold", "max_updates", "time_limit_min", "time_penalty",
             "realise_weight", "prior_weight", "warmup_noise")]
         checks += [(name, 0.0 <= getattr(self, name) <= 1.0, "a share in [0, 1]") for name in (
             "route_frac", "structure", "difficulty", "demo_until")]
         checks += [(name, getattr(self, name) is None or getattr(self, name) >= 0, ">= 0 (or null)")
                    for name in ("yaw_weight", "min_dwell")]
-        checks += [("mode", self.mode in MODES, f"one of {', '.join(MODES)}"),
+        shaped = self.time_penalty or self.yaw_weight is not None or self.realise_weight
+        checks += [("reward", self.reward in REWARDS, f"one of {', '.join(REWARDS)}"),
+                   ("time_penalty", self.reward == "paper" or not shaped,
+                    "0 with reward arrival (time_penalty, yaw_weight and realise_weight shape the paper reward)"),
+                   ("mode", self.mode in MODES, f"one of {', '.join(MODES)}"),
                    ("warmup", self.warmup in WARMUPS, f"one of {', '.join(WARMUPS)}"),
                    ("seed", 0 <= self.seed <= SEED_MAX, f"in [0, {SEED_MAX}]"),
                    ("init_std", self.init_std >= 2 * SIGMA_MIN, f">= {2 * SIGMA_MIN:g} (twice the actor's least std)"),
@@ -213,9 +218,11 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
-        self.task_cfg = TaskConfig(max_steps=cfg.max_steps, velocity_in_state=cfg.velocity_in_state,
-                                   steer_in_state=cfg.steer_in_state, fuzzy_in_state=cfg.fuzzy_in_state,
-                                   w_time=cfg.time_penalty, w_yaw=cfg.yaw_weight, w_realise=cfg.realise_weight)
+        task = TaskConfig(max_steps=cfg.max_steps, velocity_in_state=cfg.velocity_in_state,
+                          steer_in_state=cfg.steer_in_state, fuzzy_in_state=cfg.fuzzy_in_state)
+        if cfg.reward == "paper":  # the method's weights, and the shaping this config adds to them
+            task = replace(task, w_time=cfg.time_penalty, w_yaw=cfg.yaw_weight, w_realise=cfg.realise_weight)
+        self.task_cfg = task.with_reward(cfg.reward) if cfg.reward != "paper" else task
         pool = layout_pool(default_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
                                                          cfg.seed, cfg.difficulty, structure=cfg.structure),
                            progress=progress)
@@ -226,7 +233,7 @@ class Trainer:
                                   progress=progress)
         self.env = FastVecNav(cfg.envs, cfg.mode, pool=pool, task_config=self.task_cfg, seed=cfg.seed,
                               controller=controller_settings(cfg),
-                              route_pool=routes, route_frac=cfg.route_frac, route_steps=cfg.route_steps,
+                              route_pool=routes, route_frac=cfg.route_frac, route_steps=cfg.route_steps or None,
                               route_lookahead=cfg.route_lookahead)
         if cfg.init_actor and not resume:  # the clone's actor shape, its mode head included, is the run's
             self.cfg = cfg = replace(cfg, sac=replace(cfg.sac, modes=int(Policy.load(cfg.init_actor).actor.modes)))
@@ -237,6 +244,7 @@ class Trainer:
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.episode = 0
+        self.episodes_seen: deque = deque(maxlen=1000)  # outcome, return and terms of the newest episodes
         self.env_steps = 0
         self.wall0 = 0.0
         self._t0 = time.perf_counter()  # run() restarts it; set here so save() works before run()
@@ -323,6 +331,7 @@ class Trainer:
         ep_ret, ep_len = np.zeros(n), np.zeros(n, dtype=int)
         ep_drag, ep_jerk = np.zeros(n), np.zeros(n)
         ep_modes = np.zeros((n, 4))
+        ep_terms: dict[str, np.ndarray] = {}  # each reward term's sum over the episode so far
         prev_acc = np.zeros((n, 2))
         recent = deque(maxlen=100)
         bar = _progress(cfg.episodes, self.episode, self.progress)
@@ -368,6 +377,9 @@ class Trainer:
                 self.env_steps += n
                 ep_ret += rew
                 ep_len += 1
+                for k in REWARD_TERMS:
+                    if k in info:
+                        ep_terms[k] = ep_terms.get(k, np.zeros(n)) + info[k]
                 ep_drag += info["drag"]
                 ep_jerk += np.linalg.norm(info["accel"] - prev_acc, axis=1) / self.task_cfg.dt
                 prev_acc = np.where(done[:, None], 0.0, info["accel"])
@@ -388,17 +400,23 @@ class Trainer:
                     ep_demo[i] = is_demo(i)  # what drives env i's next episode
                     if not row["demo"]:  # the demonstrator's episodes neither count nor raise the level
                         recent.append(row["success"])
+                        self.episodes_seen.append({"outcome": outcome(row), "return": row["return"],
+                                                   "length": row["length"],
+                                                   **{k: float(v[i]) for k, v in ep_terms.items()}})
                         if not row["route"]:  # the curriculum moves the point goals only
                             self._curriculum(row["success"])
                         for k in ("return", "success", "drag", "jerk", "q", "alpha"):
                             tb.add_scalar(f"episode/{k}", row[k], self.episode)
                     ep_ret[i], ep_len[i], ep_drag[i], ep_jerk[i], ep_modes[i] = 0, 0, 0, 0, 0
+                    for v in ep_terms.values():
+                        v[i] = 0.0
                     bar.update(1)
                     elapsed = max(time.perf_counter() - self._t0, 1e-9)
                     bar.set_postfix(ret=f"{row['return']:.1f}", sr100=f"{np.mean(recent) if recent else 0:.2f}",
                                     level=f"{self.level:.1f}", sps=f"{(self.env_steps - steps0) / elapsed:.0f}")
                     if self.episode % cfg.checkpoint_every == 0:
                         self.save()
+                        atomic.write_text(self.out / "returns.md", return_table(self.episodes_seen) + "\n")
                     if self.episode >= cfg.episodes:
                         break
         except KeyboardInterrupt:
@@ -411,6 +429,11 @@ class Trainer:
             fcsv.close()
             tb.close()
         plot_curves(csv_path, self.out / "curves.png", title=f"SAC {cfg.mode} (seed {cfg.seed})")
+        table = return_table(self.episodes_seen)
+        atomic.write_text(self.out / "returns.md", table + "\n")
+        if self.progress:
+            tqdm.write(f"episode returns by outcome, the last {len(self.episodes_seen)} episodes "
+                       f"(reward {cfg.reward}):\n{table}")
         summary = {"episodes": self.episode, "env_steps": self.env_steps, "updates": self.agent.updates,
                    "wall_s": self._wall(), "success_last100": float(np.mean(recent)) if recent else 0.0,
                    "interrupted": interrupted}
@@ -472,6 +495,35 @@ class Trainer:
                 "jerk": float(ep_jerk[i] / length), "q": self.last_stats["q"], "alpha": self.last_stats["alpha"],
                 "entropy": self.last_stats["entropy"],
                 **{f"mode_{m}": float(s) for m, s in zip(("SM", "OM", "LM", "RM"), shares)}}
+
+
+REWARD_TERMS = ("progress", "safety", "stability", "terminal", "time", "realise")  # the env's info names them
+OUTCOMES = ("success", "timeout", "collision")
+
+
+def outcome(row: dict) -> str:
+    """An episode's outcome from its metrics row: success, collision, or timeout (neither)."""
+    return "success" if row["success"] else "collision" if row["collision"] else "timeout"
+
+
+def return_table(episodes) -> str:
+    """Markdown table of measured episode returns by outcome: episodes, mean length, mean
+    return (and its spread) and the mean of each reward term. Under a well-posed reward
+    the successful episodes' return is far above the timed-out and collided ones'."""
+    episodes = list(episodes)
+    terms = [k for k in REWARD_TERMS if any(k in e for e in episodes)]
+    rows = ["| outcome | episodes | steps | return (sd) | " + " | ".join(terms) + " |",
+            "|---|---|---|---|" + "---|" * len(terms)]
+    for name in OUTCOMES:
+        group = [e for e in episodes if e["outcome"] == name]
+        if not group:
+            rows.append(f"| {name} | 0 | - | - | " + " | ".join("-" for _ in terms) + " |")
+            continue
+        ret = np.array([e["return"] for e in group])
+        rows.append(f"| {name} | {len(group)} | {np.mean([e['length'] for e in group]):.0f} | "
+                    f"{ret.mean():.2f} ({ret.std():.2f}) | "
+                    + " | ".join(f"{np.mean([e.get(k, 0.0) for e in group]):.2f}" for k in terms) + " |")
+    return "\n".join(rows)
 
 
 def demo_action(env: FastVecNav, obs: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarray:

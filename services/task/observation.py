@@ -70,6 +70,14 @@ from services.fuzzy.controller import BatchFuzzyController, FuzzyController
 from services.sim.lidar import N_SECTORS, LidarConfig, normalise
 
 OBS_DIM = N_SECTORS + 5
+ROUTE_BASE_TIME = 20.0  # [s] a route's time limit T = ROUTE_BASE_TIME + ROUTE_TIME_PER_M L* (the evaluation's too)
+ROUTE_TIME_PER_M = 4.0  # [s/m], L* the shortest path's length
+
+
+def route_time_limit(length: float) -> float:
+    """[s] the time a route of shortest-path length ``length`` [m] may take:
+    T = 20 s + 4 s/m L* (the evaluation's limit, and the training routes')."""
+    return ROUTE_BASE_TIME + ROUTE_TIME_PER_M * float(length)
 FUZZY_DIM = len(MODE_NAMES) + 1 + 3  # mode one-hot, dwell left, internal command
 
 
@@ -95,11 +103,29 @@ class TaskConfig:
     w_yaw: float | None = None  # shaping: weight of |wz| in R_stability (None = l_st, the method's)
     w_realise: float = 0.0  # shaping: cost of the part of a command the chosen motion mode cannot drive (0 = off)
 
+    def with_reward(self, name: str) -> "TaskConfig":
+        """These settings with reward ``name``: ``paper`` (the method's weights) or ``arrival``."""
+        if name not in REWARDS:
+            raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {name!r}")
+        return replace(self, **REWARDS[name])
+
     @classmethod
     def markov(cls, **kw) -> "TaskConfig":
         """The Markov state: twist, wheel angles and the fuzzy layer's state, 41 + 3 + 4 + 8 = 56 values."""
         return cls(**{"velocity_in_state": True, "steer_in_state": True, "fuzzy_in_state": True, **kw})
 
+
+# The rewards a run may train on. ``arrival`` keeps the method's terms and reweighs them so
+# that arriving is the best return (measured: experiments/reward/LOG.md): a metre of route
+# progress is worth 1, a full-rate turn (0.32 rad/s) costs 0.0064 a step against up to
+# 0.075 of progress, each step costs 0.01 (a timeout pays for all its steps), arrival +10,
+# a collision -10.
+REWARDS: dict[str, dict[str, float]] = {
+    "paper": {"w_progress": 0.5, "w_safety": 0.3, "w_stability": 0.5, "w_yaw": None, "w_time": 0.0,
+              "r_goal": 15.0, "r_collision": -15.0},
+    "arrival": {"w_progress": 1.0, "w_safety": 0.1, "w_stability": 0.05, "w_yaw": 0.02, "w_time": 0.01,
+                "r_goal": 10.0, "r_collision": -10.0},
+}
 
 STATE_FLAGS = ("velocity_in_state", "steer_in_state", "fuzzy_in_state")  # the variants a policy.json records
 

@@ -26,6 +26,7 @@ for the observation returned (a critic may train with it; no actor may act on it
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -46,7 +47,7 @@ from services.sim.occupancy import distance_field
 from services.sim.scenario import Scenario
 from services.task.env import ACTION_DIMS, WheelMapper, realise_cost
 from services.task.observation import (FuzzyState, TaskConfig, goal_polar, make_obs, obs_bounds, obs_dim,
-                                       reward_terms)
+                                       reward_terms, route_time_limit)
 
 
 @dataclass
@@ -87,7 +88,7 @@ class FastVecNav(VectorEnv):
                  pool_config: PoolConfig = PoolConfig(), robot: RobotConfig | None = None,
                  lidar: LidarConfig = LidarConfig(), task_config: TaskConfig = TaskConfig(),
                  controller: ControllerSettings = ControllerSettings(), seed: int = 0,
-                 route_pool: list[Scenario] | None = None, route_frac: float = 0.0, route_steps: int = 300,
+                 route_pool: list[Scenario] | None = None, route_frac: float = 0.0, route_steps: int | None = 300,
                  route_lookahead: float = LOOKAHEAD):
         self.robot = robot or default_robot()
         self.lidar, self.cfg = lidar, task_config
@@ -95,7 +96,10 @@ class FastVecNav(VectorEnv):
         if route_frac > 0 and not route_pool:
             raise ValueError("route_frac > 0 needs a route_pool of layouts")
         self.route_pool, self.route_frac = route_pool or [], float(route_frac)
-        self.route_steps, self.route_lookahead = int(route_steps), float(route_lookahead)
+        # None: each route's own limit, the evaluation's T = 20 s + 4 s/m L* (route_time_limit)
+        self.route_steps = None if route_steps is None else int(route_steps)
+        self.route_lookahead = float(route_lookahead)
+        self.limit = np.full(n, task_config.max_steps)  # [steps] this episode's length
         self.follower: list = [None] * n  # WaypointFollower of a route episode, None for a point goal
         self.final_goal = np.zeros((n, 2))  # [m] the route's end (= goal for point goals)
         self._planners: dict[int, object] = {}
@@ -133,6 +137,8 @@ class FastVecNav(VectorEnv):
         except PlanningError:
             return None  # (the generator checks reachability; a snap failure falls back to a point goal)
         self.follower[i] = WaypointFollower(path, lookahead=self.route_lookahead)
+        self.limit[i] = self.route_steps if self.route_steps is not None else \
+            math.ceil(route_time_limit(path.reference_length) / self.cfg.dt)
         return scn, np.asarray(task.start, dtype=float)
 
     def _reset_idx(self, idx: np.ndarray, rebuild: bool = True) -> None:
@@ -149,6 +155,7 @@ class FastVecNav(VectorEnv):
                 if self.goal_range is not None:
                     self.goal[i] = self._near_goal(scn, np.asarray(task.start[:2]), np.asarray(task.goal))
                 self.final_goal[i] = self.goal[i]
+                self.limit[i] = self.cfg.max_steps
             if rebuild:
                 self.world.scenarios[i] = scn
         if rebuild:
@@ -223,7 +230,7 @@ class FastVecNav(VectorEnv):
         reward = sum(terms.values())
         self.d = d
         terminated = success | collision
-        truncated = ~terminated & (self.steps >= np.where(route, self.route_steps, self.cfg.max_steps))
+        truncated = ~terminated & (self.steps >= self.limit)
         info = {**terms, "is_success": success, "collision": collision,
                 "drag": np.sqrt(np.sum(self.world.drag**2, axis=1)), "mode": self.mapper.last_mode.copy(),
                 "twist": self.world.twist.copy(), "accel": self.world.accel.copy(), "final_obs": obs.copy(),

@@ -42,6 +42,7 @@ curriculum_success: 0.7
 curriculum_step: 0.1
 
 # the method's reward (no shaping)
+reward: paper
 time_penalty: 0.0
 realise_weight: 0.0
 yaw_weight: null
