@@ -344,3 +344,30 @@ def test_follower_does_not_jump_to_a_later_part_of_a_hairpin():
     assert np.allclose(g, [3.0, 0.0])
     assert not fol.done(2.0, 0.6)
     assert fol.progress == pytest.approx(2.0 / 21.0)
+
+
+def test_the_batch_follower_gives_each_routes_carrot_as_the_follower_does():
+    """BatchFollower (the training env's) against WaypointFollower on random paths with
+    repeated points, robots wandering about them: the same carrots, progress and length left."""
+    from services.planner.follower import BatchFollower
+
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(40):
+        batch, single = BatchFollower(5), []
+        for i in range(5):
+            pts = np.cumsum(rng.normal(0.0, 1.5, (int(rng.integers(1, 12)), 2)), axis=0)
+            if len(pts) > 2 and rng.random() < 0.3:
+                pts[2] = pts[1]  # a zero-length segment
+            single.append(WaypointFollower(pts))
+            batch.set(i, pts)
+        for step in range(30):
+            xy = np.array([f.points[min(step // 4, len(f.points) - 1)] + rng.normal(0.0, 0.5, 2) for f in single])
+            goals, left = batch.local_goals(xy)
+            for i, f in enumerate(single):
+                g = f.local_goal(*xy[i])
+                worst = max(worst, float(np.abs(g - goals[i]).max()), abs(f.s - batch.s[i]),
+                            abs(f.length - min(f.s + f.lookahead, f.length) - left[i]))
+    assert worst < 1e-12
+    batch.clear(0)
+    assert batch.local_goals(np.zeros((5, 2)))[1][0] == 0.0  # an inactive row has no route left

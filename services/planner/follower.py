@@ -95,3 +95,70 @@ class WaypointFollower:
 
     def reset(self) -> None:
         self.s = 0.0
+
+
+class BatchFollower:
+    """The carrots of N routes at once: :class:`WaypointFollower`'s projection and local goal,
+    vectorised over routes (the training env steps 16-64 of them together).
+
+    Paths are padded to the longest (a repeated end point adds zero-length segments, which
+    neither projection nor interpolation can land inside). Route i is followed from
+    :meth:`set` until :meth:`clear`; inactive rows return their last goal.
+    """
+
+    def __init__(self, n: int, lookahead: float = LOOKAHEAD, window: float | None = None):
+        if lookahead <= 0:
+            raise ValueError(f"lookahead must be > 0, got {lookahead}")
+        self.n, self.lookahead = n, float(lookahead)
+        self.window = float(window) if window is not None else 2.0 * self.lookahead  # [m]
+        self.points = np.zeros((n, 2, 2))  # (N, P, 2) [m]
+        self.s0 = np.zeros((n, 2))  # (N, P) arc length at each point [m]
+        self.length = np.zeros(n)  # [m]
+        self.s = np.zeros(n)  # [m] each route's projection, never decreasing
+        self.active = np.zeros(n, dtype=bool)
+
+    def set(self, i: int, path: np.ndarray) -> None:
+        """Follow ``path`` (K, 2) [m] in row i from its start."""
+        pts = np.asarray(path, dtype=float).reshape(-1, 2)
+        if len(pts) == 0:
+            raise ValueError("BatchFollower: empty path")
+        if len(pts) > self.points.shape[1]:  # widen every row, padding with its own end point
+            extra = len(pts) - self.points.shape[1]
+            self.points = np.concatenate([self.points, np.repeat(self.points[:, -1:], extra, axis=1)], axis=1)
+            self.s0 = np.concatenate([self.s0, np.repeat(self.s0[:, -1:], extra, axis=1)], axis=1)
+        pad = np.vstack([pts, np.repeat(pts[-1:], self.points.shape[1] - len(pts), axis=0)])
+        self.points[i] = pad
+        self.s0[i] = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pad, axis=0), axis=1))])
+        self.length[i], self.s[i], self.active[i] = self.s0[i, -1], 0.0, True
+
+    def clear(self, i: int) -> None:
+        self.active[i] = False
+
+    def point_at(self, s: np.ndarray) -> np.ndarray:
+        """Path points (N, M, 2) at arc lengths s (N, M) [m] of each row, clamped to the path."""
+        s = np.clip(s, 0.0, self.length[:, None])
+        k = self.s0.shape[1] - 1
+        j = np.clip((self.s0[:, None, :] <= s[..., None]).sum(axis=-1) - 1, 0, max(k - 1, 0))
+        take = lambda a, idx: np.take_along_axis(a, idx, axis=1)  # noqa: E731
+        s_lo, s_hi = take(self.s0, j), take(self.s0, np.minimum(j + 1, k))
+        p_lo = np.take_along_axis(self.points, j[..., None], axis=1)
+        p_hi = np.take_along_axis(self.points, np.minimum(j + 1, k)[..., None], axis=1)
+        f = np.where(s_hi > s_lo, (s - s_lo) / np.maximum(s_hi - s_lo, 1e-12), 0.0)
+        return p_lo + f[..., None] * (p_hi - p_lo)
+
+    def local_goals(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For robots at xy (N, 2) [m]: the carrots (N, 2) ``lookahead`` ahead of each
+        route's projection (within [s, s + window], never back), and the path length left
+        beyond each carrot, L - min(s + lookahead, L) [m] (0 in inactive rows)."""
+        p = np.asarray(xy, dtype=float)[:, None, :]
+        a, b = self.points[:, :-1], self.points[:, 1:]
+        seg = b - a
+        l2 = np.maximum(np.sum(seg * seg, axis=-1), 1e-12)
+        t = np.clip(np.sum((p - a) * seg, axis=-1) / l2, 0.0, 1.0)
+        lo, hi = self.s[:, None], self.s[:, None] + self.window
+        cand = np.clip(self.s0[:, :-1] + t * np.sqrt(np.sum(seg * seg, axis=-1)), lo, hi)
+        dist = np.linalg.norm(self.point_at(cand) - p, axis=-1)
+        best = np.take_along_axis(cand, np.argmin(dist, axis=1)[:, None], axis=1)[:, 0]
+        self.s = np.where(self.active, np.maximum(self.s, best), self.s)
+        ahead = np.minimum(self.s + self.lookahead, self.length)
+        return self.point_at(ahead[:, None])[:, 0], np.where(self.active, self.length - ahead, 0.0)

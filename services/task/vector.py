@@ -39,7 +39,7 @@ from gymnasium.vector.utils import batch_space
 from services.common.robot import RobotConfig, default_robot
 from services.fuzzy.controller import ControllerSettings
 from services.planner.astar import GlobalPlanner, PlanningError
-from services.planner.follower import LOOKAHEAD, WaypointFollower
+from services.planner.follower import LOOKAHEAD, BatchFollower, WaypointFollower
 from services.sim.fast import FastWorld
 from services.sim.layouts import random_layout
 from services.sim.lidar import LidarConfig, reduce_scan
@@ -101,6 +101,7 @@ class FastVecNav(VectorEnv):
         self.route_lookahead = float(route_lookahead)
         self.limit = np.full(n, task_config.max_steps)  # [steps] this episode's length
         self.follower: list = [None] * n  # WaypointFollower of a route episode, None for a point goal
+        self.routes = BatchFollower(n, lookahead=route_lookahead)  # their carrots, computed together
         self.final_goal = np.zeros((n, 2))  # [m] the route's end (= goal for point goals)
         self._planners: dict[int, object] = {}
         self._np_random, self._np_random_seed = seeding.np_random(seed)  # episode draws: tasks, routes, near goals
@@ -126,6 +127,7 @@ class FastVecNav(VectorEnv):
     def _route(self, i: int) -> tuple[Scenario, np.ndarray] | None:
         """A route episode for env i (a planned pool task), or None if this reset is a point goal."""
         self.follower[i] = None
+        self.routes.clear(i)
         if not self.route_pool or self.np_random.random() >= self.route_frac:
             return None
         k = int(self.np_random.integers(len(self.route_pool)))
@@ -137,6 +139,7 @@ class FastVecNav(VectorEnv):
         except PlanningError:
             return None  # (the generator checks reachability; a snap failure falls back to a point goal)
         self.follower[i] = WaypointFollower(path, lookahead=self.route_lookahead)
+        self.routes.set(i, self.follower[i].points)
         self.limit[i] = self.route_steps if self.route_steps is not None else \
             math.ceil(route_time_limit(path.reference_length) / self.cfg.dt)
         return scn, np.asarray(task.start, dtype=float)
@@ -180,11 +183,12 @@ class FastVecNav(VectorEnv):
     def _targets(self) -> tuple[np.ndarray, np.ndarray]:
         """(goal the policy sees (N, 2), goal distance of the reward (N,)): d_route on routes."""
         target, extra = self.goal.copy(), np.zeros(self.n)
-        for i, f in enumerate(self.follower):
-            if f is not None:
-                x, y = self.world.pose[i, :2]
-                target[i] = f.local_goal(x, y)
-                extra[i] = f.length - min(f.s + f.lookahead, f.length)
+        on = self.routes.active
+        if on.any():
+            carrot, extra = self.routes.local_goals(self.world.pose[:, :2])
+            target[on] = carrot[on]
+            for i in np.flatnonzero(on):  # the followers' own progress, for whoever reads them
+                self.follower[i].s = float(self.routes.s[i])
         return target, np.hypot(*(target - self.world.pose[:, :2]).T) + extra
 
     def observe(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
