@@ -39,9 +39,14 @@ def _env_rate(backend: str, steps: int, scenario: str = "S2") -> float:
 
 def _batch_rate(n: int, steps: int) -> float:
     pool = layout_pool(default_robot(), PoolConfig(layouts=16, tasks_per_layout=4))
-    env = FastVecNav(n, pool=pool, seed=0)
+    return _vec_rate(FastVecNav(n, pool=pool, seed=0), steps)
+
+
+def _vec_rate(env: FastVecNav, steps: int) -> float:
+    """Env steps per second of a vector env under uniform random actions, after 5 untimed steps."""
     env.reset()
     rng = np.random.default_rng(0)
+    n = env.num_envs
     for _ in range(5):
         env.step(rng.uniform(-1, 1, (n, 3)))
     t0 = time.perf_counter()
@@ -57,15 +62,7 @@ def _route_rate(n: int, steps: int) -> float:
     pool = layout_pool(robot, PoolConfig(layouts=4, tasks_per_layout=2))
     routes = layout_pool(robot, PoolConfig(layouts=16, tasks_per_layout=6, dist_range=(3.0, 12.0), seed=1,
                                            structure=0.5))
-    env = FastVecNav(n, pool=pool, route_pool=routes, route_frac=1.0, route_steps=None, seed=0)
-    env.reset()
-    rng = np.random.default_rng(0)
-    for _ in range(5):
-        env.step(rng.uniform(-1, 1, (n, 3)))
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        env.step(rng.uniform(-1, 1, (n, 3)))
-    return n * steps / (time.perf_counter() - t0)
+    return _vec_rate(FastVecNav(n, pool=pool, route_pool=routes, route_frac=1.0, route_steps=None, seed=0), steps)
 
 
 def measure(quick: bool = False) -> dict:
