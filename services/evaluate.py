@@ -405,7 +405,7 @@ def plot_trials(trials: list[Trial], out_dir: Path, all_results: dict[str, dict[
         ax.set_aspect("equal")
         ax.set_title(f"{scn_name} - {method}: trajectories coloured by motion mode (x = failure)")
         fig.tight_layout()
-        with atomic.atomic_path(out_dir / f"traj_{scn_name}_{method}.png") as tmp:
+        with atomic.atomic_path(out_dir / f"traj_{scn_name.replace(':', '-')}_{method}.png") as tmp:
             fig.savefig(tmp, dpi=100)
         plt.close(fig)
     if all_results:

@@ -266,3 +266,17 @@ def test_the_vector_env_gives_the_critic_the_movers_motion():
     assert m[0, 0, 2:4] == pytest.approx(env.world.movers.vel[0, nearest])  # the robot at rest
     _, _, _, _, info = env.step(np.zeros((2, 3), dtype=np.float32))
     assert info["movers"].shape == (2, 4, 5) and info["struck"].shape == (2,)
+
+
+def test_the_evaluation_runs_blind_movers_as_rows_of_their_own():
+    from services.eval_cli import with_movers
+    from services.evaluate import compare_table
+
+    assert with_movers(["S1", "S2", "S3"], None) == ["S1", "S2", "S3"]
+    assert with_movers(["S1", "S2", "S3"], "both") == ["S1", "S2", "S3", "S3:blind"]  # S1, S2 have no movers
+    assert with_movers(["S1", "S3"], "blind") == ["S1", "S3:blind"]
+    row = {"PP": 0.05, "AS": 0.4, "PE": 95.0, "SR": 50.0, "successes": 1, "trials": 2, "collisions": 1, "struck": 1}
+    table = compare_table({"dwa": {"S3:blind": row, "S3": row, "S1": row}})
+    lines = [ln.split("|")[1].strip() for ln in table.splitlines()[2:]]
+    assert lines == ["S1", "S3", "S3:blind"]  # in order, the blind row after its scenario
+    assert table.splitlines()[-1].endswith("| 0 / 1 |") and "/ 66.7 |" not in table.splitlines()[-1]  # no paper row
