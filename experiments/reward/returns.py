@@ -15,7 +15,8 @@ A quarter of the envs drive the policy's actions at a quarter of their size, so 
 some routes time out. It prints, per reward and outcome, the episodes, the mean return (and its spread), the
 mean of each term, and the return discounted at gamma from the first step.
 
-    python -m experiments.reward.returns --episodes 150
+    python -m experiments.reward.returns --episodes 160
+    python -m experiments.reward.returns --policy runs/arrival_s0 --slow 0   # in-distribution success
 """
 
 from __future__ import annotations
@@ -35,12 +36,12 @@ from services.task.vector import FastVecNav, PoolConfig, layout_pool
 TERMS = ("progress", "safety", "stability", "yaw", "time", "terminal")
 
 
-def collect(episodes: int, envs: int, seed: int, slow: float = 0.25) -> list[dict]:
+def collect(episodes: int, envs: int, seed: int, slow: float = 0.25, policy_dir: str = str(DEFAULT_POLICY)) -> list[dict]:
     """Episodes of the shipped policy on fresh training-like routes: raw per-step sums.
     A share ``slow`` of the envs drive its actions at a quarter of their size, a dawdler
     whose routes time out."""
     robot = default_robot()
-    policy = Policy.load(DEFAULT_POLICY)
+    policy = Policy.load(policy_dir)
     task = policy_state(policy.meta, TaskConfig()).with_reward("paper")
     routes = layout_pool(robot, PoolConfig(layouts=48, tasks_per_layout=6, dist_range=(3.0, 12.0), seed=seed + 1000,
                                            structure=0.5))
@@ -106,9 +107,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--envs", type=int, default=16)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gamma", type=float, default=0.99)
+    p.add_argument("--policy", default=str(DEFAULT_POLICY), help="policy directory (default: the shipped one)")
+    p.add_argument("--slow", type=float, default=0.25, help="share of envs driving at a quarter size (0: none)")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    eps = collect(a.episodes, a.envs, a.seed)
+    eps = collect(a.episodes, a.envs, a.seed, a.slow, a.policy)
+    counts = {k: sum(e["outcome"] == k for e in eps) for k in ("success", "timeout", "collision")}
+    print(f"{a.policy}: {len(eps)} routes, " + ", ".join(f"{k} {v} ({100 * v / len(eps):.1f} %)"
+                                                        for k, v in counts.items()) + "\n")
     for name in REWARDS:
         print(table(eps, name, a.gamma) + "\n")
     return 0
