@@ -61,3 +61,33 @@ def test_scans_agree(scenario, task):
     sf, _ = reduce_scan(ROBOT, LIDAR, rf)
     assert np.median(np.abs(sp - sf)) < 0.05
     assert np.mean(np.abs(rp - rf) < 0.05) > 0.9  # 90 % of the beams within 5 cm
+
+
+def _dense_ray_segments(o, d, seg, rmax):
+    """Every ray against every segment, no culling: what fast._ray_segments must equal."""
+    oo, dd, sg = o.astype(np.float32), d.astype(np.float32), seg.astype(np.float32)
+    ax, ay = sg[:, None, :, 0], sg[:, None, :, 1]
+    ex, ey = sg[:, None, :, 2] - ax, sg[:, None, :, 3] - ay
+    wx, wy = ax - oo[..., 0:1], ay - oo[..., 1:2]
+    dx, dy = dd[..., 0:1], dd[..., 1:2]
+    den = dx * ey - dy * ex
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t, u = (wx * ey - wy * ex) / den, (wx * dy - wy * dx) / den
+    return np.where((t > 0) & (u >= 0) & (u <= 1), t, np.float32(rmax)).min(axis=2).astype(float)
+
+
+def test_back_face_culling_casts_the_same_ranges():
+    """The fast backend's culled ray cast against the dense one, robots anywhere (some
+    inside a box, as after a collision): the same ranges, bit for bit."""
+    from services.sim.fast import FastWorld, _ray_segments
+    from services.sim.layouts import random_layout
+
+    rng = np.random.default_rng(3)
+    scns = [random_layout(rng, ROBOT, n_tasks=2, structure=float(k % 2)) for k in range(6)]
+    world = FastWorld(ROBOT, scns, seed=0)
+    for _ in range(5):
+        x0, y0, x1, y1 = scns[0].bounds
+        world.reset(np.arange(6), np.column_stack([rng.uniform(x0, x1, 6), rng.uniform(y0, y1, 6),
+                                                    rng.uniform(-np.pi, np.pi, 6)]))
+        o, d = world._world_beams()
+        assert np.array_equal(_ray_segments(o, d, world._seg, 10.0), _dense_ray_segments(o, d, world._seg, 10.0))

@@ -328,11 +328,16 @@ def _cross(ax, ay, bx, by):
 
 
 def _ray_segments(o: np.ndarray, d: np.ndarray, seg: np.ndarray, rmax: float) -> np.ndarray:
-    """Nearest hit distance of rays (N, R) against segments (N, S) -> (N, R).
+    """Nearest hit distance of rays (N, R) against box outlines (N, S = 4 K) -> (N, R).
 
     Rays come from only two origins per robot (the LiDARs), so the terms that depend on
     the origin and the segment, w = a - o and (a - o) x e, are computed once per
     (robot, LiDAR, segment); only d x e and w x d are per beam. float32 throughout.
+
+    Back faces are culled: the outlines run counter-clockwise, so an edge faces a LiDAR
+    at o when (a - o) x e < 0, and a ray meets a box's front edge before its back one.
+    Only where o is inside a box (every edge faces away) are its edges all kept. Each
+    LiDAR then casts against its own facing edges (about half), the same hits.
     """
     n, r = o.shape[:2]
     n_l = 2
@@ -343,14 +348,20 @@ def _ray_segments(o: np.ndarray, d: np.ndarray, seg: np.ndarray, rmax: float) ->
     ax, ay = sg[:, None, :, 0], sg[:, None, :, 1]  # (N, 1, S)
     ex, ey = sg[:, None, :, 2] - ax, sg[:, None, :, 3] - ay
     wx, wy = ax - o2[..., 0:1], ay - o2[..., 1:2]  # (N, L, S)
-    tn = (wx * ey - wy * ex)[:, :, None, :]  # (N, L, 1, S)
+    tn = wx * ey - wy * ex  # (N, L, S)
+    inside = (tn > 0).reshape(n, n_l, -1, 4).all(axis=3)  # (N, L, K): the LiDAR is inside box k
+    keep = (tn < 0) | np.repeat(inside, 4, axis=2)
+    k = max(int(keep.sum(axis=2).max()), 1)
+    idx = np.argsort(~keep, axis=2, kind="stable")[..., :k]  # each LiDAR's kept edges first
+    pick = lambda v: np.take_along_axis(np.broadcast_to(v, tn.shape), idx, axis=2)  # noqa: E731
+    tn, ex, ey, wx, wy, kept = pick(tn), pick(ex), pick(ey), pick(wx), pick(wy), pick(keep)
     dx, dy = dd[..., 0:1], dd[..., 1:2]  # (N, L, B, 1)
-    den = dx * ey[:, :, None, :] - dy * ex[:, :, None, :]  # (N, L, B, S)
+    den = dx * ey[:, :, None, :] - dy * ex[:, :, None, :]  # (N, L, B, K')
     un = wx[:, :, None, :] * dy - wy[:, :, None, :] * dx
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = tn / den
+        t = tn[:, :, None, :] / den
         u = un / den
-    ok = (t > 0) & (u >= 0) & (u <= 1)
+    ok = (t > 0) & (u >= 0) & (u <= 1) & kept[:, :, None, :]
     hit = np.where(ok, t, np.float32(rmax)).min(axis=3)
     return hit.reshape(n, r).astype(float)
 
