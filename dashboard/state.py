@@ -145,6 +145,7 @@ class RobotState:
     estop_seen: float = -math.inf  # [s] receive time of that EStop
     latches: dict[str, tuple[bool, str, float]] = field(default_factory=dict)  # holder -> engaged, reason, t
     collisions: int = 0
+    struck: int = 0  # ... of which the other body's doing (a worker, a cart, a robot closed on it)
     last_collision: Collision | None = None
     last_seen: float | None = None  # receive time of the newest valid message [s]
     trail: deque[tuple[float, float, str]] = field(default_factory=lambda: deque(maxlen=TRAIL_LEN))
@@ -331,6 +332,7 @@ class FleetState:
             r.estop, r.estop_reason, r.estop_seen = msg.engaged, msg.reason, now  # type: ignore[attr-defined]
         elif topic == "collision":
             r.collisions += 1
+            r.struck += int(bool(msg.struck))  # type: ignore[union-attr]
             r.last_collision = msg  # type: ignore[assignment]
 
     def _drop(self, reason: BadMessage | str, topic: str) -> None:
@@ -417,6 +419,7 @@ class FleetState:
                 "estop": r.latch(now)["engaged"],
                 "estop_latch": r.latch(now),
                 "collisions": r.collisions,
+                "struck": r.struck,
                 "age_s": None if r.last_seen is None else max(0.0, now - r.last_seen),
                 "rates_hz": {t: round(m_.rate(now), 2) for t, m_ in sorted(r.rates.items())},
                 "latency_ms": {t: round(v * 1e3, 2) for t, v in sorted(r.latency.items())},

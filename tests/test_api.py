@@ -74,6 +74,10 @@ def test_state_validates_counts_and_derives_progress():
     assert len(fleet.robots["0"].trail) == 20 and len(fleet.robots["0"].history) == 10  # 10 Hz history
     fleet.ingest(k("0", "cancel"), encode(msgs.Cancel(2.0, 3)), 2.0)
     assert fleet.robot_snapshot("0", 2.0)["goal"] is None
+    fleet.ingest(k("0", "collision"), encode(msgs.Collision(2.0, "worker_0", struck=True)), 2.0)
+    fleet.ingest(k("0", "collision"), encode(msgs.Collision(2.1, "pillar_0")), 2.1)
+    snap = fleet.robot_snapshot("0", 2.1)
+    assert (snap["collisions"], snap["struck"]) == (2, 1)  # who hit whom, as the sim says
     fleet.liveliness(msgs.alive_key("sim", "0"), True)
     assert fleet.health(2.0)["alive"] == [{"service": "sim", "robot": "0"}]
     fleet.liveliness(msgs.alive_key("sim", "0"), False)
