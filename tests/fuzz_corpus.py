@@ -26,6 +26,7 @@ from services.common.msgs import (
     EStop,
     Goal,
     Imu,
+    ModeMsg,
     Obstacles,
     Odom,
     Reset,
@@ -53,6 +54,7 @@ SEEDS: dict[str, msgs.Message] = {
     "points": ScanPoints(1.0, [(2.0, 0.0), (2.0, 0.5)]),
     "imu": Imu(1.0, 0.0, 0.0, 0.0),
     "waypoint": Waypoint(1.0, 5.0, 17.0, 1),
+    "mode": ModeMsg(1.0, "OM", {"SM": 0.2, "OM": 0.7, "LM": 0.1, "RM": 0.0}, 0.3, 0.5, (0.2, 0.1, 0.0)),
 }
 
 HOSTILE: list[object] = [
