@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from services.common.robot import default_robot
+from services.policy.sac import SACConfig
 from services.policy.train import TrainConfig, Trainer, return_table
 from services.sim.lidar import LidarConfig
 from services.task.observation import REWARDS, TaskConfig, reward_terms, route_time_limit
@@ -96,3 +97,15 @@ def test_a_run_on_the_arrival_reward_logs_its_return_table(tmp_path):
     rows = (tmp_path / "metrics.csv").read_text().splitlines()[1:]
     learned = sum(r.split(",")[5] == "0" for r in rows)  # the warm-up demonstrator's episodes are not counted
     assert learned >= 1 and sum(int(line.split("|")[2]) for line in table.splitlines()[2:]) == learned
+
+
+def test_the_realise_cost_applies_under_the_arrival_reward_too(tmp_path):
+    """realise_weight prices what the motion modes drop, in either reward; arrival's own weights stay."""
+    cfg = TrainConfig(episodes=1, envs=2, layouts=2, tasks_per_layout=2, reward="arrival", realise_weight=0.03,
+                      sac=SACConfig(hidden=16))
+    assert cfg.problem() is None
+    tr = Trainer(cfg, tmp_path, progress=False)
+    assert tr.env.cfg.w_realise == 0.03 and tr.env.cfg.w_time == REWARDS["arrival"]["w_time"]
+    crab_and_turn = np.array([[0.0, 1.0, 1.0], [0.0, 1.0, 1.0]], dtype=np.float32)  # no single mode drives both
+    _, _, _, _, info = tr.env.step(crab_and_turn)
+    assert np.all(info["realise"] < 0.0)

@@ -138,10 +138,10 @@ class TrainConfig:
             "route_frac", "structure", "difficulty", "demo_until")]
         checks += [(name, getattr(self, name) is None or getattr(self, name) >= 0, ">= 0 (or null)")
                    for name in ("yaw_weight", "min_dwell")]
-        shaped = self.time_penalty or self.yaw_weight is not None or self.realise_weight
+        shaped = self.time_penalty or self.yaw_weight is not None  # realise_weight prices the modes, in either reward
         checks += [("reward", self.reward in REWARDS, f"one of {', '.join(REWARDS)}"),
                    ("time_penalty", self.reward == "paper" or not shaped,
-                    "0 with reward arrival (time_penalty, yaw_weight and realise_weight shape the paper reward)"),
+                    "0 with reward arrival (time_penalty and yaw_weight shape the paper reward)"),
                    ("mode", self.mode in MODES, f"one of {', '.join(MODES)}"),
                    ("warmup", self.warmup in WARMUPS, f"one of {', '.join(WARMUPS)}"),
                    ("seed", 0 <= self.seed <= SEED_MAX, f"in [0, {SEED_MAX}]"),
@@ -222,7 +222,9 @@ class Trainer:
                           steer_in_state=cfg.steer_in_state, fuzzy_in_state=cfg.fuzzy_in_state)
         if cfg.reward == "paper":  # the method's weights, and the shaping this config adds to them
             task = replace(task, w_time=cfg.time_penalty, w_yaw=cfg.yaw_weight, w_realise=cfg.realise_weight)
-        self.task_cfg = task.with_reward(cfg.reward) if cfg.reward != "paper" else task
+        if cfg.reward != "paper":
+            task = replace(task.with_reward(cfg.reward), w_realise=cfg.realise_weight)
+        self.task_cfg = task
         pool = layout_pool(default_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
                                                          cfg.seed, cfg.difficulty, structure=cfg.structure),
                            progress=progress)
