@@ -41,7 +41,7 @@ handshake completes. Limits: per client address, ``rate`` mutating calls per sec
 (token bucket, ``burst`` deep; beyond: 429 with ``Retry-After``; the e-stop is never
 limited), and at most ``max_streams`` concurrent ``/stream`` sockets (beyond: 1013).
 
-A refused command answers 404 (unknown robot), 409 (e-stop engaged) or 422 (a goal
+A refused command answers 404 (unknown robot), 409 (e-stop engaged, or a replayed robot) or 422 (a goal
 outside the map or in an obstacle, a NaN, a twist beyond the robot's limits, a wrong
 type) with ``{"detail": "<what is wrong>"}``.
 """
@@ -137,7 +137,7 @@ _ERRORS = {
     401: {"description": "no bearer token"},
     403: {"description": "wrong bearer token, or the monitor's (read-only)"},
     404: {"description": "unknown robot"},
-    409: {"description": "e-stop engaged"},
+    409: {"description": "e-stop engaged, or the robot is a replay"},
     422: {"description": "invalid command (outside the map, in an obstacle, NaN, beyond the limits, wrong type)"},
     429: {"description": "too many mutating calls from this address; retry after Retry-After seconds"},
 }

@@ -577,6 +577,7 @@ class DashboardApp:
             nodes.arrows.colors = np.asarray(cols, dtype=np.uint8).reshape(-1, 2, 3)
         mode = r.mode.mode if r.mode is not None else None
         text = f"robot {rid} · {mode or '--'}" + (" · E-STOP" if self._estopped(rid) else "")
+        text += " · REPLAY" if self.bridge.fleet.replayed(rid) else ""
         if text != nodes.mode_label:
             nodes.label.text = text
             nodes.mode_label = text
@@ -700,6 +701,8 @@ class DashboardApp:
         if content != self.mode_box.content:
             self.mode_box.content = content
         md = f"control: **{control}**" + (" &middot; **E-STOP**" if estop else "")
+        if fleet.replayed(rid):
+            md += " &middot; **REPLAY** (recorded data: commands refused)"
         if md != self.control_md.content:
             self.control_md.content = md
         goal = "none"

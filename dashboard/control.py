@@ -144,7 +144,14 @@ class FleetControl:
             op = self.operators[robot_id] = Operator()
         return op
 
+    def _not_replayed(self, robot_id: str, what: str) -> None:
+        """A replayed robot is a recording: nothing listens to its commands, and a live robot of
+        the same id (a forced replay) must not be driven from a view of the past."""
+        if self.fleet.replayed(robot_id):
+            raise CommandError(409, f"robot {robot_id} is a replay (swervenav replay): {what} is refused")
+
     def _not_stopped(self, robot_id: str, op: Operator, what: str) -> None:
+        self._not_replayed(robot_id, what)
         if op.estop:
             raise CommandError(409, f"robot {robot_id}: e-stop engaged ({op.estop_reason or 'operator'}); "
                                     f"release it before {what}")
@@ -203,6 +210,7 @@ class FleetControl:
     def cancel(self, robot_id: str, now: float, wall: float) -> list[Out]:
         """Drop the robot's goal and hold it still (``teleop`` at zero)."""
         op = self.operator(robot_id)
+        self._not_replayed(robot_id, "cancel")
         seen = self.fleet.robots.get(robot_id)
         goal_id = seen.goal.id if seen is not None and seen.goal is not None else op.goal_id
         op.hold_still()
@@ -231,6 +239,7 @@ class FleetControl:
         op = self.operator(robot_id)
         if mode not in ("auto", "teleop"):
             raise CommandError(422, f"control mode must be 'auto' or 'teleop', got {mode!r}")
+        self._not_replayed(robot_id, "switching control")
         if mode == "auto":
             self._not_stopped(robot_id, op, "switching to auto")
         op.hold_still()
@@ -284,6 +293,7 @@ class FleetControl:
     def release(self, robot_id: str, now: float, wall: float) -> list[Out]:
         """Release the e-stop; the robot stays in ``teleop`` at zero until told otherwise."""
         op = self.operator(robot_id)
+        self._not_replayed(robot_id, "releasing the e-stop")
         was = op.estop
         op.estop, op.estop_reason = False, ""
         op.hold_still()

@@ -352,6 +352,11 @@ class FleetState:
             else:
                 self.alive.discard(entry)
 
+    def replayed(self, robot_id: str) -> bool:
+        """Whether ``swervenav replay`` is showing robot ``robot_id`` (its liveliness token is up)."""
+        with self.lock:
+            return ("replay", robot_id) in self.alive
+
     def ingest_status(self, key_expr: str, payload: bytes, now: float) -> Status | None:
         """A status queryable's reply (``swervenav/<robot>/status/<service>``)."""
         parts = str(key_expr).split("/")
@@ -420,6 +425,7 @@ class FleetState:
                 "estop_latch": r.latch(now),
                 "collisions": r.collisions,
                 "struck": r.struck,
+                "replay": ("replay", r.id) in self.alive,  # recorded data (`swervenav replay`): commands refused
                 "age_s": None if r.last_seen is None else max(0.0, now - r.last_seen),
                 "rates_hz": {t: round(m_.rate(now), 2) for t, m_ in sorted(r.rates.items())},
                 "latency_ms": {t: round(v * 1e3, 2) for t, v in sorted(r.latency.items())},

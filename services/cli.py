@@ -16,6 +16,8 @@ SUBCOMMANDS = (
     "services.policy.cli",
     "services.eval_cli",
     "services.launcher.cli",
+    "services.record.cli",  # `swervenav record | replay | inspect`
+    "services.record.bridge",  # `swervenav foxglove`: the live view
     "dashboard.auth",  # `swervenav token show|rotate`: the dashboard API's tokens
 )
 

@@ -75,9 +75,9 @@ def test_core_drops_bad_input_by_reason_and_never_raises():
     assert a.drops.snapshot() == Counter(reason for reason, _, _ in bad)
     assert a.logged.snapshot() == {ODOM: 1, "/tf": 1} == b.logged.snapshot()
 
-    # valid on the bus, beyond Foxglove's uint32 seconds: the JSON is shown, the view is not
+    # valid on the bus, beyond Foxglove's uint32 seconds: shown, the view's stamp clamped (views.STAMP_MAX)
     assert a.handle(ODOM, wire(stamp=2.0**33), 2)
-    assert a.view_drops.snapshot() == {"view_range": 1} and a.logged.snapshot() == {ODOM: 2, "/tf": 1}
+    assert a.view_drops.snapshot() == {} and a.logged.snapshot() == {ODOM: 2, "/tf": 2}
 
     n = 0
     for topic in ("odom", "points", "mode", "obstacles"):  # mutated payloads: dropped or logged, never raised

@@ -28,6 +28,15 @@ from services.common.robot import ConfigError
 log = logging.getLogger(__name__)
 
 
+def stop_on_signals(stop_event: threading.Event | None = None) -> threading.Event:
+    """``stop_event`` (or a new one), set by SIGINT / SIGTERM when called from the main thread."""
+    stop_event = stop_event if stop_event is not None else threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop_event.set())
+    return stop_event
+
+
 def service_main(argv: list[str] | None, stop_event: threading.Event | None,
                  build_parser: Callable[[], argparse.ArgumentParser],
                  config_from_args: Callable[[argparse.Namespace], Any],
@@ -48,10 +57,7 @@ def service_main(argv: list[str] | None, stop_event: threading.Event | None,
     problem = validate(config) if validate is not None else None
     if problem:
         parser.error(problem)
-    stop_event = stop_event if stop_event is not None else threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop_event.set())
+    stop_event = stop_on_signals(stop_event)
     log.debug("config: %s", asdict(config))
     try:
         run(config, stop_event)

@@ -57,6 +57,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--secure", action="store_true",
                     help="the secure bus profile: every service authenticates to the router as itself (credentials "
                          "made in <run-dir>/bus, mode 0600) and may send only what stack.yaml says it publishes")
+    up.add_argument("--record", default=None, metavar="DIR",
+                    help="record the session's bus into DIR/swervenav-<date>-<time>.mcap (see `swervenav inspect`)")
     up.set_defaults(func=run_up)
 
     down = sub.add_parser("down", help="stop the stack started by `swervenav up`",

@@ -22,7 +22,7 @@ from services.common.robot import ConfigError
 from services.common.secure import credentials_path
 from services.launcher.goal import GoalRun, GoalSender
 from services.launcher.rundir import RunDir, default_run_dir
-from services.common.stack import ROOT, Stack
+from services.common.stack import ROOT, Instance, ServiceSpec, Stack
 from services.launcher.stack import launch_values
 from services.launcher.supervisor import Child, Output, restart_exited, stop_all, use_colour
 
@@ -85,6 +85,9 @@ class Launcher:
         self.bus_dir = self.run_dir.path / "bus" if getattr(args, "secure", False) else None
         if self.bus_dir is not None:
             self.stack = with_credentials(stack, self.bus_dir)
+            if getattr(args, "record", None) is not None:
+                raise ConfigError("--record does not run on the --secure bus yet (the recorder has no identity "
+                                  "in its ACL): record with `swervenav record --zenoh-credentials FILE` instead")
         self.children: list[Child] = []
         self._alive: set[str] = set()
         self._alive_lock = threading.Lock()
@@ -243,6 +246,24 @@ class Launcher:
         finally:
             self.run_dir.release()
 
+    def _recorder(self, env: dict[str, str]) -> Child | None:
+        """The recorder of ``--record DIR`` (a tap on the bus, not a node of stack.yaml's graph)."""
+        out = getattr(self.args, "record", None)
+        if out is None:
+            return None
+        spec = ServiceSpec("recorder", "services.record", optional=True)
+        argv = ("services.record", "--out-dir", str(Path(out).resolve()), "--quiet", "--connect", self.endpoint)
+        return Child(Instance("recorder", spec, None, argv), self.output, env, ROOT)
+
+    def _wait_token(self, who: str, timeout: float) -> bool:
+        """Wait until liveliness token ``<service>/<robot>`` is up (False after ``timeout`` s)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end and not self.stop_event.is_set():
+            if who in self.alive():
+                return True
+            self.stop_event.wait(0.05)
+        return False
+
     def _run(self, session, goal: tuple[float, float] | None) -> int:
         t0 = time.monotonic()
         self.say(f"zenoh router on {self.endpoint} (scouting off); stack {self.stack.source}")
@@ -252,6 +273,7 @@ class Launcher:
         skipped = [s.name for s in self.stack.services.values()
                    if s.optional and (self.args.no_dashboard or not s.available())]
         self.children = [Child(i, self.output, env, ROOT) for i in instances]
+        recorder = self._recorder(env)
         self.expected = self._expected_tokens()
         handles = [session.liveliness().declare_subscriber(f"{msgs.PREFIX}/alive/**", self.on_alive, history=True),
                    session.declare_subscriber(msgs.WORLD_RESET, self.on_reset)]
@@ -263,8 +285,13 @@ class Launcher:
                         session.declare_subscriber(msgs.key(r, "collision"), run.on_collision),
                         session.declare_subscriber(msgs.key(r, "odom"), run.on_odom),
                         session.declare_subscriber(msgs.key(r, "mode"), run.on_mode)]
+        if recorder is not None:  # first, so the file holds the services' first messages too
+            recorder.start()
+            self._wait_token("recorder/all", 15.0)
+            self.children.insert(0, recorder)
         for c in self.children:
-            c.start()
+            if c is not recorder:
+                c.start()
         self.write_state()
         self.say(f"started {', '.join(f'{c.name} (pid {c.pid})' for c in self.children)}")
         if skipped:
@@ -294,7 +321,9 @@ class Launcher:
                 self.say("stopping (signal or `swervenav down`)")
                 rc = 0 if run is None else 130
         finally:
-            stop_all(self.children)
+            stop_all([c for c in self.children if c is not recorder])
+            if recorder is not None:  # last: it keeps the services' final messages (a last protective stop)
+                stop_all([recorder])
             self.say(f"stopped {len(self.children)} services")
             handles.clear()
         if sender is not None and sender.summary:

@@ -47,7 +47,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 import threading
 import time
@@ -59,6 +58,7 @@ from typing import TYPE_CHECKING
 from services.common import msgs
 from services.common.args import integer
 from services.common.bus import BusConfig, BusConfigError, add_bus_args, bus_from_args, is_loopback
+from services.common.process import stop_on_signals
 
 if TYPE_CHECKING:  # heavy: imported where used, so `swervenav --help` stays fast
     import foxglove
@@ -293,12 +293,9 @@ def run(args: argparse.Namespace, stop_event: threading.Event | None = None) -> 
     import zenoh
 
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    stop = stop_event if stop_event is not None else threading.Event()
     try:
         cfg = config_from_args(args)
-        if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: stop.set())
+        stop = stop_on_signals(stop_event)
         bridge = serve(cfg, stop, on_ready=lambda text: print(text, flush=True))
     except ValueError as exc:  # a bad option, a refused bind, an unreadable certificate
         print(f"error: {exc}", file=sys.stderr)
