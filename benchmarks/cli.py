@@ -13,6 +13,8 @@ PARTS = {
     "loop": "benchmarks.bench_loop",
     "load": "benchmarks.bench_load",
     "estop": "benchmarks.bench_estop",
+    "record": "benchmarks.bench_record",
+    "ray": "benchmarks.bench_ray",  # needs the cluster extra
 }
 
 

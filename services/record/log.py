@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -110,12 +110,13 @@ class McapLog:
         self._last_flush = time.monotonic()
         self._closed = False
 
-    def _channel(self, topic: str, schema: str, encoding: str, schema_encoding: str, schema_data: bytes) -> int:
+    def _channel(self, topic: str, schema: str, encoding: str, schema_encoding: str,
+                 schema_data: Callable[[], bytes]) -> int:
         cid = self._channels.get(topic)
         if cid is None:
             sid = self._schemas.get(schema)
             if sid is None:
-                sid = self._schemas[schema] = self._writer.register_schema(schema, schema_encoding, schema_data)
+                sid = self._schemas[schema] = self._writer.register_schema(schema, schema_encoding, schema_data())
             cid = self._channels[topic] = self._writer.register_channel(topic, encoding, sid)
         return cid
 
@@ -134,14 +135,19 @@ class McapLog:
     def write_message(self, key_expr: str, msg: msgs.Message, recv_ns: int) -> None:
         """Record a valid message ``msg`` received on ``key_expr`` at ``recv_ns`` [ns]."""
         cls = type(msg)
-        cid = self._channel(key_expr, schema_name(cls), "json", "jsonschema", json.dumps(json_schema(cls)).encode())
+        cid = self._channels.get(key_expr)
+        if cid is None:
+            cid = self._channel(key_expr, schema_name(cls), "json", "jsonschema",
+                                lambda: json.dumps(json_schema(cls)).encode())
         pub_ns = int(msg.stamp * 1e9)
         self._writer.add_message(cid, log_time=recv_ns, data=_json(msg), publish_time=pub_ns)
         self.written[key_expr] = self.written.get(key_expr, 0) + 1
         if self.foxglove:
             for view in views.views_of(key_expr, msg):
-                vid = self._channel(view.topic, view.schema.name, view.schema.encoding,
-                                    view.schema.encoding_name, view.schema.data)
+                vid = self._channels.get(view.topic)
+                if vid is None:
+                    vid = self._channel(view.topic, view.schema.name, view.schema.encoding,
+                                        view.schema.encoding_name, lambda: view.schema.data)
                 self._writer.add_message(vid, log_time=recv_ns, data=view.data, publish_time=pub_ns)
         self.maybe_flush()
 

@@ -32,6 +32,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_KEYS = f"{msgs.PREFIX}/**"
 REPORT_S = 5.0  # [s] between progress lines
+INBOX_MAX = 100_000  # samples waiting for the writer; beyond it they are dropped and counted (queue_full)
 
 
 @dataclass
@@ -56,10 +57,14 @@ def record(cfg: RecordConfig, stop_event: threading.Event) -> dict[str, int]:
 
     from services.record.log import McapLog
 
-    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    inbox: queue.Queue = queue.Queue(maxsize=INBOX_MAX)
+    overflow = [0]
 
     def on_sample(sample: zenoh.Sample) -> None:  # a Zenoh thread: queue only
-        inbox.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        try:
+            inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+        except queue.Full:  # the disk or the writer cannot keep up: memory stays bounded
+            overflow[0] += 1
 
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
@@ -92,6 +97,8 @@ def record(cfg: RecordConfig, stop_event: threading.Event) -> dict[str, int]:
                 mlog.write(*inbox.get_nowait())
             except queue.Empty:
                 break
+    if overflow[0]:
+        mlog.drops.drop("queue_full", overflow[0])
     n = sum(mlog.written.values())
     say(f"recorded {n} messages on {len(mlog.written)} keys in {time.monotonic() - t0:.1f} s into {cfg.out} "
         f"({cfg.out.stat().st_size / 1e6:.1f} MB; dropped {mlog.drops.snapshot() or 0})")

@@ -22,9 +22,10 @@ from __future__ import annotations
 
 import json
 import math
-import struct
 from dataclasses import dataclass
 from functools import lru_cache
+
+import numpy as np
 
 from foxglove.messages import (Color, CubePrimitive, CylinderPrimitive, FrameTransform, PackedElementField,
                                PackedElementFieldNumericType, PointCloud, Pose, PoseInFrame, PosesInFrame,
@@ -120,8 +121,10 @@ def views_of(key_expr: str, msg: msgs.Message) -> list[View]:
                             translation=Vector3(x=msg.x, y=msg.y, z=0.0), rotation=_yaw(msg.yaw))
         return [_proto("/tf", tf)]
     if isinstance(msg, msgs.ScanPoints):
-        clip = lambda v: min(max(v, -F32_MAX), F32_MAX)  # noqa: E731
-        data = b"".join(struct.pack("<fff", clip(x), clip(y), 0.0) for x, y in msg.points)
+        xyz = np.zeros((len(msg.points), 3), dtype="<f4")
+        if msg.points:
+            xyz[:, :2] = np.clip(np.asarray(msg.points, dtype=float), -F32_MAX, F32_MAX)
+        data = xyz.tobytes()
         cloud = PointCloud(timestamp=t, frame_id=robot_frame(robot), pose=_pose(0.0, 0.0), point_stride=12,
                            fields=_XYZ, data=data)
         return [_proto(f"/{robot}/points", cloud)]
