@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test setup browser clean policy
+.PHONY: demo test setup browser clean policy compose-check
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -33,8 +33,16 @@ policy: $(STAMP)
 	$(BIN)/python -m experiments.imitation clone --config services/policy/recipes/clone.yaml --out runs/clone
 	$(BIN)/swervenav train --config services/policy/recipes/shipped.yaml --out runs/policy --force
 
+# After the suite: compose.yaml and the Dockerfile built and run for real in podman
+# (docs/compose.md); it reuses the base image and the build cache, so a repeat is short.
 test: $(STAMP) browser
 	$(BIN)/python -m pytest -q
+	$(BIN)/python scripts/compose_check.py
+
+# Build the image, start compose.yaml (podman-compose), drive robot 0 to S1 task 0 through
+# the API, tear down; exits 0 on arrival. Skips only where no container engine can be installed.
+compose-check: $(STAMP)
+	$(BIN)/python scripts/compose_check.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -11,6 +11,7 @@ services:
     working_dir: /app
     build: .
     command: [python, -m, services.common.router, --listen, 'tcp/127.0.0.1:7447']
+    restart: on-failure
   sim:
     image: swervenav:latest
     network_mode: host

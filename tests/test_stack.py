@@ -117,6 +117,7 @@ def test_compose_yaml_is_generated_from_the_graph(stack):
     assert set(services) == expected
     for name, svc in services.items():
         assert svc["network_mode"] == "host" and svc["image"] == "swervenav:latest"
+        assert svc["restart"] == "on-failure", name  # the router too: nothing else restarts a crashed one
     assert services["router"]["command"][-1] == stack.endpoint(launch_values(stack))
 
 
@@ -128,7 +129,8 @@ def test_dockerfile_agrees_with_the_graph(stack):
     assert exposed == ports
     assert re.search(r"^COPY \. /app$", text, re.M) and "stack.yaml" in text
     assert re.search(r'^CMD \["swervenav", "up"', text, re.M)
-    assert re.search(r"^FROM python:3\.11", text, re.M)  # pyproject: requires-python 3.11
+    # pyproject: requires-python 3.11; the base is a build argument (scripts/base-image where no registry is)
+    assert re.search(r"^ARG BASE_IMAGE=python:3\.11", text, re.M) and re.search(r"^FROM \$\{BASE_IMAGE\}$", text, re.M)
     assert "torch==2.13.0" in text  # pyproject's pin
 
 

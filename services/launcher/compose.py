@@ -16,8 +16,11 @@ def render_compose(stack: Stack, robots: int = 1) -> dict[str, Any]:
     endpoint = stack.endpoint(values)
     base = {"image": "swervenav:latest", "network_mode": "host", "init": True, "working_dir": "/app"}
     services: dict[str, Any] = {
+        # restarted like the others: under `swervenav up` the router lives and dies with the
+        # launcher, here a crashed router left every service waiting (they reconnect to a new one).
         "router": {**base, "build": ".",
-                   "command": ["python", "-m", "services.common.router", "--listen", endpoint]},
+                   "command": ["python", "-m", "services.common.router", "--listen", endpoint],
+                   "restart": "on-failure"},
     }
     for inst in stack.instances(values, robots, optional=True, installed_only=False):
         services[inst.name.replace(".", "-")] = {
