@@ -6,9 +6,10 @@ import argparse
 import math
 import sys
 import time
+from contextlib import nullcontext
 from pathlib import Path
 
-from services.common import atomic
+from services.common import atomic, cluster
 from services.common.args import SEED, integer
 from services.common.robot import ConfigError
 from services.evaluate import (METHODS, EvalConfig, compare_table, driver_names, evaluate, format_table, plot_trials,
@@ -29,7 +30,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", default=None, help="policy directory for 'proposed' (default: the shipped one)")
     p.add_argument("--json", metavar="OUT", default=None, help="write the results as JSON")
     p.add_argument("--plots", metavar="DIR", default=None, help="trajectory and comparison plots")
-    p.add_argument("--workers", type=integer(1), default=2, help="parallel processes")
+    p.add_argument("--workers", type=integer(1), default=2,
+                   help="parallel processes (with --ray and no ADDRESS: the local Ray runtime's CPUs)")
+    cluster.add_option(p, "the trials (one task per scenario x task x method)")
     p.add_argument("--lookahead", type=float, default=None, help="[m] local goal distance along the A* path")
     p.add_argument("--shield", nargs="?", const="on", default=None, choices=("on", "dwa"),
                    help="proposed: the safety shield between the policy and the fuzzy controller; "
@@ -76,6 +79,12 @@ def with_movers(scenarios: list[str], movers: str | None) -> list[str]:
     return out
 
 
+def runtime(address: str | None, workers: int):
+    """Ray's executor for ``--ray [ADDRESS]`` (a local runtime of ``workers`` CPUs, or the
+    cluster at ADDRESS), or None (no ``--ray``: the local pool, and Ray is not imported)."""
+    return nullcontext(None) if address is None else cluster.runtime(address, workers)
+
+
 def run(args: argparse.Namespace) -> int:
     from services.policy.networks import PolicyError  # torch: not loaded to build the CLI's parser
 
@@ -109,6 +118,9 @@ def run(args: argparse.Namespace) -> int:
     if driver != "policy" and (args.compare or args.method != "proposed" or args.shield):
         print("error: --driver applies to --method proposed without --shield or --compare", file=sys.stderr)
         return 2
+    if driver != "policy" and args.ray is not None:  # a registered driver lives in this process only
+        print("error: --driver runs in this process, not with --ray", file=sys.stderr)
+        return 2
     cfg.driver = driver
     if args.min_dwell is not None:
         if not (math.isfinite(args.min_dwell) and args.min_dwell >= 0):
@@ -131,11 +143,13 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     all_results, all_trials = {}, []
     try:
-        for method in methods:
-            res, trials = evaluate(method, scenarios, args.trials, args.seed, cfg, args.workers, not args.no_progress)
-            all_results[method] = res
-            all_trials += trials
-            print(format_table(res))
+        with runtime(args.ray, args.workers) as executor:
+            for method in methods:
+                res, trials = evaluate(method, scenarios, args.trials, args.seed, cfg, args.workers,
+                                       not args.no_progress, executor)
+                all_results[method] = res
+                all_trials += trials
+                print(format_table(res))
     except (PolicyError, PlanningError, ConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -149,5 +163,6 @@ def run(args: argparse.Namespace) -> int:
         save_json(all_results if args.compare else all_results[args.method], args.json)
     if args.plots:
         plot_trials(all_trials, Path(args.plots), all_results)
-    print(f"evaluated {len(all_trials)} trials in {time.perf_counter() - t0:.0f} s ({cfg.backend} backend)")
+    where = "" if args.ray is None else ", on Ray"
+    print(f"evaluated {len(all_trials)} trials in {time.perf_counter() - t0:.0f} s ({cfg.backend} backend{where})")
     return 0

@@ -47,7 +47,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -55,7 +55,8 @@ from typing import Callable
 import numpy as np
 from tqdm import tqdm
 
-from services.common import atomic
+from services.common import atomic, fanout
+from services.common.fanout import Executor
 from services.common.kinematics import MODE_NAMES
 from services.common.robot import ConfigError, RobotConfig, default_robot
 from services.fuzzy.controller import ControllerSettings
@@ -297,17 +298,20 @@ def aggregate(trials: list[Trial], method: str) -> dict:
     }
 
 
-def _trial_job(args) -> Trial:
-    scn_ref, task, method, cfg, seed = args
+def trial_job(job: tuple) -> Trial:
+    """One shard of :func:`trial_jobs`, run where the executor put it (a pool process, a Ray
+    worker); the A* planners it builds stay cached in that process for its next shards."""
+    scn_ref, task, method, cfg, seed = job
     scn = load_scenario(scn_ref) if isinstance(scn_ref, str) else scn_ref
-    cache = _trial_job.cache if hasattr(_trial_job, "cache") else {}
-    _trial_job.cache = cache
+    cache = trial_job.cache if hasattr(trial_job, "cache") else {}
+    trial_job.cache = cache
     return run_trial(scn, task, method, cfg, seed, planner_cache=cache)
 
 
-def evaluate(method: str, scenarios: list[str], trials: int | None = None, seed: int = 0,
-             cfg: EvalConfig = EvalConfig(), workers: int = 2, progress: bool = True) -> tuple[dict, list[Trial]]:
-    """Run ``trials`` tasks (all by default) of each scenario; returns (results, trials)."""
+def trial_jobs(method: str, scenarios: list[str], trials: int | None = None, seed: int = 0,
+               cfg: EvalConfig = EvalConfig()) -> list[tuple]:
+    """The evaluation's shards, one per scenario x task (of ``method``): what :func:`trial_job`
+    takes, task k of a scenario driven with seed ``seed + k``."""
     jobs = []
     for name in scenarios:
         scn = load_scenario(name)
@@ -315,17 +319,25 @@ def evaluate(method: str, scenarios: list[str], trials: int | None = None, seed:
             raise ConfigError(f"{trials} trials asked of {scn.name}, which has {len(scn.tasks)} tasks")
         n = len(scn.tasks) if trials is None else trials
         jobs += [(name, k, method, cfg, seed + k) for k in range(n)]
+    return jobs
+
+
+def evaluate(method: str, scenarios: list[str], trials: int | None = None, seed: int = 0,
+             cfg: EvalConfig = EvalConfig(), workers: int = 2, progress: bool = True,
+             executor: Executor | None = None) -> tuple[dict, list[Trial]]:
+    """Run ``trials`` tasks (all by default) of each scenario; returns (results, trials).
+
+    The trials run on ``executor`` (:mod:`services.common.fanout`: e.g. Ray's, ``eval
+    --ray``), by default on a pool of ``workers`` processes here. Whichever runs them,
+    the jobs, their seeds and the order the trials come back in are the same, and so are
+    the results, bit for bit.
+    """
+    jobs = trial_jobs(method, scenarios, trials, seed, cfg)
     done: list[Trial] = []
     bar = tqdm(total=len(jobs), desc=f"eval {cfg.label(method)}", disable=not progress, dynamic_ncols=True)
-    if workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(workers) as pool:
-            for tr in pool.map(_trial_job, jobs):
-                done.append(tr)
-                bar.update(1)
-                bar.set_postfix(sr=f"{np.mean([t.success for t in done]):.2f}")
-    else:
-        for job in jobs:
-            done.append(_trial_job(job))
+    with nullcontext(executor) if executor is not None else fanout.local(workers, len(jobs)) as ex:
+        for tr in ex.map(trial_job, jobs):
+            done.append(tr)
             bar.update(1)
             bar.set_postfix(sr=f"{np.mean([t.success for t in done]):.2f}")
     bar.close()

@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from services.common import atomic
-from services.policy.train import Trainer, TrainConfig, read_metrics, smooth
+from services.common.fanout import Executor
+from services.policy.sweep import RunJob, sweep
+from services.policy.train import TrainConfig, read_metrics, smooth
 
 VARIANTS = ("hierarchical", "pure")
 
@@ -87,13 +89,14 @@ def plot(runs: dict[str, list[dict[str, np.ndarray]]], out: Path) -> None:
 
 
 def run_ablation(episodes: int, seeds: list[int], out: Path, time_limit_min: float = 0.0,
-                 progress: bool = True, base: TrainConfig | None = None) -> str:
+                 progress: bool = True, base: TrainConfig | None = None, executor: Executor | None = None) -> str:
+    """Train both variants for every seed (one run each, on ``executor``: default one after
+    another here; ``ablation --ray``: Ray tasks), then the figure and table (:func:`report`)."""
     out.mkdir(parents=True, exist_ok=True)
-    for seed in seeds:
-        for variant in VARIANTS:
-            cfg = TrainConfig.from_dict({**(base or TrainConfig()).to_dict(), "mode": variant, "seed": seed,
-                                         "episodes": episodes, "time_limit_min": time_limit_min})
-            Trainer(cfg, out / f"{variant}_seed{seed}", progress=progress).run()
+    base_cfg = (base or TrainConfig()).to_dict()
+    jobs = [RunJob({**base_cfg, "mode": variant, "seed": seed, "episodes": episodes, "time_limit_min": time_limit_min},
+                   str(out / f"{variant}_seed{seed}")) for seed in seeds for variant in VARIANTS]
+    sweep(jobs, executor, progress)
     return report(out, seeds)
 
 

@@ -6,8 +6,10 @@ import argparse
 import json
 import math
 import sys
+from contextlib import nullcontext
 from pathlib import Path
 
+from services.common import cluster
 from services.common.args import SEED, SEED_MAX
 from services.common.robot import ConfigError
 
@@ -82,6 +84,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     for flag, name, kw in FIELD_OPTIONS:
         p.add_argument(flag, dest=name.replace(".", "_"), default=None, **kw)
+    p.add_argument("--seeds", metavar="LIST", default=None,
+                   help="comma-separated seeds: one run of the recipe per seed, in --out/seed<N> (not with --seed "
+                        "or --resume)")
+    cluster.add_option(p, "the runs (one task per run; the run directories land in --out)")
     p.set_defaults(func=run_train)
 
     a = sub.add_parser("ablation", help="hierarchical vs pure DRL, same settings and seeds",
@@ -91,6 +97,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--out", default="runs/ablation")
     a.add_argument("--time-limit", type=float, default=0.0, help="minutes per run (0 = no limit)")
     a.add_argument("--no-progress", action="store_true")
+    cluster.add_option(a, "the runs (one task per variant and seed)")
     a.set_defaults(func=run_ablation)
 
 
@@ -99,6 +106,26 @@ def _positive(name: str, v: int | float | None) -> None:
     if v is not None and not v > 0:
         print(f"error: --{name} must be > 0, got {v}", file=sys.stderr)
         raise SystemExit(2)
+
+
+def _seed_list(text: str) -> list[int] | None:
+    """``--seeds``: distinct comma-separated seeds in [0, SEED_MAX], at least one (each names
+    a run directory); None, the error printed, if not."""
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        seeds = None
+    if not seeds or any(s < 0 or s > SEED_MAX for s in seeds) or len(set(seeds)) < len(seeds):
+        print(f"error: --seeds must be distinct comma-separated integers in [0, {SEED_MAX}], got {text!r}",
+              file=sys.stderr)
+        return None
+    return seeds
+
+
+def _executor(address: str | None):
+    """Ray's executor for ``--ray [ADDRESS]`` (a local runtime on this machine's cores, or
+    the cluster at ADDRESS), or None: the runs one after another here, and Ray not imported."""
+    return nullcontext(None) if address is None else cluster.runtime(address)
 
 
 def _label(name: str) -> str:
@@ -117,7 +144,16 @@ def run_train(args: argparse.Namespace) -> int:
             bound = "> 0" if name == "time_limit_min" else ">= 1"
             print(f"error: {FLAGS[name]} must be {bound}, got {given[name]}", file=sys.stderr)
             return 2
-    conflict = None
+    seeds = None
+    if args.seeds is not None:
+        if args.seed is not None or args.resume:
+            print("error: --seeds is a sweep of new runs: not with --seed or --resume", file=sys.stderr)
+            return 2
+        if (seeds := _seed_list(args.seeds)) is None:
+            return 2
+    if args.resume and args.ray is not None:
+        print("error: --resume continues a run here, not with --ray", file=sys.stderr)
+        return 2
     try:
         if args.resume:
             fixed = [FLAGS[name] for name in FIXED_ON_RESUME if name in given]
@@ -137,18 +173,26 @@ def run_train(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    outs = [out] if seeds is None else [out / f"seed{s}" for s in seeds]
     problem = cfg.problem(_label)
+    replaced = []
     if not resume and problem is None:
-        conflict = out_conflict(out)
-        if conflict and (not args.force or not out.is_dir()):  # a second run never silently replaces the first
-            problem = conflict
-        else:
-            problem = adopt_init_actor(cfg, _label)
+        for run_out in outs:
+            conflict = out_conflict(run_out)
+            if conflict and (not args.force or not run_out.is_dir()):  # a second run never silently replaces the first
+                problem = conflict
+                break
+            if conflict:
+                replaced.append(run_out)
+        problem = problem or adopt_init_actor(cfg, _label)
     if problem:
         print(f"error: {problem}", file=sys.stderr)
         return 2
-    if conflict:  # --force
-        clear_run(out)
+    for run_out in replaced:  # --force
+        clear_run(run_out)
+    if seeds is not None or args.ray is not None:
+        configs = [cfg] if seeds is None else [cfg.with_values({"seed": s}) for s in seeds]
+        return _train_runs(configs, outs, args)
     trainer = Trainer(cfg, out, resume=resume, progress=not args.no_progress)
     summary = trainer.run()
     print(json.dumps(summary))
@@ -156,21 +200,30 @@ def run_train(args: argparse.Namespace) -> int:
     return 130 if summary["interrupted"] else 0
 
 
+def _train_runs(configs: list, outs: list[Path], args: argparse.Namespace) -> int:
+    """The runs of ``train --seeds`` (or one run under ``--ray``): a sweep, one job per run."""
+    from services.policy.sweep import RunJob, sweep
+
+    jobs = [RunJob(cfg.to_dict(), str(out)) for cfg, out in zip(configs, outs)]
+    with _executor(args.ray) as executor:
+        summaries = sweep(jobs, executor, progress=not args.no_progress)
+    for out, summary in zip(outs, summaries):
+        print(json.dumps({"out": str(out), **summary}))
+    print(f"policies: {', '.join(str(out / 'policy.pt') for out in outs)}")
+    return 130 if any(s["interrupted"] for s in summaries) else 0
+
+
 def run_ablation(args: argparse.Namespace) -> int:
     from services.policy.ablation import run_ablation as run  # torch: only to train, not to build the parser
 
-    try:
-        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    except ValueError:
-        print(f"error: --seeds must be comma-separated integers, got {args.seeds!r}", file=sys.stderr)
+    if (seeds := _seed_list(args.seeds)) is None:
         return 2
     _positive("episodes", args.episodes)
     if not (math.isfinite(args.time_limit) and args.time_limit >= 0):
         print(f"error: --time-limit must be a finite number of minutes >= 0, got {args.time_limit}", file=sys.stderr)
         return 2
-    if any(s < 0 or s > SEED_MAX for s in seeds):
-        print(f"error: --seeds must be in [0, {SEED_MAX}], got {args.seeds}", file=sys.stderr)
-        return 2
-    table = run(args.episodes, seeds, Path(args.out), args.time_limit, progress=not args.no_progress)
+    with _executor(args.ray) as executor:
+        table = run(args.episodes, seeds, Path(args.out), args.time_limit, progress=not args.no_progress,
+                    executor=executor)
     print(table)
     return 0
