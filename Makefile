@@ -21,9 +21,10 @@ browser:
 	bash scripts/setup-browser.sh
 
 # The main job: the whole stack (router, sim, planner, shipped SAC policy, fuzzy, dashboard, API)
-# on the S2 factory floor, driving robot 0 to task 5; exits 0 on arrival.
+# on the S2 factory floor, driving robot 0 through 5 of its 33 tasks drawn by seed 0 (not picked by outcome),
+# each from its own start; one line per task and a total; exits 0 when every service stayed up and most were reached.
 demo: $(STAMP)
-	$(BIN)/swervenav up --scenario S2 --task 5
+	$(BIN)/swervenav up --scenario S2 --tour 5
 
 # How services/policy/trained was produced (about 23 + 42 min; reproduces its policy.pt bit for bit: see its MODEL_CARD.md),
 # from the two recipe files in services/policy/recipes: the clone (clone.yaml, run by the imitation experiment's code:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import io
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -80,6 +81,40 @@ def test_task_gives_the_start_and_the_goal_and_goal_overrides_it():
     one = launcher("--task", "3", "--method", "dwa", "--rate", "2", "--robots", "2")
     assert one.values["task"] == "3" and one.values["fuzzy_hz"] == "100" and one.robots == 2
     assert launcher("--method", "dwa").preflight() is None  # plain `up`: keeps running
+
+
+def test_a_tour_draws_distinct_tasks_by_its_seed_and_excludes_goal_and_task():
+    from services.launcher.goal import draw_tour
+
+    assert draw_tour(33, 5, 0) == draw_tour(33, 5, 0) != draw_tour(33, 5, 1)
+    assert len(set(draw_tour(33, 5, 0))) == 5 and all(0 <= t < 33 for t in draw_tour(33, 5, 0))
+    assert sorted(draw_tour(3, 10, 0)) == [0, 1, 2]  # at most every task once
+    one = launcher("--scenario", "S2", "--tour", "4", "--method", "dwa")
+    assert one.preflight() is None and one.tour.tasks == draw_tour(33, 4, 0)
+    from services.sim.scenario import load_scenario
+
+    task = load_scenario("S2").tasks[one.tour.tasks[0]]
+    assert one.tour.starts[0] == pytest.approx(task.start[:2]) and one.tour.goals[0] == pytest.approx(task.goal)
+    for extra in (["--task", "3"], ["--goal", "5,6"]):
+        with pytest.raises(ConfigError, match="--tour drives its own tasks"):
+            launcher("--tour", "2", "--method", "dwa", *extra).preflight()
+
+
+@pytest.mark.slow
+def test_up_tour_drives_each_task_from_its_start_and_sums_up(processes, tmp_path):
+    up = processes.start("up", up_argv(free_loopback_port(), tmp_path / "run", "--rate", "4", "--tour", "2",
+                                       "--tour-seed", "3"))
+    rc = up.wait(240)
+    text = processes.log(up)
+    from services.launcher.goal import draw_tour
+
+    tasks = draw_tour(30, 2, 3)  # S1 has 30 tasks
+    for t in tasks:
+        assert f"S1 task {t}" in text and re.search(rf"task +{t}: (REACHED|FAILED)", text), text[-2000:]
+    (line,) = [ln for ln in text.splitlines() if ln.startswith("TOUR ")]
+    reached = len(re.findall(r"^task +\d+: REACHED", text, re.M))
+    assert f"reached {reached} of 2 S1 tasks" in line
+    assert rc == (0 if reached == 2 else 1) and ("PASSED" in line) == (rc == 0)
 
 
 def test_shield_reaches_the_policy_service_command_line():

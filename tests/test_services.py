@@ -143,6 +143,26 @@ def test_sim_reset_rebuilds_and_restarts():
         node.close()
 
 
+def test_a_reset_with_a_task_moves_robot_0_to_that_tasks_start():
+    """The tour's reset (Reset.task): same world, robot 0 at task 7's start, robot 1 at the next free one."""
+    node = SimNode(SimServiceConfig(robots=2, task=0), ROBOT)
+    try:
+        node.handle(msgs.WORLD_RESET, encode(Reset(1.0, "S1", 2, 1, task=7)), 0.0)
+        out = dict(node.step(0.0, 1.0))
+        chosen = [node.slots[str(i)].task for i in range(2)]
+        assert chosen == fleet_starts(node.scenario, ROBOT, 2, 7) and chosen[0] == 7
+        for i in range(2):
+            o = out[key(str(i), "odom")]
+            assert (o.x, o.y) == pytest.approx(node.scenario.tasks[chosen[i]].start[:2], abs=0.05)
+        assert node.status("0", 1.0, "running", {}).params["task"] == 7
+        before = node.drops.total()  # a task the scenario does not have: dropped, the world kept
+        assert node.handle(msgs.WORLD_RESET, encode(Reset(1.0, "S1", 2, 2, task=999)), 0.0) is None
+        assert node.drops.total() == before + 1 and node.slots["0"].task == 7
+        assert Reset(1.0, "S1", 1, 3).task == -1  # absent on the wire (an older dashboard): as before
+    finally:
+        node.close()
+
+
 def test_sim_lockstep_steps_on_every_robots_command_or_the_tick():
     node = SimNode(SimServiceConfig(robots=2, lockstep=True, tick_ms=200.0), ROBOT)
     try:

@@ -41,6 +41,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     help="drive robot 0 to (X, Y) [m] and exit")
     up.add_argument("--task", type=integer(0), default=None, metavar="N",
                     help="robot 0 starts at task N's start; drive it to the task's goal (or --goal) and exit")
+    up.add_argument("--tour", type=integer(1), default=None, metavar="N",
+                    help="drive robot 0 through N tasks of the scenario drawn by --tour-seed, each from its own "
+                         "start (a world reset); one line per task and a total; exit 0 if most were reached")
+    up.add_argument("--tour-seed", type=integer(0), default=0, metavar="S", help="the draw of --tour (default: 0)")
     up.add_argument("--port", type=integer(1, 65535), default=None, help="router port on 127.0.0.1 (default: 7447)")
     up.add_argument("--rate", type=positive, default=None, help="sim speed, 1 = real time (default: 1)")
     up.add_argument("--no-dashboard", action="store_true", help="do not start the dashboard and its API")

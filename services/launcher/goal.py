@@ -183,3 +183,110 @@ def _sim_time(session, robot: str) -> float | None:
     except msgs.BadMessage:
         return None
     return None
+
+
+TOUR_SETTLE = 10.0  # [s wall] a leg's world reset must have moved robot 0 to its start within this
+START_TOL = 0.3  # [m] robot 0 is at its task's start
+
+
+def draw_tour(n_tasks: int, legs: int, seed: int) -> list[int]:
+    """``legs`` distinct task indices of ``n_tasks``, drawn by ``seed`` (not picked by outcome)."""
+    import numpy as np
+
+    return [int(t) for t in np.random.default_rng(seed).choice(n_tasks, size=min(legs, n_tasks), replace=False)]
+
+
+@dataclass
+class TourSender:
+    """``up --tour N``: robot 0 through N tasks of the scenario, one after another.
+
+    Each leg resets the world with robot 0 at its task's start (``Reset.task``), waits for
+    the odometry to say so, then runs a :class:`GoalSender` to the task's goal; the summary
+    has one line per leg and a total. Exit 0 when every service stayed up (no restart) and
+    more than half of the legs reached their goal."""
+
+    tasks: list[int]
+    starts: list[tuple[float, float]]
+    goals: list[tuple[float, float]]
+    startup_timeout: float
+    timeout: float | None
+    say: Callable[[str], None]
+    leg: int = -1
+    run: GoalRun | None = None
+    sender: GoalSender | None = None
+    reset_put: float | None = None
+    reset_since: float | None = None
+    reset_publisher: Any = None
+    results: list[tuple[int, bool, str]] | None = None  # (task, reached, summary line)
+    summary: str = ""
+
+    def _next_leg(self) -> None:
+        self.leg += 1
+        gx, gy = self.goals[self.leg]
+        self.run = GoalRun(gx, gy, goal_id=self.leg + 1)
+        self.sender = None
+        self.reset_put = self.reset_since = None
+
+    # the bus callbacks of the leg in progress (one subscription each for the whole tour)
+    def on_progress(self, sample) -> None:
+        if self.run is not None:
+            self.run.on_progress(sample)
+
+    def on_collision(self, sample) -> None:
+        if self.run is not None:
+            self.run.on_collision(sample)
+
+    def on_odom(self, sample) -> None:
+        if self.run is not None:
+            self.run.on_odom(sample)
+
+    def on_mode(self, sample) -> None:
+        if self.run is not None:
+            self.run.on_mode(sample)
+
+    def step(self, session, now: float, t0: float, missing: set[str], values: dict[str, str],
+             restarts: int) -> int | None:
+        if self.results is None:
+            self.results = []
+            self._next_leg()
+        run = self.run
+        if self.sender is None:  # reset the world to this leg's start, then send its goal
+            if missing:
+                if now - t0 > self.startup_timeout:
+                    self.summary = f"FAILED: services not up after {self.startup_timeout:g} s: {' '.join(sorted(missing))}"
+                    return 1
+                return None
+            if self.reset_publisher is None:
+                self.reset_publisher = session.declare_publisher(msgs.WORLD_RESET)
+            task = self.tasks[self.leg]
+            if self.reset_put is None or now - self.reset_put >= GOAL_REPEAT:  # the sim drops a repeated id
+                self.reset_publisher.put(msgs.encode(msgs.Reset(time.time(), values["scenario"],
+                                                                int(values["robots"]), 1000 + self.leg, task)))
+                self.reset_put = now
+                self.reset_since = self.reset_since or now
+            xy = run._last_xy
+            sx, sy = self.starts[self.leg]
+            if xy is not None and math.hypot(xy[0] - sx, xy[1] - sy) < START_TOL:
+                self.say(f"tour leg {self.leg + 1} of {len(self.tasks)}: {values['scenario']} task {task}")
+                self.sender = GoalSender(run, self.startup_timeout, self.timeout, self.say)
+            elif now - self.reset_since > TOUR_SETTLE:
+                self.summary = f"FAILED: the world reset to task {task} did not move robot 0 to its start"
+                return 1
+            else:
+                return None
+        rc = self.sender.step(session, now, t0, missing, values, restarts)
+        if rc is None:
+            return None
+        task = self.tasks[self.leg]
+        self.results.append((task, rc == 0, self.sender.summary))
+        print(f"task {task:3d}: {self.sender.summary}", flush=True)
+        if self.leg + 1 < len(self.tasks):
+            self._next_leg()
+            return None
+        reached = sum(ok for _, ok, _ in self.results)
+        n = len(self.results)
+        self.summary = (f"TOUR {'PASSED' if reached * 2 > n and not restarts else 'FAILED'}: reached {reached} of {n} "
+                        f"{values['scenario']} tasks ({', '.join(str(t) for t, ok, _ in self.results if ok) or 'none'}"
+                        f"; missed {', '.join(str(t) for t, ok, _ in self.results if not ok) or 'none'}) "
+                        f"with {values['method']}, restarts {restarts}")
+        return 0 if reached * 2 > n and not restarts else 1

@@ -20,7 +20,7 @@ from services.common import msgs, pidfile
 from services.common.bus import BusConfigError, open_router
 from services.common.robot import ConfigError
 from services.common.secure import credentials_path
-from services.launcher.goal import GoalRun, GoalSender
+from services.launcher.goal import GoalRun, GoalSender, TourSender, draw_tour
 from services.launcher.rundir import RunDir, default_run_dir
 from services.common.stack import ROOT, Instance, ServiceSpec, Stack
 from services.launcher.stack import launch_values
@@ -95,6 +95,7 @@ class Launcher:
         self.expected: set[str] = set()
         self._reset: msgs.Reset | None = None  # the newest world reset, applied by the main loop
         self._reset_id = -1
+        self.tour: TourSender | None = None  # --tour: set by preflight
 
     def say(self, text: str) -> None:
         self.output.say(text)
@@ -109,6 +110,14 @@ class Launcher:
         task = int(self.values.get("task", "0"))
         if self.args.task is not None and task >= len(scenario.tasks):
             raise ConfigError(f"--task {task}: {scenario.name} has tasks 0..{len(scenario.tasks) - 1}")
+        if getattr(self.args, "tour", None) is not None:
+            if self.args.goal is not None or self.args.task is not None:
+                raise ConfigError("--tour drives its own tasks: not with --goal or --task")
+            tasks = draw_tour(len(scenario.tasks), self.args.tour, self.args.tour_seed)
+            self.tour = TourSender(tasks, [tuple(scenario.tasks[t].start[:2]) for t in tasks],
+                                   [tuple(float(v) for v in scenario.tasks[t].goal) for t in tasks],
+                                   self.args.startup_timeout, self.args.timeout, self.say)
+            return None
         if self.args.goal is not None:
             goal = self.args.goal
         elif self.args.task is not None:
@@ -303,6 +312,13 @@ class Launcher:
         reported: dict[str, bool] = {}
         rc: int | None = None
         sender = None if run is None else GoalSender(run, self.args.startup_timeout, self.args.timeout, self.say)
+        if self.tour is not None:
+            r = "0"
+            handles += [session.declare_subscriber(msgs.key(r, "progress"), self.tour.on_progress),
+                        session.declare_subscriber(msgs.key(r, "collision"), self.tour.on_collision),
+                        session.declare_subscriber(msgs.key(r, "odom"), self.tour.on_odom),
+                        session.declare_subscriber(msgs.key(r, "mode"), self.tour.on_mode)]
+            sender = self.tour
         try:
             while not self.stop_event.is_set():
                 now = time.monotonic()
@@ -319,7 +335,7 @@ class Launcher:
                 self.stop_event.wait(0.05)
             else:
                 self.say("stopping (signal or `swervenav down`)")
-                rc = 0 if run is None else 130
+                rc = 0 if sender is None else 130
         finally:
             stop_all([c for c in self.children if c is not recorder])
             if recorder is not None:  # last: it keeps the services' final messages (a last protective stop)

@@ -210,6 +210,7 @@ class SimNode:
         self.steps = 0
         self.last_step = -math.inf  # [s] monotonic time of the last step
         self.reset_id = -1
+        self.task = config.task  # robot 0's task (a reset may move it)
         self.scenario: Scenario = load_scenario(config.scenario)
         self.scenario_name = config.scenario
         self.slots: dict[str, RobotSlot] = {}
@@ -221,7 +222,7 @@ class SimNode:
         """(Re)create the world with every robot at its task start."""
         from services.sim.world import PybulletWorld
 
-        tasks = fleet_starts(scenario, self.robot, robots, self.config.task)
+        tasks = fleet_starts(scenario, self.robot, robots, self.task)
         slots: dict[str, RobotSlot] = {}
         for i, task in enumerate(tasks):
             start = tuple(float(v) for v in scenario.tasks[task].start)
@@ -242,6 +243,16 @@ class SimNode:
         self._static = _static_obstacles(scenario)
         self._next_obstacles = 0.0  # [s sim] announce at the next step
 
+    def _move_task(self, task: int) -> None:
+        """Robot 0 to task ``task``'s start, the others to the next free starts (as at start-up)."""
+        if task >= len(self.scenario.tasks):
+            raise ConfigError(f"reset: {self.scenario_name} has tasks 0..{len(self.scenario.tasks) - 1}, not {task}")
+        tasks = fleet_starts(self.scenario, self.robot, len(self.slots), task)
+        with self._lock:
+            for sl, t in zip(self.slots.values(), tasks):
+                sl.task, sl.start = t, tuple(float(v) for v in self.scenario.tasks[t].start)
+        self.task = task
+
     def robot_ids(self) -> list[str]:
         with self._lock:
             return list(self.slots)
@@ -253,14 +264,20 @@ class SimNode:
             world.close()
 
     def apply_reset(self, msg: Reset) -> None:
-        """Restart every robot at its task start; a new scenario or robot count rebuilds."""
+        """Restart every robot at its task start (robot 0 at task ``msg.task`` if given); a new
+        scenario or robot count rebuilds."""
         if msg.scenario == self.scenario_name and msg.robots == len(self.slots):
+            if 0 <= msg.task != self.task:
+                self._move_task(msg.task)
             self.world.reset_all([sl.start for sl in self.slots.values()])
             for sl in self.slots.values():
                 sl.reset()
             self._next_obstacles = 0.0
         else:
             scenario = load_scenario(msg.scenario)  # ConfigError: the caller drops the message
+            if msg.task >= len(scenario.tasks):
+                raise ConfigError(f"reset: {msg.scenario} has tasks 0..{len(scenario.tasks) - 1}, not {msg.task}")
+            self.task = msg.task if msg.task >= 0 else self.task
             self._build(scenario, msg.robots)
             self.scenario_name = msg.scenario
         self.reset_id = msg.id

@@ -60,7 +60,8 @@ refuses its wheel commands, the fuzzy service publishes protective stops, the po
 no ``cmd_vel``, the dashboard refuses goals and teleop; it is latched until an
 ``EStop(engaged=False)``, and a restarted service adopts it from the others' ``latch``
 queryables (``services/common/latch.py``). Cancel: drop goal ``id`` (or any goal, ``id`` 0) and stop.
-Reset: restart the world as scenario ``scenario`` with ``robots`` robots.
+Reset: restart the world as scenario ``scenario`` with ``robots`` robots (robot 0 at the start of
+``task``, optional; -1 or absent: the task it had).
 Progress: the planner's view of robot ``<robot>``'s goal ``goal_id``: ``idle`` (no goal,
 or cancelled), ``active`` (driving), ``reached`` (within the goal tolerance) or
 ``failed`` (no path: ``detail`` says why). Scan: ``ranges[k]`` is the policy's sector

@@ -279,13 +279,15 @@ class Cancel(Message):
 
 @dataclass(frozen=True)
 class Reset(Message):
-    """Restart the world: scenario ``scenario`` (a shipped name or a file) with ``robots`` robots."""
+    """Restart the world: scenario ``scenario`` (a shipped name or a file) with ``robots`` robots,
+    robot 0 at the start of task ``task`` (the others at the next free starts; -1: as before)."""
 
     TYPE: ClassVar[str] = "reset"
     stamp: float = _stamp()
     scenario: str
     robots: int = spec(1, MAX_ROBOTS)
     id: int = spec(lo=0)  # a counter
+    task: int = spec(-1, 100_000, default=-1, optional=True)  # robot 0's task; -1: the sim's current one
 
     def _validate(self) -> None:
         if not self.scenario:
