@@ -48,6 +48,9 @@ FIELD_OPTIONS = (
     ("--structure", "structure", dict(type=float, metavar="P", help=(
         "share of training floors with an industrial structure (shelf rows with 2.2-3.4 m aisles, "
         "a wall with doors, a pillar grid; default 0: scattered obstacles only)"))),
+    ("--site", "site", dict(metavar="MAP", help=(
+        "site training: train on this deployment map (S1, S2, S3 or a scenario YAML) with random start-goal "
+        "pairs, never its own tasks, instead of random floors; evaluate it on the map's tasks and label it so"))),
     ("--init-actor", "init_actor", dict(metavar="DIR", help=(
         "start SAC from this policy's actor (e.g. the DWA clone of `python -m experiments.imitation clone`); "
         "its state variant is used, warm-up and demonstrator envs come from the actor itself"))),
@@ -64,7 +67,7 @@ FIELD_OPTIONS = (
 )
 FLAGS = {name: flag for flag, name, _ in FIELD_OPTIONS}
 RESUMABLE = ("episodes", "route_frac", "updates_per_step", "time_limit_min", "max_updates")  # may change on --resume
-FIXED_ON_RESUME = ("reward", "velocity_in_state", "steer_in_state", "fuzzy_in_state", "min_dwell", "structure", "init_actor",
+FIXED_ON_RESUME = ("reward", "velocity_in_state", "steer_in_state", "fuzzy_in_state", "min_dwell", "structure", "site", "init_actor",
                    "init_std", "prior_weight", "critic_warmup", "learning_starts",
                    "sac.init_alpha")  # the run's state and reward
 

@@ -29,6 +29,7 @@ import signal
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -38,12 +39,13 @@ from tqdm import tqdm
 from services.common import atomic, recipe
 from services.common import kinematics as kin
 from services.common.args import SEED_MAX
-from services.common.robot import default_robot
+from services.common.robot import ConfigError, default_robot
 from services.fuzzy.controller import ControllerSettings, target_wheels_batch
 from services.planner.follower import LOOKAHEAD
 from services.policy.networks import SIGMA_MIN, Policy, PolicyError
 from services.policy.sac import SAC, NStep, ReplayBuffer, SACConfig, critic_loss, soft_update
-from services.task.vector import FastVecNav, PoolConfig, layout_pool
+from services.sim.scenario import load_scenario
+from services.task.vector import FastVecNav, PoolConfig, layout_pool, site_pool
 from services.task.observation import REWARDS, TaskConfig
 
 METRIC_FIELDS = ("episode", "env_steps", "updates", "wall_s", "level", "demo", "route", "return", "success", "collision",
@@ -67,6 +69,7 @@ class TrainConfig:
     max_dist: float = 5.0  # [m] longest start-goal distance
     difficulty: float = 1.0  # obstacle density of the random layouts in [0, 1]
     structure: float = 0.0  # share of layouts with an industrial structure: shelf rows, doors, a pillar grid
+    site: str = ""  # site training: a deployment map (scenario name or file) instead of random layouts
     paper_exact_fuzzy: bool = False  # train through the paper-exact fuzzy controller (no supervisor)
     warmup: str = "demo"  # warm-up actions: "demo" (goal-seeking heuristic + noise), "random" or "policy" (the actor's)
     warmup_noise: float = 0.3  # std of the Gaussian noise on the demonstrator's actions
@@ -157,6 +160,11 @@ class TrainConfig:
                 return f"{label(name)} must be {bound}, got {value}"
         if self.init_actor is None and (self.prior_weight or self.init_std != TrainConfig.init_std):
             return f"{label('init_std')} and {label('prior_weight')} need {label('init_actor')}"
+        if self.site:
+            try:
+                load_scenario(self.site)
+            except ConfigError as exc:
+                return f"{label('site')}: {exc}"
         return None
 
 
@@ -225,14 +233,15 @@ class Trainer:
         if cfg.reward != "paper":
             task = replace(task.with_reward(cfg.reward), w_realise=cfg.realise_weight)
         self.task_cfg = task
-        pool = layout_pool(default_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
-                                                         cfg.seed, cfg.difficulty, structure=cfg.structure),
-                           progress=progress)
+        # Site training: the deployment map with random start-goal pairs (never its own tasks); else random floors
+        make = layout_pool if not cfg.site else partial(site_pool, load_scenario(cfg.site))
+        pool = make(default_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
+                                                cfg.seed, cfg.difficulty, structure=cfg.structure), progress=progress)
         routes = None
         if cfg.route_frac > 0:  # other layouts than the point-goal pool, with longer tasks
-            routes = layout_pool(default_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.route_min, cfg.route_max),
+            routes = make(default_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.route_min, cfg.route_max),
                                                       cfg.seed + 1, cfg.difficulty, structure=cfg.structure),
-                                  progress=progress)
+                          progress=progress)
         self.env = FastVecNav(cfg.envs, cfg.mode, pool=pool, task_config=self.task_cfg, seed=cfg.seed,
                               controller=controller_settings(cfg),
                               route_pool=routes, route_frac=cfg.route_frac, route_steps=cfg.route_steps or None,
@@ -265,7 +274,7 @@ class Trainer:
                 "updates": self.agent.updates, "seed": self.cfg.seed,
                 "velocity_in_state": self.cfg.velocity_in_state, "steer_in_state": self.cfg.steer_in_state,
                 "fuzzy_in_state": self.cfg.fuzzy_in_state,
-                "min_dwell": self.cfg.min_dwell, "init_actor": self.cfg.init_actor, **self.agent.actor.shape_meta()}
+                "min_dwell": self.cfg.min_dwell, "init_actor": self.cfg.init_actor, "site": self.cfg.site, **self.agent.actor.shape_meta()}
         return Policy(self.agent.actor, meta)
 
     def _init_actor(self, directory: str) -> None:

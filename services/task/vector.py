@@ -75,6 +75,44 @@ def layout_pool(robot: RobotConfig, cfg: PoolConfig, progress: bool = False) -> 
                           difficulty=cfg.difficulty, structure=cfg.structure).with_movers(cfg.movers) for _ in it]
 
 
+SITE_EXCLUSION = 1.0  # [m] a site task this close to an evaluation task at both ends is not drawn
+
+
+def site_pool(site: Scenario, robot: RobotConfig, cfg: PoolConfig, progress: bool = False) -> list[Scenario]:
+    """``cfg.layouts`` copies of a deployment map ``site``, each with ``cfg.tasks_per_layout``
+    random start-goal pairs (free, reachable, ``cfg.dist_range`` apart) and its movers.
+
+    Never the site's own tasks (its evaluation pairs): a pair whose start and goal both lie
+    within :data:`SITE_EXCLUSION` of one task's start and goal (either way round) is redrawn.
+    """
+    from dataclasses import replace as dc_replace
+
+    from services.sim.layouts import sample_tasks
+
+    rng = np.random.default_rng(cfg.seed)
+    held = [(np.asarray(t.start[:2]), np.asarray(t.goal)) for t in site.tasks]
+
+    def held_out(t) -> bool:
+        s, g = np.asarray(t.start[:2]), np.asarray(t.goal)
+        return any((np.linalg.norm(s - hs) < SITE_EXCLUSION and np.linalg.norm(g - hg) < SITE_EXCLUSION)
+                   or (np.linalg.norm(s - hg) < SITE_EXCLUSION and np.linalg.norm(g - hs) < SITE_EXCLUSION)
+                   for hs, hg in held)
+
+    it = range(cfg.layouts)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=f"site {site.name}: tasks", leave=False)
+    out = []
+    for _ in it:
+        tasks = [t for t in sample_tasks(site, 2 * cfg.tasks_per_layout, rng, robot, cfg.dist_range)
+                 if not held_out(t)][: cfg.tasks_per_layout]
+        if not tasks:
+            raise RuntimeError(f"{site.name}: no start-goal pair {cfg.dist_range} m apart away from its own tasks")
+        out.append(dc_replace(site, tasks=tasks).with_movers(cfg.movers))
+    return out
+
+
 class FastVecNav(VectorEnv):
     """N navigation episodes at once on the fast backend, auto-resetting in the same step (training).
 
