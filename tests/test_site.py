@@ -4,6 +4,7 @@ never the map's own (evaluation) tasks."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from services.cli import main
 from services.common.robot import default_robot
@@ -43,3 +44,27 @@ def test_an_unknown_site_is_refused_before_anything_is_written(tmp_path, capsys)
     assert main(["train", "--site", str(tmp_path / "nowhere.yaml"), "--out", str(tmp_path / "run"),
                  "--no-progress"]) == 2
     assert "scenario not found" in capsys.readouterr().err and not (tmp_path / "run").exists()
+
+
+def test_a_ros_map_is_a_site_its_occupied_cells_exactly_as_boxes(tmp_path):
+    from services.sim.occupancy import Grid
+    from services.sim.rosmap import load_site
+
+    occ = np.zeros((150, 200), dtype=bool)  # 20 m x 15 m at 0.1 m
+    occ[20:100, 40:42] = True  # a wall
+    occ[70:72, 40:150] = True  # an L with it
+    occ[110:120, 160:175] = True  # a block
+    Grid(occ, (-2.0, 1.0), 0.1).save_ros(tmp_path / "site.yaml")
+    scn = load_site(tmp_path / "site.yaml")
+    assert scn.bounds == pytest.approx((-2.0, 1.0, 18.0, 16.0)) and scn.tasks == [] and len(scn.static) <= 5
+    ys, xs = np.mgrid[0:150, 0:200]
+    centres = np.stack([-2.0 + (xs.ravel() + 0.5) * 0.1, 1.0 + (ys.ravel() + 0.5) * 0.1], axis=1)
+    inside = np.zeros(len(centres), dtype=bool)
+    for b in scn.static:
+        half = np.asarray(b.size) / 2
+        inside |= np.all(np.abs(centres - np.asarray(b.center)) < half, axis=1)
+    assert np.array_equal(inside.reshape(150, 200), occ)  # every occupied cell, nothing else
+    pool = site_pool(scn, default_robot(), PoolConfig(layouts=1, tasks_per_layout=3, dist_range=(3.0, 10.0)))
+    assert len(pool[0].tasks) == 3
+    (tmp_path / "bad.yaml").write_text("image: missing.pgm\nresolution: 0.1\norigin: [0, 0, 0]\n")
+    assert "not a readable ROS map" in TrainConfig(site=str(tmp_path / "bad.yaml")).problem()

@@ -49,7 +49,8 @@ FIELD_OPTIONS = (
         "share of training floors with an industrial structure (shelf rows with 2.2-3.4 m aisles, "
         "a wall with doors, a pillar grid; default 0: scattered obstacles only)"))),
     ("--site", "site", dict(metavar="MAP", help=(
-        "site training: train on this deployment map (S1, S2, S3 or a scenario YAML) with random start-goal "
+        "site training: train on this deployment map (S1, S2, S3, a scenario YAML or a ROS map_server YAML) "
+        "with random start-goal "
         "pairs, never its own tasks, instead of random floors; evaluate it on the map's tasks and label it so"))),
     ("--init-actor", "init_actor", dict(metavar="DIR", help=(
         "start SAC from this policy's actor (e.g. the DWA clone of `python -m experiments.imitation clone`); "

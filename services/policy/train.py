@@ -44,7 +44,7 @@ from services.fuzzy.controller import ControllerSettings, target_wheels_batch
 from services.planner.follower import LOOKAHEAD
 from services.policy.networks import SIGMA_MIN, Policy, PolicyError
 from services.policy.sac import SAC, NStep, ReplayBuffer, SACConfig, critic_loss, soft_update
-from services.sim.scenario import load_scenario
+from services.sim.rosmap import load_site
 from services.task.vector import FastVecNav, PoolConfig, layout_pool, site_pool
 from services.task.observation import REWARDS, TaskConfig
 
@@ -162,7 +162,7 @@ class TrainConfig:
             return f"{label('init_std')} and {label('prior_weight')} need {label('init_actor')}"
         if self.site:
             try:
-                load_scenario(self.site)
+                load_site(self.site)
             except ConfigError as exc:
                 return f"{label('site')}: {exc}"
         return None
@@ -234,7 +234,7 @@ class Trainer:
             task = replace(task.with_reward(cfg.reward), w_realise=cfg.realise_weight)
         self.task_cfg = task
         # Site training: the deployment map with random start-goal pairs (never its own tasks); else random floors
-        make = layout_pool if not cfg.site else partial(site_pool, load_scenario(cfg.site))
+        make = layout_pool if not cfg.site else partial(site_pool, load_site(cfg.site))
         pool = make(default_robot(), PoolConfig(cfg.layouts, cfg.tasks_per_layout, (cfg.min_dist, cfg.max_dist),
                                                 cfg.seed, cfg.difficulty, structure=cfg.structure), progress=progress)
         routes = None
