@@ -108,9 +108,21 @@ class EvalConfig:
         if method != "proposed":
             return method
         name = method if self.driver == "policy" else f"proposed[{self.driver}]"
+        site = policy_site(self.policy)
+        if site:  # a site-trained policy is its own row, never the generic one's
+            name += f"-site-{Path(site).stem}"
         if not shield_wanted(self.shield):
             return name
         return name + ("+shield-dwa" if self.shield == "dwa" else "+shield")
+
+
+def policy_site(policy: str | Path) -> str:
+    """The deployment map a policy was site-trained on (its policy.json's ``site``), or ""."""
+    meta = Path(policy) / "policy.json"
+    try:
+        return str(json.loads(meta.read_text()).get("site") or "")
+    except (OSError, ValueError, AttributeError):
+        return ""
 
 
 @dataclass

@@ -68,3 +68,17 @@ def test_a_ros_map_is_a_site_its_occupied_cells_exactly_as_boxes(tmp_path):
     assert len(pool[0].tasks) == 3
     (tmp_path / "bad.yaml").write_text("image: missing.pgm\nresolution: 0.1\norigin: [0, 0, 0]\n")
     assert "not a readable ROS map" in TrainConfig(site=str(tmp_path / "bad.yaml")).problem()
+
+
+def test_a_site_trained_policy_is_labelled_apart_in_the_evaluation(tmp_path):
+    import json
+    import shutil
+
+    from services.evaluate import DEFAULT_POLICY, EvalConfig
+
+    assert EvalConfig().label("proposed") == "proposed"  # the shipped, generic policy
+    shutil.copytree(DEFAULT_POLICY, tmp_path / "p")
+    meta = json.loads((tmp_path / "p" / "policy.json").read_text())
+    (tmp_path / "p" / "policy.json").write_text(json.dumps({**meta, "site": "maps/hall_b.yaml"}))
+    assert EvalConfig(policy=str(tmp_path / "p")).label("proposed") == "proposed-site-hall_b"
+    assert EvalConfig(policy=str(tmp_path / "p")).label("dwa") == "dwa"
