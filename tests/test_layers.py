@@ -12,7 +12,7 @@ layer, nothing above or beside it):
     5  services.rollout                                          one closed-loop trial (evaluation, data collection)
     4  services.policy                                           SAC: networks, training, the service
     3  services.task                                             the RL task: state, reward, Gymnasium env
-    2  services.planner                                          A*, DWA, TEB, the shield
+    2  services.planner, services.record                         A*, DWA, TEB, the shield; MCAP record, replay, Foxglove
     1  services.sim, services.fuzzy                              the simulator; the fuzzy mode controller
     0  services.common                                           messages, bus, robot parameters
 """
@@ -29,7 +29,7 @@ PRODUCT = ("services", "dashboard", "benchmarks")
 LAYERS: dict[str, int] = {
     "services.common": 0,
     "services.sim": 1, "services.fuzzy": 1,
-    "services.planner": 2,
+    "services.planner": 2, "services.record": 2,
     "services.task": 3,
     "services.policy": 4,
     "services.rollout": 5,
