@@ -75,6 +75,11 @@ class GoalRun:
                 self.travelled += math.hypot(o.x - self._last_xy[0], o.y - self._last_xy[1])
             self._last_xy = (o.x, o.y)
 
+    def position(self) -> tuple[float, float] | None:
+        """Robot ``robot``'s newest odometry position [m], or None before the first."""
+        with self._lock:
+            return self._last_xy
+
     def on_mode(self, sample) -> None:
         try:
             m = msgs.decode(msgs.ModeMsg, sample.payload.to_bytes())
@@ -264,7 +269,7 @@ class TourSender:
                                                                 int(values["robots"]), 1000 + self.leg, task)))
                 self.reset_put = now
                 self.reset_since = self.reset_since or now
-            xy = run._last_xy
+            xy = run.position()
             sx, sy = self.starts[self.leg]
             if xy is not None and math.hypot(xy[0] - sx, xy[1] - sy) < START_TOL:
                 self.say(f"tour leg {self.leg + 1} of {len(self.tasks)}: {values['scenario']} task {task}")
