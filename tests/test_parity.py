@@ -91,3 +91,34 @@ def test_back_face_culling_casts_the_same_ranges():
                                                     rng.uniform(-np.pi, np.pi, 6)]))
         o, d = world._world_beams()
         assert np.array_equal(_ray_segments(o, d, world._seg, 10.0), _dense_ray_segments(o, d, world._seg, 10.0))
+
+
+def _dense_ray_circles(o, d, circ, rmax):
+    """Every ray against every (padded) circle: what fast._ray_circles must equal."""
+    cx, cy, r = circ[:, None, :, 0], circ[:, None, :, 1], circ[:, None, :, 2]
+    wx, wy = cx - o[..., 0][:, :, None], cy - o[..., 1][:, :, None]
+    dx, dy = d[..., 0][:, :, None], d[..., 1][:, :, None]
+    p = wx * dx + wy * dy
+    disc = r * r - (wx * wx + wy * wy - p * p)
+    with np.errstate(invalid="ignore"):
+        t = p - np.sqrt(disc)
+    return np.where((disc >= 0) & (t > 0) & (r > 0), t, rmax).min(axis=2)
+
+
+def test_sparse_circle_cast_casts_the_same_ranges():
+    """Only real (robot, circle) pairs are cast: the same ranges as every ray against every
+    padded circle, bit for bit, with floors holding none, a few or many circles."""
+    from services.sim.fast import _ray_circles
+
+    rng = np.random.default_rng(4)
+    n, rays, c = 7, 90, 9
+    o = rng.uniform(-5, 5, (n, rays, 2))
+    ang = rng.uniform(-np.pi, np.pi, (n, rays))
+    d = np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+    circ = np.column_stack([rng.uniform(-6, 6, (n * c, 2)), rng.uniform(0.1, 1.5, n * c)]).reshape(n, c, 3)
+    counts = [0, 1, 3, 9, 0, 2, 5]  # padded rows: r = 0
+    for i, m in enumerate(counts):
+        circ[i, m:] = 0.0
+    circ[3, 4, :2] = o[3, 0]  # a LiDAR inside a circle
+    assert np.array_equal(_ray_circles(o, d, circ, 10.0), _dense_ray_circles(o, d, circ, 10.0))
+    assert np.array_equal(_ray_circles(o, d, np.zeros((n, 0, 3)), 10.0), np.full((n, rays), 10.0))

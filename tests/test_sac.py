@@ -411,3 +411,28 @@ def test_the_makefiles_old_flags_and_the_recipe_give_one_config(tmp_path, monkey
         with pytest.raises(pytest.fail.Exception):
             main(["train", *argv, "--out", str(tmp_path / "run"), "--force"])
     assert seen[0] == seen[1] and seen[0].velocity_in_state and seen[0].warmup == "policy"
+
+
+def test_sparse_dropout_has_dropouts_law():
+    """Each element dropped with probability p, independently; the kept ones scaled by 1/(1-p);
+    identity in eval mode; seeded by torch."""
+    from services.policy.networks import SparseDropout
+
+    torch.manual_seed(0)
+    d = SparseDropout(0.05)
+    x = torch.ones(200, 100)
+    outs = torch.stack([d(x) for _ in range(200)])
+    dropped = (outs == 0).float()
+    assert dropped.mean().item() == pytest.approx(0.05, abs=0.002)  # 4e6 draws: sd 1e-4
+    per_elem = dropped.mean(0)  # each element's own rate: 200 draws, sd 0.015
+    assert per_elem.std().item() == pytest.approx(math.sqrt(0.05 * 0.95 / 200), rel=0.1)
+    counts = dropped.sum((1, 2))  # Binomial(20000, 0.05) per draw: sd 30.8
+    assert counts.std().item() == pytest.approx(math.sqrt(20000 * 0.05 * 0.95), rel=0.25)
+    assert torch.allclose(outs[outs != 0], torch.tensor(1 / 0.95))
+    assert torch.equal(d.eval()(x), x)
+    torch.manual_seed(7)
+    a = SparseDropout(0.1)(x)
+    torch.manual_seed(7)
+    assert torch.equal(SparseDropout(0.1)(x), a)
+    with pytest.raises(ValueError):
+        SparseDropout(1.0)

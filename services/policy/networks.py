@@ -20,6 +20,18 @@ mode cannot drive,
 
 so SAC's sampling, squashing and losses above stay as they are around m(s).
 
+Mode actions (``cones`` given, trained by :func:`services.policy.sac.mode_losses`): the
+mode k is SAC's own discrete action, pi(k|s) = softmax l(s), beside a tanh-Gaussian over
+the mode's own dimensions, and the twist is decoded inside the mode's feasible set, so
+every action the actor can take is one the fuzzy layer drives as it is:
+
+    a_k = M[k] * tanh(u_k) * c_k(tanh u_k),   u_k ~ N(m_k(s), sigma(s)),
+    c_SM = (1, 1, min(1, k_SM |a_vx|)),  c_OM = (1, min(1, k_OM |a_vx|), 1),  c_LM = c_RM = 1,
+
+with k_SM = vx_max / (R_min wz_max) (SM turns no tighter than R_min) and
+k_OM = vx_max tan(delta_max) / vy_max (OM crabs no steeper than the steering limit), in
+action units (:func:`mode_cones`). log pi(a_k|s, k) sums over the mode's dimensions only.
+
 Critic: Q(s, a): (s, a) -> 512 -> 512 (ReLU) -> 1; SAC uses two (twin) and their
 targets. Width and depth may differ from the actor's, and DroQ's regularisation (Hiraoka
 et al. 2022, "Dropout Q-functions for doubly efficient reinforcement learning") puts
@@ -41,9 +53,44 @@ from torch import nn
 from torch.nn import functional as F
 
 from services.common import atomic
+from services.common.robot import RobotConfig
 
 SIGMA_MIN = 1e-4
 LOG2 = math.log(2.0)
+
+
+class SparseDropout(nn.Module):
+    """``nn.Dropout(p)``'s law, drawn sparsely: for DroQ's p = 0.01 torch's per-element
+    Bernoulli draw was a fifth of a whole SAC update on the CPU.
+
+    Each of the n elements is dropped independently with probability p exactly when the
+    number dropped is k ~ Binomial(n, p) and the dropped set is a uniform k-subset; so
+    draw k, then k distinct indices (about p n numbers instead of n), and scale the kept
+    ones by 1 / (1 - p). Its generator is seeded from torch's, so ``torch.manual_seed``
+    fixes it; :meth:`reseed` gives a copy (a target network) a stream of its own.
+    """
+
+    def __init__(self, p: float):
+        super().__init__()
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"dropout probability must be in [0, 1), got {p}")
+        self.p = p
+        self.reseed()
+
+    def reseed(self) -> None:
+        self.rng = np.random.default_rng(int(torch.randint(0, 2**62, ())))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        n = x.numel()
+        drop = self.rng.choice(n, int(self.rng.binomial(n, self.p)), replace=False, shuffle=False)
+        mask = torch.ones(n, dtype=x.dtype)
+        mask[torch.from_numpy(drop)] = 0.0
+        return x * mask.view_as(x) * (1.0 / (1.0 - self.p))
+
+    def extra_repr(self) -> str:
+        return f"p={self.p}"
 
 
 def mlp(inp: int, hidden: int, layers: int = 2, layernorm: bool = False, dropout: float = 0.0) -> nn.Sequential:
@@ -53,7 +100,7 @@ def mlp(inp: int, hidden: int, layers: int = 2, layernorm: bool = False, dropout
     for i in range(layers):
         mods.append(nn.Linear(inp if i == 0 else hidden, hidden))
         if dropout > 0:
-            mods.append(nn.Dropout(dropout))
+            mods.append(SparseDropout(dropout))
         if layernorm:
             mods.append(nn.LayerNorm(hidden))
         mods.append(nn.ReLU())
@@ -63,23 +110,68 @@ def mlp(inp: int, hidden: int, layers: int = 2, layernorm: bool = False, dropout
 # What each motion mode drives of (vx, vy, wz), in Mode order (SM, OM, LM, RM).
 MODE_MASKS = np.array([[1, 0, 1], [1, 1, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float32)
 MODES = len(MODE_MASKS)  # a mode head has one head per motion mode
+MODE_DIMS = MODE_MASKS.sum(axis=1)  # dimensions each mode drives: 2, 2, 1, 1
+
+
+def mode_cones(robot: RobotConfig) -> tuple[float, float]:
+    """(k_SM, k_OM) in action units: SM drives |wz| <= k_SM |vx| (no turn tighter than
+    R_min), OM drives |vy| <= k_OM |vx| (no crab steeper than the steering limit)."""
+    return (robot.vx_max / (robot.r_min * robot.wz_max),
+            robot.vx_max * math.tan(robot.steer_limit) / robot.vy_max)
+
+
+def mode_twist(a: torch.Tensor, k: torch.Tensor, cones: torch.Tensor) -> torch.Tensor:
+    """Mode k's feasible twist (..., 3) from squashed values ``a`` (..., 3), k (...) an index:
+    M[k] * a * c_k(a) (module docstring); differentiable in ``a``."""
+    masks = torch.as_tensor(MODE_MASKS, dtype=a.dtype, device=a.device)[k]
+    cone = torch.clamp(cones.to(a.dtype) * a[..., :1].abs(), max=1.0)  # (..., 2): SM's wz bound, OM's vy bound
+    one = torch.ones_like(a[..., 0])
+    sm, om = k == 0, k == 1
+    scale = torch.stack([one, torch.where(om, cone[..., 1], one), torch.where(sm, cone[..., 0], one)], dim=-1)
+    return masks * a * scale
+
+
+def mode_clip_np(a: np.ndarray, k: np.ndarray, cones: tuple[float, float]) -> np.ndarray:
+    """Twists (N, 3) in action units moved into their modes' feasible sets, k (N,): the mask,
+    and |wz| (SM) or |vy| (OM) clipped to the cone bound :func:`mode_twist` can reach."""
+    a = np.clip(np.asarray(a, dtype=np.float32), -1.0, 1.0) * MODE_MASKS[k]
+    bound = np.minimum(np.asarray(cones, dtype=np.float32)[None, :] * np.abs(a[:, :1]), 1.0)  # (N, 2)
+    a[:, 2] = np.where(k == 0, np.clip(a[:, 2], -bound[:, 0], bound[:, 0]), a[:, 2])
+    a[:, 1] = np.where(k == 1, np.clip(a[:, 1], -bound[:, 1], bound[:, 1]), a[:, 1])
+    return a
+
+
+def mode_twist_np(a: np.ndarray, k: int, cones: tuple[float, float]) -> np.ndarray:
+    """:func:`mode_twist` for one mode, numpy (the deployed path)."""
+    out = a * MODE_MASKS[k]
+    if k == 0:
+        out[..., 2] *= np.minimum(cones[0] * np.abs(out[..., 0]), 1.0)
+    elif k == 1:
+        out[..., 1] *= np.minimum(cones[1] * np.abs(out[..., 0]), 1.0)
+    return out
 
 
 class Actor(nn.Module):
     """The tanh-Gaussian actor of a deployable policy: a plain twist (or wheel) actor
     (``modes`` 0) or one with the mode head (``modes`` 4, module docstring)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512, modes: int = 0):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512, modes: int = 0,
+                 cones: tuple[float, float] | None = None):
         super().__init__()
         if modes not in (0, MODES) or (modes and act_dim != MODE_MASKS.shape[1]):
             raise ValueError(f"a mode head needs modes={MODES} and act_dim=3, got {modes}, {act_dim}")
+        if cones is not None and not modes:
+            raise ValueError("mode actions (cones) need the mode head (modes=4)")
         self.modes = modes
+        self.cones = None if cones is None else (float(cones[0]), float(cones[1]))
         self.body = mlp(obs_dim, hidden)
         self.mean = nn.Linear(hidden, act_dim * max(modes, 1))
         self.std = nn.Linear(hidden, act_dim)
         if modes:
             self.mode = nn.Linear(hidden, modes)
             self.register_buffer("masks", torch.from_numpy(MODE_MASKS), persistent=False)
+        if cones is not None:
+            self.register_buffer("cone_k", torch.tensor(self.cones), persistent=False)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(pre-tanh mean, standard deviation); with a mode head, the committed mode's masked mean."""
@@ -98,7 +190,10 @@ class Actor(nn.Module):
     def shape_meta(self) -> dict:
         """The policy.json keys that give this actor's shape beyond (obs, act, hidden): the
         mode head (what Policy.load reads back)."""
-        return {"modes": self.modes}
+        meta: dict = {"modes": self.modes}
+        if self.cones is not None:
+            meta["mode_cones"] = list(self.cones)
+        return meta
 
     def heads(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mode head: (masked pre-tanh means (..., modes, 3), mode logits (..., modes))."""
@@ -112,9 +207,27 @@ class Actor(nn.Module):
         u = mu + std * torch.randn_like(mu)
         return squash(u, mu, std)
 
+    def sample_modes(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Mode actions: for every mode k a reparameterised feasible twist a_k (B, modes, 3),
+        log pi(a_k|s, k) over the mode's own dimensions (B, modes), and log pi(k|s) (B, modes)."""
+        if self.cones is None:
+            raise ValueError("this actor has no mode actions (cones)")
+        h = self.body(obs)
+        std = (F.softplus(self.std(h)) + SIGMA_MIN).unsqueeze(-2).expand(*h.shape[:-1], self.modes, -1)
+        means, logits = self._heads(h, obs)
+        u = means + std * torch.randn_like(means)
+        log_n = -0.5 * ((u - means) / std) ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)
+        log_det = 2.0 * (LOG2 - u - F.softplus(-2.0 * u))
+        logp = ((log_n - log_det) * self.masks).sum(-1)
+        k = torch.arange(self.modes).expand(*h.shape[:-1], -1)
+        return mode_twist(torch.tanh(u), k, self.cone_k), logp, F.log_softmax(logits, -1)
+
     @torch.no_grad()
     def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self(obs)[0])
+        a = torch.tanh(self(obs)[0])
+        if self.cones is None:
+            return a
+        return mode_twist(a, self.heads(obs)[1].argmax(-1), self.cone_k)
 
 
 def squash(u: torch.Tensor, mu: torch.Tensor, std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -169,7 +282,7 @@ class Policy:
 
             self._net = _NumpyActor(body=np_layers(a.body), mean=np_layers([a.mean])[0],
                                     mode=np_layers([a.mode])[0] if a.modes else None,
-                                    masks=MODE_MASKS if a.modes else None)
+                                    masks=MODE_MASKS if a.modes else None, cones=a.cones)
         return self._net
 
     @classmethod
@@ -179,7 +292,9 @@ class Policy:
         extra = sorted(k for k, inert in (("residual", None), ("mode_hidden", 0)) if meta.get(k, inert) != inert)
         if extra:
             raise ValueError(f"{', '.join(extra)}: an experiment's actor shape, not a deployable policy's")
-        return Actor(int(meta["obs_dim"]), int(meta["act_dim"]), int(meta.get("hidden", 512)), int(meta.get("modes", 0)))
+        cones = meta.get("mode_cones")
+        return Actor(int(meta["obs_dim"]), int(meta["act_dim"]), int(meta.get("hidden", 512)), int(meta.get("modes", 0)),
+                     None if cones is None else (float(cones[0]), float(cones[1])))
 
     @classmethod
     def load(cls, path: str | Path) -> "Policy":
@@ -228,10 +343,16 @@ class Policy:
         logits = h @ net.mode[0] + net.mode[1]
         if x.ndim == 1:  # the deployed case: plain indexing, take_along_axis costs ~20 us here
             k = int(logits.argmax())
-            return np.tanh(mean[3 * k:3 * k + 3] * net.masks[k])
+            a = np.tanh(mean[3 * k:3 * k + 3] * net.masks[k])
+            return a if net.cones is None else mode_twist_np(a, k, net.cones)
         k = np.argmax(logits, axis=-1)
         means = mean.reshape(*mean.shape[:-1], len(net.masks), -1) * net.masks
-        return np.tanh(np.take_along_axis(means, k[..., None, None], axis=-2)[..., 0, :])
+        a = np.tanh(np.take_along_axis(means, k[..., None, None], axis=-2)[..., 0, :])
+        if net.cones is not None:
+            c = np.minimum(np.asarray(net.cones, dtype=a.dtype) * np.abs(a[..., :1]), 1.0)
+            a[..., 2] = np.where(k == 0, a[..., 2] * c[..., 0], a[..., 2])
+            a[..., 1] = np.where(k == 1, a[..., 1] * c[..., 1], a[..., 1])
+        return a
 
 
 class _NumpyActor(NamedTuple):
@@ -241,6 +362,7 @@ class _NumpyActor(NamedTuple):
     mean: tuple[np.ndarray, np.ndarray]
     mode: tuple[np.ndarray, np.ndarray] | None  # None: no mode head
     masks: np.ndarray | None  # (modes, 3) what each mode drives (None: no mode head)
+    cones: tuple[float, float] | None = None  # mode actions' (k_SM, k_OM) (None: masks only)
 
 
 def _relu_layers(x: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:

@@ -22,6 +22,17 @@ in TD3+BC (Fujimoto & Gu 2021) so the weight w means the same whatever the rewar
 
     L_pi  += w |mean Q(s, a)| . mean |tanh m(s) - tanh m_prior(s)|^2   (Q of the batch, no gradient)
 
+Mode actions (``mode_actions``, hybrid SAC after Delalleau et al. 2019, "Discrete and
+continuous action representation for practical RL in video games"): the actor also picks
+the motion mode k, a discrete action with its own soft-Q and entropy, and a feasible twist
+a_k inside it (:meth:`services.policy.networks.Actor.sample_modes`). The critics see
+(s, a, onehot k); with p_k = pi(k|s), both expectations over the 4 modes are exact:
+
+    y      = R + discount (1 - done) sum_k p'_k [ min_j Q'_j(s', a'_k, k) - alpha log pi(a'_k|s', k) - beta log p'_k ]
+    L_pi   = mean sum_k p_k [ beta log p_k + alpha log pi(a~_k|s, k) - min_j Q_j(s, a~_k, k) ]
+    L_alpha = mean [ -log_alpha (sum_k p_k log pi(a~_k|s, k) - sum_k p_k dim_k) ]   (H_target = -dim of the mode)
+    L_beta  = mean [ -log_beta (sum_k p_k log p_k + H_mode) ]
+
 Every hyperparameter lives in :class:`SACConfig` with the method's defaults.
 """
 
@@ -35,7 +46,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from services.policy.networks import Actor, Critic
+from services.policy.networks import MODE_DIMS, MODES, Actor, Critic, SparseDropout
 
 
 @dataclass
@@ -56,6 +67,8 @@ class SACConfig:
     critic_layers: int = 2  # hidden layers of each critic
     critic_layernorm: bool = False  # LayerNorm in each critic hidden layer (DroQ)
     critic_dropout: float = 0.0  # dropout probability in each critic hidden layer (DroQ: 0.01; 0 = none)
+    mode_actions: bool = False  # the actor picks the motion mode too, by its own soft-Q (hybrid SAC; needs modes=4)
+    mode_entropy: float = 0.5  # [nats] target entropy of the mode choice (log 4 = 1.39 is uniform)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -204,6 +217,43 @@ def prior_loss(actor: Actor, prior: Actor, obs) -> torch.Tensor:
     return loss
 
 
+def mode_onehot(k: torch.Tensor) -> torch.Tensor:
+    """(..., MODES) one-hot of mode indices k (...)."""
+    return F.one_hot(k, MODES).to(torch.float32)
+
+
+def _mode_q(q1: nn.Module, q2: nn.Module, obs: torch.Tensor, acts: torch.Tensor) -> torch.Tensor:
+    """min_j Q_j(s, a_k, k) for every mode: obs (B, D), acts (B, MODES, 3) -> (B, MODES)."""
+    b = obs.shape[0]
+    x = obs.unsqueeze(1).expand(b, MODES, obs.shape[-1]).reshape(b * MODES, -1)
+    onehot = torch.eye(MODES).expand(b, MODES, MODES).reshape(b * MODES, MODES)
+    a = torch.cat([acts.reshape(b * MODES, -1), onehot], dim=-1)
+    return torch.min(q1(x, a), q2(x, a)).reshape(b, MODES)
+
+
+def mode_critic_loss(q1: nn.Module, q2: nn.Module, q1_t: nn.Module, q2_t: nn.Module, actor: Actor,
+                     alpha: torch.Tensor, beta: torch.Tensor, obs, act, rew, next_obs, done,
+                     discount) -> tuple[torch.Tensor, torch.Tensor]:
+    """(L_Q, mean Q) with mode actions (module docstring): ``act`` holds (a, onehot k)."""
+    with torch.no_grad():
+        a2, logp2, logk2 = actor.sample_modes(next_obs)
+        v = (logk2.exp() * (_mode_q(q1_t, q2_t, next_obs, a2) - alpha * logp2 - beta * logk2)).sum(-1)
+        y = rew + discount * (1.0 - done) * v
+    p1, p2 = q1(obs, act), q2(obs, act)
+    return F.mse_loss(p1, y) + F.mse_loss(p2, y), p1.detach().mean()
+
+
+def mode_actor_loss(q1: nn.Module, q2: nn.Module, actor: Actor, alpha: torch.Tensor, beta: torch.Tensor,
+                    obs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(L_pi, sum_k p_k log pi(a_k|s,k), sum_k p_k log p_k, sum_k p_k dim_k), each (B,) but L_pi."""
+    a, logp, logk = actor.sample_modes(obs)
+    p = logk.exp()
+    q = _mode_q(q1, q2, obs, a)
+    loss = (p * (beta * logk + alpha * logp - q)).sum(-1).mean()
+    dims = torch.as_tensor(MODE_DIMS, dtype=p.dtype)
+    return loss, (p * logp).sum(-1), (p * logk).sum(-1), (p.detach() * dims).sum(-1)
+
+
 def alpha_loss(log_alpha: torch.Tensor, logp: torch.Tensor, target_entropy: float) -> torch.Tensor:
     return (-log_alpha * (logp.detach() + target_entropy)).mean()
 
@@ -218,13 +268,22 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
 class SAC:
     """Actor, twin critics with targets, temperature, and their optimisers."""
 
-    def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig = SACConfig()):
+    def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig = SACConfig(),
+                 cones: tuple[float, float] | None = None):
+        """``cones``: the robot's (k_SM, k_OM) (:func:`services.policy.networks.mode_cones`), needed
+        with ``cfg.mode_actions``."""
         self.cfg = cfg
-        self.actor = Actor(obs_dim, act_dim, cfg.hidden, cfg.modes)
+        if cfg.mode_actions and (cones is None or cfg.modes != MODES):
+            raise ValueError(f"mode actions need modes={MODES} and the robot's mode cones")
+        self.actor = Actor(obs_dim, act_dim, cfg.hidden, cfg.modes, cones if cfg.mode_actions else None)
         width = cfg.hidden if cfg.critic_hidden is None else cfg.critic_hidden
-        self.q1, self.q2 = (Critic(obs_dim, act_dim, width, cfg.critic_layers, cfg.critic_layernorm,
+        critic_act = act_dim + (MODES if cfg.mode_actions else 0)  # (a, onehot k) with mode actions
+        self.q1, self.q2 = (Critic(obs_dim, critic_act, width, cfg.critic_layers, cfg.critic_layernorm,
                                    cfg.critic_dropout) for _ in range(2))
         self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
+        for m in (*self.q1_t.modules(), *self.q2_t.modules()):
+            if isinstance(m, SparseDropout):  # the targets' dropout masks: not the copies of the critics'
+                m.reseed()
         for p in (*self.q1_t.parameters(), *self.q2_t.parameters()):
             p.requires_grad_(False)
         self.log_alpha = torch.tensor(float(torch.log(torch.tensor(cfg.init_alpha))), requires_grad=True)
@@ -232,6 +291,8 @@ class SAC:
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor)
         self.opt_critic = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=cfg.lr_critic)
         self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr_alpha)
+        self.log_beta = torch.tensor(float(torch.log(torch.tensor(cfg.init_alpha))), requires_grad=True)  # the mode's
+        self.opt_beta = torch.optim.Adam([self.log_beta], lr=cfg.lr_alpha)
         self.updates = 0
         self.prior: Actor | None = None  # frozen actor the regulariser pulls towards (None: plain SAC)
         self.prior_weight = 0.0
@@ -240,9 +301,32 @@ class SAC:
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.exp().detach()
 
+    @property
+    def beta(self) -> torch.Tensor:
+        """The mode choice's temperature (mode actions)."""
+        return self.log_beta.exp().detach()
+
+    def critic_loss(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """(L_Q, mean Q) on ``batch``, for this agent's action kind."""
+        if self.cfg.mode_actions:
+            return mode_critic_loss(self.q1, self.q2, self.q1_t, self.q2_t, self.actor, self.alpha, self.beta, *batch)
+        return critic_loss(self.q1, self.q2, self.q1_t, self.q2_t, self.actor, self.alpha, *batch)
+
+    @torch.no_grad()
+    def explore(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Sampled actions to drive the envs with: (B, 3) twists, or with mode actions (B, 3 + 4)
+        rows (a_k, onehot k), k ~ pi(.|s) (the replay buffer's action)."""
+        if not self.cfg.mode_actions:
+            return self.actor.sample(obs)[0]
+        a, _, logk = self.actor.sample_modes(obs)
+        k = torch.multinomial(logk.exp(), 1, generator=generator)[:, 0]
+        return torch.cat([a[torch.arange(len(k)), k], mode_onehot(k)], dim=-1)
+
     def update(self, batch) -> dict[str, float]:
         """One critic, actor and temperature step and the target update on ``batch``
         (:meth:`ReplayBuffer.sample`'s six tensors); the step's losses and estimates."""
+        if self.cfg.mode_actions:
+            return self._mode_update(batch)
         obs, act, rew, next_obs, done, discount = batch
         lq, q_mean = critic_loss(self.q1, self.q2, self.q1_t, self.q2_t, self.actor, self.alpha,
                                  obs, act, rew, next_obs, done, discount)
@@ -267,11 +351,38 @@ class SAC:
         return {"loss_q": lq.item(), "loss_pi": lpi.item(), "loss_alpha": la.item(), "q": q_mean.item(),
                 "alpha": self.alpha.item(), "entropy": -logp.detach().mean().item()}
 
+    def _mode_update(self, batch) -> dict[str, float]:
+        """:meth:`update` with mode actions (module docstring)."""
+        lq, q_mean = self.critic_loss(batch)
+        self.opt_critic.zero_grad(set_to_none=True)
+        lq.backward()
+        self.opt_critic.step()
+        lpi, logp, neg_h, dims = mode_actor_loss(self.q1, self.q2, self.actor, self.alpha, self.beta, batch[0])
+        self.opt_actor.zero_grad(set_to_none=True)
+        lpi.backward()
+        self.opt_actor.step()
+        la = lb = torch.tensor(0.0)
+        if self.cfg.autotune:
+            la = (-self.log_alpha * (logp.detach() - dims)).mean()  # H_target = -dim of the chosen mode
+            lb = (-self.log_beta * (neg_h.detach() + self.cfg.mode_entropy)).mean()
+            self.opt_alpha.zero_grad(set_to_none=True)
+            self.opt_beta.zero_grad(set_to_none=True)
+            (la + lb).backward()
+            self.opt_alpha.step()
+            self.opt_beta.step()
+        soft_update(self.q1_t, self.q1, self.cfg.tau)
+        soft_update(self.q2_t, self.q2, self.cfg.tau)
+        self.updates += 1
+        return {"loss_q": lq.item(), "loss_pi": lpi.item(), "loss_alpha": la.item(), "q": q_mean.item(),
+                "alpha": self.alpha.item(), "entropy": -logp.detach().mean().item(),
+                "beta": self.beta.item(), "mode_entropy": -neg_h.detach().mean().item()}
+
     def state_dict(self) -> dict:
         return {"actor": self.actor.state_dict(), "q1": self.q1.state_dict(), "q2": self.q2.state_dict(),
                 "q1_t": self.q1_t.state_dict(), "q2_t": self.q2_t.state_dict(), "log_alpha": self.log_alpha.detach(),
                 "opt_actor": self.opt_actor.state_dict(), "opt_critic": self.opt_critic.state_dict(),
-                "opt_alpha": self.opt_alpha.state_dict(), "updates": self.updates}
+                "opt_alpha": self.opt_alpha.state_dict(), "updates": self.updates,
+                "log_beta": self.log_beta.detach(), "opt_beta": self.opt_beta.state_dict()}
 
     def load_state_dict(self, d: dict) -> None:
         for k in ("actor", "q1", "q2", "q1_t", "q2_t"):
@@ -282,3 +393,7 @@ class SAC:
         self.opt_critic.load_state_dict(d["opt_critic"])
         self.opt_alpha.load_state_dict(d["opt_alpha"])
         self.updates = int(d["updates"])
+        if "log_beta" in d:  # (a checkpoint from before mode actions has none)
+            with torch.no_grad():
+                self.log_beta.copy_(d["log_beta"])
+            self.opt_beta.load_state_dict(d["opt_beta"])

@@ -42,15 +42,17 @@ from services.common.args import SEED_MAX
 from services.common.robot import ConfigError, default_robot
 from services.fuzzy.controller import ControllerSettings, target_wheels_batch
 from services.planner.follower import LOOKAHEAD
-from services.policy.networks import SIGMA_MIN, Policy, PolicyError
-from services.policy.sac import SAC, NStep, ReplayBuffer, SACConfig, critic_loss, soft_update
+from services.policy.networks import MODES as N_MODES
+from services.policy.networks import SIGMA_MIN, Policy, PolicyError, mode_clip_np, mode_cones
+from services.policy.sac import SAC, NStep, ReplayBuffer, SACConfig, soft_update
 from services.sim.rosmap import load_site
 from services.task.vector import FastVecNav, PoolConfig, layout_pool, site_pool
 from services.task.observation import REWARDS, TaskConfig
 
 METRIC_FIELDS = ("episode", "env_steps", "updates", "wall_s", "level", "demo", "route", "return", "success", "collision",
                  "length",
-                 "drag", "jerk", "q", "alpha", "entropy", "mode_SM", "mode_OM", "mode_LM", "mode_RM")
+                 "drag", "jerk", "q", "alpha", "entropy", "mode_SM", "mode_OM", "mode_LM", "mode_RM",
+                 "beta", "mode_entropy", "mode_agree")
 
 
 @dataclass
@@ -153,11 +155,19 @@ class TrainConfig:
                    ("sac.n_step", self.sac.n_step >= 1, ">= 1"),
                    ("sac.critic_layers", self.sac.critic_layers >= 1, ">= 1"),
                    ("sac.critic_hidden", self.sac.critic_hidden is None or self.sac.critic_hidden >= 1, ">= 1 (or null)"),
-                   ("sac.critic_dropout", 0.0 <= self.sac.critic_dropout < 1.0, "a probability in [0, 1)")]
+                   ("sac.critic_dropout", 0.0 <= self.sac.critic_dropout < 1.0, "a probability in [0, 1)"),
+                   ("sac.modes", not self.sac.mode_actions or self.sac.modes == N_MODES,
+                    f"{N_MODES} with sac.mode_actions"),
+                   ("mode", not self.sac.mode_actions or self.mode == "hierarchical",
+                    "hierarchical with sac.mode_actions (the modes are the fuzzy layer's)"),
+                   ("sac.mode_entropy", 0.0 <= self.sac.mode_entropy <= math.log(N_MODES),
+                    f"in [0, log {N_MODES}]")]
         for name, ok, bound in checks:  # (NaN fails every bound)
             if not ok:
                 value = values[name]
                 return f"{label(name)} must be {bound}, got {value}"
+        if self.sac.mode_actions and (self.init_actor or self.bc_steps):
+            return f"{label('sac.mode_actions')} learn from scratch: no {label('init_actor')} or {label('bc_steps')}"
         if self.init_actor is None and (self.prior_weight or self.init_std != TrainConfig.init_std):
             return f"{label('init_std')} and {label('prior_weight')} need {label('init_actor')}"
         if self.site:
@@ -248,10 +258,13 @@ class Trainer:
                               route_lookahead=cfg.route_lookahead)
         if cfg.init_actor and not resume:  # the clone's actor shape, its mode head included, is the run's
             self.cfg = cfg = replace(cfg, sac=replace(cfg.sac, modes=int(Policy.load(cfg.init_actor).actor.modes)))
-        self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac)
+        self.cones = mode_cones(default_robot()) if cfg.sac.mode_actions else None
+        self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac, self.cones)
         if cfg.init_actor and not resume:
             self._init_actor(cfg.init_actor)
-        self.buffer = ReplayBuffer(self.env.obs_dim, self.env.act_dim, cfg.sac.buffer_size, cfg.sac.gamma)
+        # the replay's action: the twist, and with mode actions the chosen mode (a, onehot k)
+        self.act_width = self.env.act_dim + (N_MODES if cfg.sac.mode_actions else 0)
+        self.buffer = ReplayBuffer(self.env.obs_dim, self.act_width, cfg.sac.buffer_size, cfg.sac.gamma)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.episode = 0
@@ -259,7 +272,8 @@ class Trainer:
         self.env_steps = 0
         self.wall0 = 0.0
         self._t0 = time.perf_counter()  # run() restarts it; set here so save() works before run()
-        self.last_stats: dict[str, float] = {"q": math.nan, "alpha": cfg.sac.init_alpha, "entropy": math.nan}
+        self.last_stats: dict[str, float] = {"q": math.nan, "alpha": cfg.sac.init_alpha, "entropy": math.nan,
+                                             "beta": math.nan, "mode_entropy": math.nan}
         self.level = 0.0 if cfg.curriculum else 1.0
         self._pretrained = resume
         self._level_hist: deque = deque(maxlen=50)
@@ -342,13 +356,14 @@ class Trainer:
         ep_ret, ep_len = np.zeros(n), np.zeros(n, dtype=int)
         ep_drag, ep_jerk = np.zeros(n), np.zeros(n)
         ep_modes = np.zeros((n, 4))
+        ep_agree = np.zeros(n)  # steps where the fuzzy layer drove the mode the actor chose (mode actions)
         ep_terms: dict[str, np.ndarray] = {}  # each reward term's sum over the episode so far
         prev_acc = np.zeros((n, 2))
         recent = deque(maxlen=100)
         bar = _progress(cfg.episodes, self.episode, self.progress)
         self._apply_level()
         obs, _ = self.env.reset()
-        nstep = NStep(n, self.env.obs_dim, self.env.act_dim, cfg.sac.n_step, cfg.sac.gamma)  # this run's open windows
+        nstep = NStep(n, self.env.obs_dim, self.act_width, cfg.sac.n_step, cfg.sac.gamma)  # this run's open windows
         steps0 = self.env_steps
         interrupted = False
 
@@ -375,12 +390,15 @@ class Trainer:
                         warm = self.rng.uniform(-1, 1, (n, self.env.act_dim)).astype(np.float32)
                     act = warm
                 else:
-                    with torch.no_grad():
-                        act = self.agent.actor.sample(torch.from_numpy(obs))[0].numpy()
+                    act = self.agent.explore(torch.from_numpy(obs)).numpy()
                     if demo_on():
                         k = cfg.demo_envs
-                        act[:k] = demo_action(self.env, obs, self.rng, cfg.warmup_noise)[:k]
-                next_obs, rew, term, trunc, info = self.env.step(act)
+                        act[:k, :self.env.act_dim] = demo_action(self.env, obs, self.rng, cfg.warmup_noise)[:k]
+                if self.cones is not None and act.shape[1] == self.env.act_dim:  # a warm-up twist: its mode and a feasible twist
+                    act = self._mode_action(act)
+                elif self.cones is not None and demo_on():
+                    act[:cfg.demo_envs] = self._mode_action(act[:cfg.demo_envs, :self.env.act_dim])
+                next_obs, rew, term, trunc, info = self.env.step(act[:, :self.env.act_dim])
                 done = term | trunc
                 real_next = np.where(done[:, None], info["final_obs"], next_obs)
                 self.buffer.add(*nstep.step(obs, act, rew, real_next, term, trunc))
@@ -397,6 +415,8 @@ class Trainer:
                 modes = info["mode"]
                 ok = modes >= 0
                 ep_modes[ok, modes[ok]] += 1
+                if self.cones is not None:
+                    ep_agree += act[np.arange(n), self.env.act_dim + modes.clip(min=0)] * ok
                 if len(self.buffer) >= cfg.learning_starts:
                     if not self._pretrained:
                         self._pretrain()
@@ -405,6 +425,7 @@ class Trainer:
                 for i in np.flatnonzero(done):
                     self.episode += 1
                     row = self._row(i, ep_ret, ep_len, ep_drag, ep_jerk, ep_modes, info)
+                    row["mode_agree"] = float(ep_agree[i] / max(int(ep_len[i]), 1)) if self.cones is not None else math.nan
                     row["demo"] = int(ep_demo[i])
                     writer.writerow(row)
                     fcsv.flush()
@@ -418,7 +439,7 @@ class Trainer:
                             self._curriculum(row["success"])
                         for k in ("return", "success", "drag", "jerk", "q", "alpha"):
                             tb.add_scalar(f"episode/{k}", row[k], self.episode)
-                    ep_ret[i], ep_len[i], ep_drag[i], ep_jerk[i], ep_modes[i] = 0, 0, 0, 0, 0
+                    ep_ret[i], ep_len[i], ep_drag[i], ep_jerk[i], ep_modes[i], ep_agree[i] = 0, 0, 0, 0, 0, 0
                     for v in ep_terms.values():
                         v[i] = 0.0
                     bar.update(1)
@@ -471,13 +492,18 @@ class Trainer:
         if cfg.critic_warmup > 0:
             a = self.agent
             for _ in range(cfg.critic_warmup):
-                lq, _ = critic_loss(a.q1, a.q2, a.q1_t, a.q2_t, a.actor, a.alpha,
-                                    *self.buffer.sample(cfg.sac.batch_size, self.gen))
+                lq, _ = a.critic_loss(self.buffer.sample(cfg.sac.batch_size, self.gen))
                 a.opt_critic.zero_grad(set_to_none=True)
                 lq.backward()
                 a.opt_critic.step()
                 soft_update(a.q1_t, a.q1, cfg.sac.tau)
                 soft_update(a.q2_t, a.q2, cfg.sac.tau)
+
+    def _mode_action(self, act: np.ndarray) -> np.ndarray:
+        """Warm-up twists (N, 3) as mode actions (N, 3 + 4): the mode the fuzzy layer would pick
+        for each, and the twist clipped into that mode's feasible set (what the actor could send)."""
+        k, _ = self.env.mapper.fuzzy.selector.select_batch(np.clip(act, -1.0, 1.0) * self.env.robot.limits)
+        return np.concatenate([mode_clip_np(act, k, self.cones), np.eye(N_MODES)[k]], axis=1).astype(np.float32)
 
     # ---- curriculum -----------------------------------------------------------------
     def _apply_level(self) -> None:
@@ -504,7 +530,8 @@ class Trainer:
                 "wall_s": round(self._wall(), 2), "level": self.level, "return": float(ep_ret[i]), "success": int(info["is_success"][i]),
                 "collision": int(info["collision"][i]), "route": int(info["route"][i]), "length": length, "drag": float(ep_drag[i] / length),
                 "jerk": float(ep_jerk[i] / length), "q": self.last_stats["q"], "alpha": self.last_stats["alpha"],
-                "entropy": self.last_stats["entropy"],
+                "entropy": self.last_stats["entropy"], "beta": self.last_stats.get("beta", math.nan),
+                "mode_entropy": self.last_stats.get("mode_entropy", math.nan),
                 **{f"mode_{m}": float(s) for m, s in zip(("SM", "OM", "LM", "RM"), shares)}}
 
 

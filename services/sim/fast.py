@@ -367,17 +367,29 @@ def _ray_segments(o: np.ndarray, d: np.ndarray, seg: np.ndarray, rmax: float) ->
 
 
 def _ray_circles(o: np.ndarray, d: np.ndarray, circ: np.ndarray, rmax: float) -> np.ndarray:
-    """Nearest hit of rays (N, R) against circles (N, C: x, y, r): t = p - sqrt(r^2 - q^2)."""
-    cx, cy, r = circ[:, None, :, 0], circ[:, None, :, 1], circ[:, None, :, 2]
-    wx, wy = cx - o[..., 0][:, :, None], cy - o[..., 1][:, :, None]
-    dx, dy = d[..., 0][:, :, None], d[..., 1][:, :, None]
-    p = wx * dx + wy * dy
-    q2 = wx * wx + wy * wy - p * p
-    disc = r * r - q2
+    """Nearest hit of rays (N, R) against circles (N, C: x, y, r): t = p - sqrt(r^2 - q^2),
+    with w = c - o, p = w . d, q^2 = |w|^2 - p^2.
+
+    Circle rows are padded (r = 0) to the busiest floor's count, and most floors hold none
+    or a few: only the real (robot, circle) pairs are cast, each against its robot's R
+    rays, and the per-robot minimum is one ``minimum.reduceat`` over pairs sorted by robot.
+    """
+    n, r = o.shape[:2]
+    out = np.full((n, r), float(rmax))
+    env, k = np.nonzero(circ[..., 2] > 0)  # row-major: sorted by robot
+    if len(env) == 0:
+        return out
+    c = circ[env, k]  # (P, 3)
+    oo, dd = o[env], d[env]  # (P, R, 2)
+    wx, wy = c[:, 0:1] - oo[..., 0], c[:, 1:2] - oo[..., 1]
+    p = wx * dd[..., 0] + wy * dd[..., 1]
+    disc = c[:, 2:3] * c[:, 2:3] - (wx * wx + wy * wy - p * p)
     with np.errstate(invalid="ignore"):
         t = p - np.sqrt(disc)
-    ok = (disc >= 0) & (t > 0) & (r > 0)
-    return np.where(ok, t, rmax).min(axis=2)
+    t = np.where((disc >= 0) & (t > 0), t, rmax)
+    starts = np.flatnonzero(np.r_[True, env[1:] != env[:-1]])
+    out[env[starts]] = np.minimum.reduceat(t, starts, axis=0)
+    return out
 
 
 class FastSingle:
