@@ -1,7 +1,9 @@
 """Policy speed: inference latency of the deployed actor, and SAC update throughput vs SB3.
 
 - Inference: one observation through :class:`services.policy.networks.Policy` (CPU,
-  torch inference mode), median and p99; the method reports 1.43 ms on its robot.
+  torch inference mode), median and p99; the method reports 1.43 ms on its robot. Beside
+  it, an actor with mode actions of the same size (its mode head and the decoding of the
+  twist inside the chosen mode's feasible set), against the shipped one.
 - Updates: SAC updates per second at batch 128 with 2x512 networks (ours), against
   stable-baselines3's SAC with the same sizes, batch, learning rates, tau, gamma and
   automatic entropy on the same environment (``NavEnv``, fast backend), measured as
@@ -27,7 +29,8 @@ import torch
 
 from benchmarks.common import table, time_calls
 from services.policy import DEFAULT_POLICY
-from services.policy.networks import Policy
+from services.common.robot import default_robot
+from services.policy.networks import MODES, Actor, Policy, mode_cones
 from services.policy.sac import SAC, ReplayBuffer, SACConfig
 from services.task.observation import OBS_DIM
 
@@ -132,11 +135,17 @@ def measure(quick: bool = False) -> dict:
     policy = Policy.load(DEFAULT_POLICY)  # the shipped one, its state variant and head included
     obs = np.random.default_rng(0).uniform(0, 1, policy.obs_dim).astype(np.float32)
     lat = time_calls(lambda: policy.act(obs), 500 if quick else 5000)
+    torch.manual_seed(0)
+    modal = Policy(Actor(policy.obs_dim, 3, int(policy.meta.get("hidden", 512)), MODES, mode_cones(default_robot())),
+                   {"obs_dim": policy.obs_dim, "act_dim": 3})
+    lat_modes = time_calls(lambda: modal.act(obs), 500 if quick else 5000)
     n = 30 if quick else 200
     ours, sb3 = _update_rates(n)
     med = float(np.median(lat) * 1e6)
     shield = _shield_latency(20 if quick else 200)
+    modes_med = float(np.median(lat_modes) * 1e6)
     return {**shield, "median_us": med, "p99_us": float(np.percentile(lat, 99) * 1e6), "speedup_vs_paper": PAPER_MS * 1e3 / med,
+            "mode_actions_median_us": modes_med, "mode_actions_vs_shipped": modes_med / med,
             "update_per_s": ours, "sb3_update_per_s": sb3,
             "update_ratio_vs_sb3": (ours / sb3) if sb3 else None}
 
@@ -147,6 +156,8 @@ def render(f: dict) -> str:
     rows = [
         ("inference, median [us]", f"{f['median_us']:.1f}", f"{PAPER_MS * 1e3:.0f} (paper)", f"{f['speedup_vs_paper']:.0f}x"),
         ("inference, p99 [us]", f"{f['p99_us']:.1f}", "", ""),
+        ("inference, mode-action actor, median [us]", f"{f['mode_actions_median_us']:.1f}",
+         f"{f['median_us']:.1f} (shipped)", f"{f['mode_actions_vs_shipped']:.2f}x"),
         ("SAC updates/s (2x512, batch 128)", f"{f['update_per_s']:.1f}", sb3, ratio),
         (f"shield, command passed [us] ({f['points']} points)", f"{f['shield_pass_us']:.0f}",
          f"{f['dwa_step_us']:.0f} (DWA step)", f"{f['dwa_step_us'] / f['shield_pass_us']:.1f}x"),

@@ -28,6 +28,19 @@ def test_every_decoded_twist_is_one_its_mode_drives_unchanged():
         assert np.all(twist[:, MODE_MASKS[k] == 0] == 0)
 
 
+def test_the_fuzzy_rules_select_the_mode_a_decoded_twist_belongs_to():
+    """The fuzzy layer still picks the mode from the twist: for a feasible twist of mode k
+    its Mamdani rules pick k, so the actor's choice and the method's selection agree."""
+    from services.fuzzy.controller import ModeSelector
+
+    selector = ModeSelector(ROBOT)
+    a = torch.from_numpy(np.random.default_rng(5).uniform(-1, 1, (2000, 3)).astype(np.float32))
+    for k in range(MODES):
+        twist = mode_twist(a, torch.full((2000,), k), torch.tensor(CONES)).numpy().astype(float) * ROBOT.limits
+        chosen, _ = selector.select_batch(twist)
+        assert np.all(chosen == k), (k, np.bincount(chosen, minlength=MODES))
+
+
 def test_mode_cones_are_the_robots_r_min_and_steering_limit():
     k_sm, k_om = CONES
     assert k_sm == pytest.approx(ROBOT.vx_max / (ROBOT.r_min * ROBOT.wz_max))
