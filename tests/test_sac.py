@@ -436,3 +436,26 @@ def test_sparse_dropout_has_dropouts_law():
     assert torch.equal(SparseDropout(0.1)(x), a)
     with pytest.raises(ValueError):
         SparseDropout(1.0)
+
+
+def test_sigterm_stops_a_run_with_a_usable_checkpoint(tmp_path):
+    """kill (or a container's stop) ends a run as Ctrl-C does: saved, summary says interrupted.
+    Started as a background job would be, with SIGINT ignored."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "train", "--out", str(out), "--episodes", "100000",
+                             "--envs", "2", "--learning-starts", "50", "--no-progress"],
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 120
+    while not (out / "metrics.csv").is_file() or (out / "metrics.csv").stat().st_size < 200:
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read() if proc.poll() is not None else "slow"
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 130  # the CLI's exit status for an interrupted run
+    assert json.loads((out / "summary.json").read_text())["interrupted"] is True
+    assert Policy.load(out).meta["episodes"] >= 1 and (out / "checkpoint.pt").is_file()

@@ -375,7 +375,8 @@ class Trainer:
             return warm or (demo_on() and i < cfg.demo_envs)
 
         ep_demo = np.array([is_demo(i) for i in range(n)])
-        old_handler = signal.getsignal(signal.SIGINT)
+        old_handler, old_term = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+        signal.signal(signal.SIGTERM, _stop_on_term)  # kill, a container's stop: like Ctrl-C, a usable checkpoint
         try:
             while self.episode < cfg.episodes:
                 if cfg.time_limit_min and self._wall() > cfg.time_limit_min * 60:
@@ -455,8 +456,10 @@ class Trainer:
             interrupted = True
         finally:
             signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the save short
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
             self.save()
             signal.signal(signal.SIGINT, old_handler)
+            signal.signal(signal.SIGTERM, old_term)
             bar.close()
             fcsv.close()
             tb.close()
@@ -533,6 +536,11 @@ class Trainer:
                 "entropy": self.last_stats["entropy"], "beta": self.last_stats.get("beta", math.nan),
                 "mode_entropy": self.last_stats.get("mode_entropy", math.nan),
                 **{f"mode_{m}": float(s) for m, s in zip(("SM", "OM", "LM", "RM"), shares)}}
+
+
+def _stop_on_term(signum, frame) -> None:
+    """SIGTERM stops a run as Ctrl-C does (also where a background job ignores SIGINT)."""
+    raise KeyboardInterrupt
 
 
 REWARD_TERMS = ("progress", "safety", "stability", "terminal", "time", "realise")  # the env's info names them
