@@ -70,7 +70,7 @@ def measure(quick: bool = False) -> dict:
     fast = _env_rate("fast", 2000 // k)
     pyb = _env_rate("pybullet", 1000 // k)
     batch = _batch_rate(64, 100 // k)
-    routes = _route_rate(32, 100 // k)
+    routes = _route_rate(32, 400 // k)  # 12,800 env steps: shorter runs spread 2.9-5.0k steps/s
     reactive = _env_rate("fast", 1000 // k, "S3")
     blind = _env_rate("fast", 1000 // k, "S3:blind")
     return {"fast_steps_per_s": fast, "fast_batch_steps_per_s": batch, "pybullet_steps_per_s": pyb,

@@ -204,3 +204,24 @@ def test_gymnasiums_episode_statistics_count_every_step_under_the_declared_mode(
 
 if __name__ == "__main__":  # re-record the reference (only after a deliberate change of the rollouts)
     REFERENCE.write_text(json.dumps(record(), indent=1) + "\n")
+
+
+def test_route_envs_plan_each_pool_task_once_and_the_same_path():
+    """A route's A* path is planned once per (floor, task) and reused: the same points a
+    fresh planner gives, so caching changes no episode."""
+    from services.planner.astar import GlobalPlanner
+
+    robot = default_robot()
+    pool = layout_pool(robot, PoolConfig(layouts=2, tasks_per_layout=2))
+    routes = layout_pool(robot, PoolConfig(layouts=3, tasks_per_layout=2, dist_range=(3.0, 8.0), seed=1))
+    env = FastVecNav(4, pool=pool, route_pool=routes, route_frac=1.0, seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        env._reset_idx(np.arange(4))
+        env.step(rng.uniform(-1, 1, (4, 3)))
+    assert 0 < len(env._paths) <= sum(len(s.tasks) for s in routes)
+    for (k, t), path in env._paths.items():
+        if path is not None:
+            task = routes[k].tasks[t]
+            fresh = GlobalPlanner(routes[k], robot).plan(task.start[:2], task.goal)
+            np.testing.assert_array_equal(path.points, fresh.points)

@@ -142,6 +142,7 @@ class FastVecNav(VectorEnv):
         self.routes = BatchFollower(n, lookahead=route_lookahead)  # their carrots, computed together
         self.final_goal = np.zeros((n, 2))  # [m] the route's end (= goal for point goals)
         self._planners: dict[int, object] = {}
+        self._paths: dict[tuple[int, int], object] = {}  # (route pool floor, task) -> its A* path (None: unplannable)
         self._np_random, self._np_random_seed = seeding.np_random(seed)  # episode draws: tasks, routes, near goals
         self.pool = pool if pool is not None else layout_pool(self.robot, pool_config)
         self.obs_dim, self.act_dim = obs_dim(task_config), ACTION_DIMS[action_mode]
@@ -170,12 +171,17 @@ class FastVecNav(VectorEnv):
             return None
         k = int(self.np_random.integers(len(self.route_pool)))
         scn = self.route_pool[k]
-        task = scn.tasks[int(self.np_random.integers(len(scn.tasks)))]
-        gp = self._planners.get(k) or self._planners.setdefault(k, GlobalPlanner(scn, self.robot))
-        try:
-            path = gp.plan(task.start[:2], task.goal)
-        except PlanningError:
-            return None  # (the generator checks reachability; a snap failure falls back to a point goal)
+        t = int(self.np_random.integers(len(scn.tasks)))
+        task = scn.tasks[t]
+        if (k, t) not in self._paths:  # A* on a static floor between fixed ends: plan each pool task once
+            gp = self._planners.get(k) or self._planners.setdefault(k, GlobalPlanner(scn, self.robot))
+            try:
+                self._paths[k, t] = gp.plan(task.start[:2], task.goal)
+            except PlanningError:
+                self._paths[k, t] = None  # (the generator checks reachability; a snap failure: a point goal)
+        path = self._paths[k, t]
+        if path is None:
+            return None
         self.follower[i] = WaypointFollower(path, lookahead=self.route_lookahead)
         self.routes.set(i, self.follower[i].points)
         self.limit[i] = self.route_steps if self.route_steps is not None else \
