@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from services.policy import sac
-from services.policy.networks import Actor, Critic, Policy
+from services.policy.networks import Actor, Critic, Policy, SparseDropout
 from services.policy.sac import SAC, NStep, ReplayBuffer, SACConfig, critic_loss
 from services.policy.train import TrainConfig, Trainer
 
@@ -171,7 +171,7 @@ def test_the_default_critics_are_todays():
         a, b = net.state_dict(), ref.state_dict()
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     kinds = {type(m) for net in (agent.q1, agent.q2, agent.q1_t, agent.q2_t) for m in net.modules()}
-    assert not kinds & {nn.LayerNorm, nn.Dropout}
+    assert not kinds & {nn.LayerNorm, SparseDropout}
 
 
 def test_droq_critics_have_dropout_and_layernorm_in_every_hidden_layer():
@@ -180,13 +180,13 @@ def test_droq_critics_have_dropout_and_layernorm_in_every_hidden_layer():
     agent = SAC(5, 2, cfg)
     for q in (agent.q1, agent.q2, agent.q1_t, agent.q2_t):
         kinds = [type(m) for m in q.body]
-        assert kinds == [nn.Linear, nn.Dropout, nn.LayerNorm, nn.ReLU] * 3
+        assert kinds == [nn.Linear, SparseDropout, nn.LayerNorm, nn.ReLU] * 3
         assert [m.out_features for m in q.modules() if isinstance(m, nn.Linear)] == [32, 32, 32, 1]
-        assert all(m.p == 0.01 for m in q.modules() if isinstance(m, nn.Dropout))
+        assert all(m.p == 0.01 for m in q.modules() if isinstance(m, SparseDropout))
     torch.manual_seed(0)
     plain = Actor(5, 2, 16)  # the deployed actor is the same network, from the same seed
     assert all(torch.equal(a, b) for a, b in zip(agent.actor.state_dict().values(), plain.state_dict().values()))
-    assert not {type(m) for m in agent.actor.modules()} & {nn.LayerNorm, nn.Dropout}
+    assert not {type(m) for m in agent.actor.modules()} & {nn.LayerNorm, SparseDropout}
     only_ln = SAC(5, 2, SACConfig(hidden=16, critic_layernorm=True))
     assert [type(m) for m in only_ln.q1.body] == [nn.Linear, nn.LayerNorm, nn.ReLU] * 2
 

@@ -155,6 +155,8 @@ class Actor(nn.Module):
     """The tanh-Gaussian actor of a deployable policy: a plain twist (or wheel) actor
     (``modes`` 0) or one with the mode head (``modes`` 4, module docstring)."""
 
+    cones: tuple[float, float] | None = None  # mode actions' (k_SM, k_OM) (None: the twist is not decoded)
+
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 512, modes: int = 0,
                  cones: tuple[float, float] | None = None):
         super().__init__()
