@@ -20,7 +20,7 @@ mode cannot drive,
 
 so SAC's sampling, squashing and losses above stay as they are around m(s).
 
-Mode actions (``cones`` given, trained by :func:`services.policy.sac.mode_losses`): the
+Mode actions (``cones`` given, trained by :func:`services.policy.sac.mode_critic_loss` and :func:`~services.policy.sac.mode_actor_loss`): the
 mode k is SAC's own discrete action, pi(k|s) = softmax l(s), beside a tanh-Gaussian over
 the mode's own dimensions, and the twist is decoded inside the mode's feasible set, so
 every action the actor can take is one the fuzzy layer drives as it is:
