@@ -39,6 +39,9 @@ from dashboard.control import MAX_TELEOP_DURATION, CommandError
 from dashboard_harness import (AUTH, MONITOR_AUTH, MONITOR_TOKEN, ROOT, TOKEN, Recorder, start_dashboard,
                                stop_process, wait_for)
 
+# A WebSocket (and TLS) handshake bound, not a timing check: a loaded 2-core CI machine
+# took over 5 s once to answer the remote handshake.
+WS_OPEN_S = 20.0
 MEMBERSHIPS = {"SM": 0.1, "OM": 0.8, "LM": 0.05, "RM": 0.0}
 
 
@@ -331,7 +334,7 @@ def test_websocket_streams_status_at_10_hz(client, stack):
     from websockets.sync.client import connect
 
     url = stack.api.replace("http://", "ws://") + "/stream?robot=1"
-    with connect(url, open_timeout=5) as ws:
+    with connect(url, open_timeout=WS_OPEN_S) as ws:
         t0 = time.monotonic()
         frames = [json.loads(ws.recv(timeout=2)) for _ in range(6)]
         elapsed = time.monotonic() - t0
@@ -466,7 +469,7 @@ def _refused(url: str, **kwargs) -> int:
     from websockets.sync.client import connect
 
     with pytest.raises(InvalidStatus) as err:
-        with connect(url, open_timeout=5, **kwargs):
+        with connect(url, open_timeout=WS_OPEN_S, **kwargs):
             pass
     return err.value.response.status_code
 
@@ -474,7 +477,7 @@ def _refused(url: str, **kwargs) -> int:
 def _streams(url: str, **kwargs) -> dict:
     from websockets.sync.client import connect
 
-    with connect(url, open_timeout=5, **kwargs) as ws:
+    with connect(url, open_timeout=WS_OPEN_S, **kwargs) as ws:
         return json.loads(ws.recv(timeout=3))
 
 
@@ -504,11 +507,11 @@ def test_stream_connections_are_capped(stack):
     from dashboard.api import MAX_STREAMS
 
     url = _ws_url(stack.api)
-    open_ = [connect(url, open_timeout=5) for _ in range(MAX_STREAMS)]
+    open_ = [connect(url, open_timeout=WS_OPEN_S) for _ in range(MAX_STREAMS)]
     try:
         for ws in open_:
             ws.recv(timeout=3)
-        with connect(url, open_timeout=5) as extra:
+        with connect(url, open_timeout=WS_OPEN_S) as extra:
             with pytest.raises(ConnectionClosed) as err:
                 extra.recv(timeout=3)
             assert err.value.rcvd.code == 1013
