@@ -104,6 +104,11 @@ class NStep:
         """One vectorised step, (N, .) each (``next_obs``: the finished episode's last observation
         where done); the transitions it completes, (obs, act, R, next_obs, done, discount), by env
         then by time."""
+        return self.step_by_env(obs, act, rew, next_obs, terminated, truncated)[1]
+
+    def step_by_env(self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, next_obs: np.ndarray,
+                    terminated: np.ndarray, truncated: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+        """:meth:`step`, with the env each transition came from: (env (M,), transitions)."""
         rows = np.arange(len(rew))
         self.obs[rows, self.count], self.act[rows, self.count], self.rew[rows, self.count] = obs, act, rew
         self.count += 1
@@ -122,7 +127,7 @@ class NStep:
             self.obs[slide, 1:], self.act[slide, 1:], self.rew[slide, 1:]
         self.count[slide] -= 1
         self.count[ended] = 0
-        return out
+        return env, out
 
 
 class ReplayBuffer:

@@ -42,6 +42,7 @@ from services.common.args import SEED_MAX
 from services.common.robot import ConfigError, default_robot
 from services.fuzzy.controller import ControllerSettings, target_wheels_batch
 from services.planner.follower import LOOKAHEAD
+from services.policy.demo import DEMONSTRATORS, PlannerDemo
 from services.policy.networks import MODES as N_MODES
 from services.policy.networks import SIGMA_MIN, Policy, PolicyError, mode_clip_np, mode_cones
 from services.policy.sac import SAC, NStep, ReplayBuffer, SACConfig, soft_update
@@ -96,6 +97,8 @@ class TrainConfig:
     critic_warmup: int = 0  # updates of the critics alone right after warm-up (actor frozen)
     demo_envs: int = 2  # envs that keep running the demonstrator after warm-up (0 = none)
     demo_until: float = 0.4  # ... until this fraction of the episodes; their episodes are logged apart
+    demonstrator: str = "heuristic"  # heuristic (straight at the goal, plus warmup_noise) or dwa (the evaluation's DWA)
+    demo_share: float = 0.0  # RLPD: share of every batch drawn from the demonstrator's own replay (0: one replay)
     curriculum: bool = True  # start with near goals, move them out as the success rate rises
     curriculum_start: float = 0.8  # [m] farthest goal at level 0
     curriculum_success: float = 0.7  # success rate (last 50 episodes) that raises the level
@@ -141,6 +144,7 @@ class TrainConfig:
             "realise_weight", "prior_weight", "warmup_noise")]
         checks += [(name, 0.0 <= getattr(self, name) <= 1.0, "a share in [0, 1]") for name in (
             "route_frac", "structure", "difficulty", "demo_until")]
+        checks += [("demo_share", 0.0 <= self.demo_share < 1.0, "a share in [0, 1)")]
         checks += [(name, getattr(self, name) is None or getattr(self, name) >= 0, ">= 0 (or null)")
                    for name in ("yaw_weight", "min_dwell")]
         shaped = self.time_penalty or self.yaw_weight is not None  # realise_weight prices the modes, in either reward
@@ -149,6 +153,9 @@ class TrainConfig:
                     "0 with reward arrival (time_penalty and yaw_weight shape the paper reward)"),
                    ("mode", self.mode in MODES, f"one of {', '.join(MODES)}"),
                    ("warmup", self.warmup in WARMUPS, f"one of {', '.join(WARMUPS)}"),
+                   ("demonstrator", self.demonstrator in DEMONSTRATORS, f"one of {', '.join(DEMONSTRATORS)}"),
+                   ("demonstrator", self.demonstrator == "heuristic" or self.mode == "hierarchical",
+                    "heuristic in mode pure (a planner commands twists)"),
                    ("seed", 0 <= self.seed <= SEED_MAX, f"in [0, {SEED_MAX}]"),
                    ("init_std", self.init_std >= 2 * SIGMA_MIN, f">= {2 * SIGMA_MIN:g} (twice the actor's least std)"),
                    ("sac.init_alpha", self.sac.init_alpha > 0, "> 0"),
@@ -168,6 +175,12 @@ class TrainConfig:
                 return f"{label(name)} must be {bound}, got {value}"
         if self.sac.mode_actions and (self.init_actor or self.bc_steps):
             return f"{label('sac.mode_actions')} learn from scratch: no {label('init_actor')} or {label('bc_steps')}"
+        if self.demo_share > 0 and not 0 < self.demo_envs < self.envs:
+            return (f"{label('demo_share')} needs demonstrator envs: {label('demo_envs')} in [1, "
+                    f"{label('envs')} - 1], got {self.demo_envs} of {self.envs}")
+        if self.demo_share > 0 and self.warmup == "demo":
+            return (f"{label('demo_share')} keeps the demonstrator's data apart, so the warm-up must be the "
+                    f"agent's own: {label('warmup')} random or policy, not demo")
         if self.init_actor is None and (self.prior_weight or self.init_std != TrainConfig.init_std):
             return f"{label('init_std')} and {label('prior_weight')} need {label('init_actor')}"
         if self.site:
@@ -265,6 +278,11 @@ class Trainer:
         # the replay's action: the twist, and with mode actions the chosen mode (a, onehot k)
         self.act_width = self.env.act_dim + (N_MODES if cfg.sac.mode_actions else 0)
         self.buffer = ReplayBuffer(self.env.obs_dim, self.act_width, cfg.sac.buffer_size, cfg.sac.gamma)
+        # RLPD: the demonstrator's transitions in a replay of their own, a fixed share of every batch
+        self.demo_buffer = ReplayBuffer(self.env.obs_dim, self.act_width, cfg.sac.buffer_size, cfg.sac.gamma) \
+            if cfg.demo_share > 0 else None
+        self.planner_demo = PlannerDemo(cfg.demonstrator, self.env.robot, cfg.envs) \
+            if cfg.demonstrator != "heuristic" else None
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.episode = 0
@@ -318,7 +336,9 @@ class Trainer:
     def save(self) -> None:
         prior = self.agent.prior.state_dict() if self.agent.prior is not None else None
         with atomic.atomic_path(self.out / "checkpoint.pt") as tmp:  # a Ctrl-C never leaves half a file
-            torch.save({"agent": self.agent.state_dict(), "buffer": self.buffer.state_dict(), "episode": self.episode,
+            demo = self.demo_buffer.state_dict() if self.demo_buffer is not None else None
+            torch.save({"agent": self.agent.state_dict(), "buffer": self.buffer.state_dict(), "demo_buffer": demo,
+                        "episode": self.episode,
                         "env_steps": self.env_steps, "wall": self._wall(), "level": self.level, "prior": prior}, tmp)
         self.policy().save(self.out)
 
@@ -329,6 +349,8 @@ class Trainer:
         d = torch.load(ck, map_location="cpu", weights_only=False)
         self.agent.load_state_dict(d["agent"])
         self.buffer.load_state_dict(d["buffer"])
+        if self.demo_buffer is not None and d.get("demo_buffer") is not None:
+            self.demo_buffer.load_state_dict(d["demo_buffer"])
         self.episode, self.env_steps, self.wall0 = int(d["episode"]), int(d["env_steps"]), float(d["wall"])
         self.level = float(d.get("level", 1.0))
         if d.get("prior") is not None:
@@ -383,26 +405,33 @@ class Trainer:
                     break
                 if cfg.max_updates and self.agent.updates >= cfg.max_updates:
                     break
-                if len(self.buffer) < cfg.learning_starts and cfg.warmup == "demo":
-                    act = demo_action(self.env, obs, self.rng, cfg.warmup_noise)
-                elif len(self.buffer) < cfg.learning_starts and cfg.warmup == "random":
+                warming = len(self.buffer) < cfg.learning_starts
+                if warming and cfg.warmup == "random":
                     # Warm-up: uniform actions held for a few steps, so the robot really moves.
                     if self.env_steps // n % max(cfg.warmup_hold, 1) == 0:
                         warm = self.rng.uniform(-1, 1, (n, self.env.act_dim)).astype(np.float32)
-                    act = warm
+                    act = warm.copy()
+                elif warming and cfg.warmup == "demo":
+                    act = np.zeros((n, self.env.act_dim), np.float32)  # every episode is the demonstrator's
                 else:
                     act = self.agent.explore(torch.from_numpy(obs)).numpy()
-                    if demo_on():
-                        k = cfg.demo_envs
-                        act[:k, :self.env.act_dim] = demo_action(self.env, obs, self.rng, cfg.warmup_noise)[:k]
+                drive = np.flatnonzero(ep_demo)  # the envs whose episode the demonstrator drives
+                if len(drive):
+                    act[drive, :self.env.act_dim] = self._demo(obs, drive)
                 if self.cones is not None and act.shape[1] == self.env.act_dim:  # a warm-up twist: its mode and a feasible twist
                     act = self._mode_action(act)
-                elif self.cones is not None and demo_on():
-                    act[:cfg.demo_envs] = self._mode_action(act[:cfg.demo_envs, :self.env.act_dim])
+                elif self.cones is not None and len(drive):
+                    act[drive] = self._mode_action(act[drive, :self.env.act_dim])
                 next_obs, rew, term, trunc, info = self.env.step(act[:, :self.env.act_dim])
                 done = term | trunc
                 real_next = np.where(done[:, None], info["final_obs"], next_obs)
-                self.buffer.add(*nstep.step(obs, act, rew, real_next, term, trunc))
+                env_of, rows = nstep.step_by_env(obs, act, rew, real_next, term, trunc)
+                if self.demo_buffer is None:
+                    self.buffer.add(*rows)
+                else:  # who drove each transition's episode decides its replay
+                    by_demo = ep_demo[env_of]
+                    self.demo_buffer.add(*(r[by_demo] for r in rows))
+                    self.buffer.add(*(r[~by_demo] for r in rows))
                 obs = next_obs
                 self.env_steps += n
                 ep_ret += rew
@@ -418,11 +447,11 @@ class Trainer:
                 ep_modes[ok, modes[ok]] += 1
                 if self.cones is not None:
                     ep_agree += act[np.arange(n), self.env.act_dim + modes.clip(min=0)] * ok
-                if len(self.buffer) >= cfg.learning_starts:
+                if self._learning():
                     if not self._pretrained:
                         self._pretrain()
                     for _ in range(cfg.updates_per_step):
-                        self.last_stats = self.agent.update(self.buffer.sample(cfg.sac.batch_size, self.gen))
+                        self.last_stats = self.agent.update(self._sample())
                 for i in np.flatnonzero(done):
                     self.episode += 1
                     row = self._row(i, ep_ret, ep_len, ep_drag, ep_jerk, ep_modes, info)
@@ -431,6 +460,8 @@ class Trainer:
                     writer.writerow(row)
                     fcsv.flush()
                     ep_demo[i] = is_demo(i)  # what drives env i's next episode
+                    if self.planner_demo is not None:
+                        self.planner_demo.reset(i)  # (DWA's mover tracker: a new floor)
                     if not row["demo"]:  # the demonstrator's episodes neither count nor raise the level
                         recent.append(row["success"])
                         self.episodes_seen.append({"outcome": outcome(row), "return": row["return"],
@@ -474,6 +505,30 @@ class Trainer:
                    "interrupted": interrupted}
         atomic.write_text(self.out / "summary.json", json.dumps(summary, indent=2))
         return summary
+
+    def _learning(self) -> bool:
+        """Updates run once the agent's replay holds ``learning_starts`` transitions (and the
+        demonstrator's, with ``demo_share``, a batch's share)."""
+        if len(self.buffer) < self.cfg.learning_starts:
+            return False
+        return self.demo_buffer is None or len(self.demo_buffer) >= self.cfg.sac.batch_size
+
+    def _sample(self) -> tuple[torch.Tensor, ...]:
+        """A batch: uniform over the replay, or with ``demo_share`` rho, round(rho B) of its
+        B transitions from the demonstrator's replay and the rest from the agent's (RLPD)."""
+        b = self.cfg.sac.batch_size
+        if self.demo_buffer is None:
+            return self.buffer.sample(b, self.gen)
+        k = int(round(self.cfg.demo_share * b))
+        demo, own = self.demo_buffer.sample(k, self.gen), self.buffer.sample(b - k, self.gen)
+        return tuple(torch.cat(pair) for pair in zip(demo, own))
+
+    def _demo(self, obs: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """The demonstrator's actions (len(idx), act_dim) in envs ``idx``: the heuristic's, with
+        ``warmup_noise``, or the planner's (noise-free: it is the data RLPD learns values from)."""
+        if self.planner_demo is None:
+            return demo_action(self.env, obs, self.rng, self.cfg.warmup_noise)[idx]
+        return self.planner_demo(self.env, obs, idx)
 
     def _pretrain(self) -> None:
         """Optional: clone the demonstrator into the actor, then fit the critics to it.

@@ -42,7 +42,8 @@ from services.planner.astar import GlobalPlanner, PlanningError
 from services.planner.follower import LOOKAHEAD, BatchFollower, WaypointFollower
 from services.sim.fast import FastWorld
 from services.sim.layouts import random_layout
-from services.sim.lidar import LidarConfig, reduce_scan
+from services.planner.local import LocalContext, to_body
+from services.sim.lidar import LidarConfig, beams_body, reduce_scan
 from services.sim.occupancy import distance_field
 from services.sim.scenario import Scenario
 from services.task.env import ACTION_DIMS, WheelMapper, realise_cost
@@ -156,6 +157,7 @@ class FastVecNav(VectorEnv):
         self.goal = np.zeros((n, 2))
         self.steps = np.zeros(n, dtype=int)
         self.d = np.zeros(n)
+        self._beams: tuple[np.ndarray, np.ndarray] | None = None  # the LiDAR's beams in the body frame (local_context)
         self.goal_range: tuple[float, float] | None = None  # curriculum: near goals around the start
         self._reset_idx(np.arange(n), rebuild=bool(self.route_pool))  # a route installs its own layout
 
@@ -237,14 +239,31 @@ class FastVecNav(VectorEnv):
 
     def observe(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """-> (state (N, obs_dim), goal distance of the reward (N,), min clearance (N,))."""
-        sectors, r_obs = reduce_scan(self.robot, self.lidar, self.world.scan_ranges())
+        self.ranges = self.world.scan_ranges()  # (N, beams) [m]: what a local planner sees (local_context)
+        sectors, r_obs = reduce_scan(self.robot, self.lidar, self.ranges)
         target, d_reward = self._targets()
+        self.target = target
         d, b = goal_polar(self.world.pose, target)  # the state holds the carrot's polar, as in the evaluation
         twist = self.world.twist if self.cfg.velocity_in_state else None
         steer = self.world.steer if self.cfg.steer_in_state else None
         fuzzy = FuzzyState.of(self.mapper.fuzzy) if self.cfg.fuzzy_in_state else None
         obs = make_obs(self.robot, self.lidar, self.cfg, sectors, d, b, self.world.imu(), twist, steer, fuzzy)
         return obs, d_reward, r_obs
+
+    def local_context(self, i: int, obs: np.ndarray) -> LocalContext:
+        """What a local planner (DWA, TEB) sees in env i now, as in an evaluation trial
+        (:meth:`services.rollout.Trial.step`): the goal the policy sees (the carrot on
+        routes) in the body frame, the measured twist, the LiDAR hit points in the body
+        frame, the pose and the episode's clock. ``obs`` is env i's current state."""
+        if self._beams is None:
+            self._beams = beams_body(self.robot, self.lidar)
+        origins, dirs = self._beams
+        ranges = self.ranges[i]
+        hit = ranges < self.lidar.max_range - 1e-6
+        pose = self.world.pose[i].astype(float)
+        return LocalContext(to_body(pose, self.target[i][None])[0], self.world.twist[i].astype(float),
+                            (origins + ranges[:, None] * dirs)[hit], obs, self.cfg.dt, pose,
+                            stamp=float(self.steps[i]) * self.cfg.dt)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         """New episodes in every env -> (obs (N, obs_dim), {}); ``seed`` re-seeds as the constructor does."""
