@@ -10,7 +10,7 @@ from torch import nn
 from services.common import kinematics as kin
 from services.common.robot import default_robot
 from services.policy.networks import (MODE_DIMS, MODE_MASKS, MODES, Actor, Policy, mode_clip_np, mode_cones,
-                                      mode_twist)
+                                      mode_twist, mode_twist_np)
 from services.policy.sac import SAC, ReplayBuffer, SACConfig, mode_actor_loss, mode_critic_loss
 from services.policy.train import TrainConfig, Trainer, read_metrics
 
@@ -55,6 +55,16 @@ def test_clipping_a_warmup_twist_gives_a_feasible_one_and_keeps_feasible_ones():
     np.testing.assert_allclose(kin.project(ROBOT, k, clipped * ROBOT.limits), clipped * ROBOT.limits, atol=1e-6)
     feasible = mode_twist(torch.from_numpy(a), torch.from_numpy(k), torch.tensor(CONES)).numpy()
     np.testing.assert_allclose(mode_clip_np(feasible, k, CONES), feasible, atol=1e-7)
+
+
+def test_the_numpy_decode_is_the_torch_one_batched_and_single():
+    rng = np.random.default_rng(2)
+    a = rng.uniform(-1, 1, (200, 3)).astype(np.float32)
+    k = rng.integers(0, MODES, 200)
+    ref = mode_twist(torch.from_numpy(a), torch.from_numpy(k), torch.tensor(CONES)).numpy()
+    np.testing.assert_allclose(mode_twist_np(a.copy(), k, CONES), ref, atol=1e-7)
+    single = np.stack([mode_twist_np(a[i].copy(), int(k[i]), CONES) for i in range(200)])
+    np.testing.assert_allclose(single, ref, atol=1e-7)
 
 
 def test_sample_modes_log_prob_counts_the_modes_own_dimensions_only():

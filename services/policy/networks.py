@@ -141,13 +141,19 @@ def mode_clip_np(a: np.ndarray, k: np.ndarray, cones: tuple[float, float]) -> np
     return a
 
 
-def mode_twist_np(a: np.ndarray, k: int, cones: tuple[float, float]) -> np.ndarray:
-    """:func:`mode_twist` for one mode, numpy (the deployed path)."""
+def mode_twist_np(a: np.ndarray, k, cones: tuple[float, float]) -> np.ndarray:
+    """:func:`mode_twist` in numpy (the deployed path): ``a`` (3,) with k an int, or (N, 3)
+    with k (N,) indices."""
     out = a * MODE_MASKS[k]
-    if k == 0:
-        out[..., 2] *= np.minimum(cones[0] * np.abs(out[..., 0]), 1.0)
-    elif k == 1:
-        out[..., 1] *= np.minimum(cones[1] * np.abs(out[..., 0]), 1.0)
+    if np.ndim(k) == 0:  # one state: plain branches, a few us cheaper than the masked form
+        if k == 0:
+            out[..., 2] *= np.minimum(cones[0] * np.abs(out[..., 0]), 1.0)
+        elif k == 1:
+            out[..., 1] *= np.minimum(cones[1] * np.abs(out[..., 0]), 1.0)
+        return out
+    c = np.minimum(np.asarray(cones, dtype=out.dtype) * np.abs(out[..., :1]), 1.0)
+    out[..., 2] = np.where(k == 0, out[..., 2] * c[..., 0], out[..., 2])
+    out[..., 1] = np.where(k == 1, out[..., 1] * c[..., 1], out[..., 1])
     return out
 
 
@@ -350,11 +356,7 @@ class Policy:
         k = np.argmax(logits, axis=-1)
         means = mean.reshape(*mean.shape[:-1], len(net.masks), -1) * net.masks
         a = np.tanh(np.take_along_axis(means, k[..., None, None], axis=-2)[..., 0, :])
-        if net.cones is not None:
-            c = np.minimum(np.asarray(net.cones, dtype=a.dtype) * np.abs(a[..., :1]), 1.0)
-            a[..., 2] = np.where(k == 0, a[..., 2] * c[..., 0], a[..., 2])
-            a[..., 1] = np.where(k == 1, a[..., 1] * c[..., 1], a[..., 1])
-        return a
+        return a if net.cones is None else mode_twist_np(a, k, net.cones)
 
 
 class _NumpyActor(NamedTuple):

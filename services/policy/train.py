@@ -271,7 +271,7 @@ class Trainer:
                               route_lookahead=cfg.route_lookahead)
         if cfg.init_actor and not resume:  # the clone's actor shape, its mode head included, is the run's
             self.cfg = cfg = replace(cfg, sac=replace(cfg.sac, modes=int(Policy.load(cfg.init_actor).actor.modes)))
-        self.cones = mode_cones(default_robot()) if cfg.sac.mode_actions else None
+        self.cones = mode_cones(self.env.robot) if cfg.sac.mode_actions else None
         self.agent = SAC(self.env.obs_dim, self.env.act_dim, cfg.sac, self.cones)
         if cfg.init_actor and not resume:
             self._init_actor(cfg.init_actor)
