@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -58,6 +59,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--movers", choices=("reactive", "blind", "both"), default=None,
                    help="workers and carts: reactive (the scenario's default), blind (they follow their loops "
                         "whatever stands there), or both as separate rows (default with --compare)")
+    p.add_argument("--fresh-routes", type=integer(1), default=None, metavar="N",
+                   help="in-distribution success instead: the policy and DWA on N fresh routes drawn like the "
+                        "training ones (fast backend; --policy, --seed, --json apply)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
@@ -85,8 +89,32 @@ def runtime(address: str | None, workers: int):
     return nullcontext(None) if address is None else cluster.runtime(address, workers)
 
 
+def run_fresh_routes(args: argparse.Namespace) -> int:
+    """``--fresh-routes N``: the policy's and DWA's tally on N fresh training-like routes."""
+    from services.evaluate import DEFAULT_POLICY
+    from services.policy.fresh_routes import fresh_routes, format_routes
+    from services.policy.networks import PolicyError
+
+    t0 = time.perf_counter()
+    policy = str(args.policy or DEFAULT_POLICY)
+    try:
+        results = [fresh_routes(m, args.fresh_routes, args.seed, policy=policy if m == "proposed" else None,
+                                progress=not args.no_progress) for m in ("proposed", "dwa")]
+    except PolicyError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(format_routes(results))
+    if args.json:
+        atomic.write_text(Path(args.json), json.dumps([r.to_dict() for r in results], indent=2) + "\n")
+    print(f"drove {2 * args.fresh_routes} fresh routes (seed {args.seed}) in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from services.policy.networks import PolicyError  # torch: not loaded to build the CLI's parser
+
+    if args.fresh_routes is not None:
+        return run_fresh_routes(args)
 
     if args.trials is not None and args.trials <= 0:
         print(f"error: --trials must be > 0, got {args.trials}", file=sys.stderr)

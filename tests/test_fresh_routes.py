@@ -1,0 +1,69 @@
+"""In-distribution success (services.policy.fresh_routes, `swervenav eval --fresh-routes`)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from services.policy.fresh_routes import RouteResult, format_routes, fresh_routes
+from services.policy.networks import Actor, Policy
+from services.task.observation import TaskConfig, obs_dim
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def still_policy(directory) -> str:
+    """A policy whose every action is zero: it never leaves the start."""
+    actor = Actor(obs_dim(TaskConfig()), 3, 8)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.zero_()
+    Policy(actor, {"obs_dim": obs_dim(TaskConfig()), "act_dim": 3, "hidden": 8}).save(directory)
+    return str(directory)
+
+
+def test_a_policy_that_stands_still_times_out_on_every_route(tmp_path):
+    r = fresh_routes("proposed", routes=5, envs=2, seed=3, policy=still_policy(tmp_path))
+    assert (r.routes, r.success, r.timeout, r.collision) == (5, 0, 5, 0)
+    assert r.rate == 0.0 and r.policy == str(tmp_path)
+
+
+def test_dwa_reaches_fresh_routes_and_the_tally_is_whole():
+    r = fresh_routes("dwa", routes=4, envs=4, seed=3)
+    assert r.success + r.timeout + r.collision == 4
+    assert r.success >= 3 and 5.0 < r.success_time_s < 70.0  # routes of 3-12 m at up to 0.5 m/s
+
+
+def test_bad_arguments_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="method must be proposed or dwa"):
+        fresh_routes("teb", routes=2)
+    with pytest.raises(ValueError, match="needs a policy directory"):
+        fresh_routes("proposed", routes=2)
+    with pytest.raises(ValueError, match="routes and envs must be >= 1"):
+        fresh_routes("dwa", routes=0)
+
+
+def test_the_table_gives_each_rate_over_dwas():
+    rows = [RouteResult("proposed", 10, 6, 3, 1, 20.0, "p"), RouteResult("dwa", 10, 8, 2, 0, 18.0)]
+    table = format_routes(rows)
+    assert "| proposed (p) | 10 | 60.0 % | 30.0 % | 10.0 % | 20.0 s | 0.75x |" in table
+    assert "| dwa | 10 | 80.0 % | 20.0 % | 0.0 % | 18.0 s | 1.00x |" in table
+
+
+def test_the_cli_prints_both_and_writes_json(tmp_path):
+    out = tmp_path / "routes.json"
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--fresh-routes", "2", "--seed", "3",
+                           "--policy", still_policy(tmp_path / "still"), "--json", str(out), "--no-progress"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert "| dwa | 2 |" in proc.stdout and "| 0.0 % | 100.0 % | 0.0 % | nan s | 0.00x |" in proc.stdout
+    saved = json.loads(out.read_text())
+    assert [r["method"] for r in saved] == ["proposed", "dwa"] and saved[0]["success_rate"] == 0.0
+    bad = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--fresh-routes", "2",
+                          "--policy", str(tmp_path / "none")], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and bad.stderr.startswith("error: ")
