@@ -60,9 +60,9 @@ def test_dwa_reaches_training_routes_from_the_env_alone():
     obs, _ = env.reset()
     ended, reached = 0, 0
     for _ in range(2000):
-        act = demo(env, obs, np.arange(4))
-        assert act.shape == (4, 3) and act.dtype == np.float32 and np.all(np.abs(act) <= 1.0)
-        obs, _, term, trunc, info = env.step(act)
+        twist = demo(env, obs, np.arange(4))
+        assert twist.shape == (4, 3) and np.all(np.abs(twist) <= ROBOT.limits + 1e-9)
+        obs, _, term, trunc, info = env.step(twist / ROBOT.limits)
         for i in np.flatnonzero(term | trunc):
             ended, reached = ended + 1, reached + int(info["is_success"][i])
             demo.reset(i)
@@ -138,13 +138,25 @@ def test_the_demonstrators_transitions_are_its_own(tmp_path):
     assert np.abs(np.diff(acts, axis=0)).max() < np.abs(np.diff(own, axis=0)).max()
 
 
+def test_in_mode_pure_dwa_demonstrates_the_wheel_commands_of_its_twists(tmp_path):
+    """Pure DRL learns from the same DWA: each twist as the 8 wheel commands its mode gives."""
+    cfg = TrainConfig(mode="pure", envs=2, demo_envs=1, demo_until=1.0, demonstrator="dwa", demo_share=0.5,
+                      warmup="random", layouts=2, tasks_per_layout=2, learning_starts=10_000, episodes=2, max_steps=15,
+                      sac=SACConfig(hidden=16, batch_size=8))
+    tr = Trainer(cfg, tmp_path, progress=False)
+    tr.run()
+    acts = tr.demo_buffer.act[:len(tr.demo_buffer)].numpy()
+    assert acts.shape[1] == 8 and len(acts) > 0 and np.abs(acts).max() <= 1.0
+    speed = acts[:, 4:]
+    assert np.abs(speed).max() > 0.05  # DWA drives
+
+
 @pytest.mark.parametrize("values, message", [
     ({"demo_share": 0.5, "demo_envs": 0}, "demo_share needs demonstrator envs: demo_envs in [1, envs - 1], got 0 of 8"),
     ({"demo_share": 0.5, "demo_envs": 8}, "demo_share needs demonstrator envs"),
     ({"demo_share": 0.5, "warmup": "demo"}, "the warm-up must be the agent's own"),
     ({"demo_share": 1.0}, "demo_share must be a share in [0, 1), got 1.0"),
     ({"demonstrator": "astar"}, "demonstrator must be one of heuristic, dwa"),
-    ({"demonstrator": "dwa", "mode": "pure"}, "demonstrator must be heuristic in mode pure"),
 ])
 def test_the_config_refuses_bad_demo_values(values, message):
     assert message in (TrainConfig().with_values(values).problem() or "")

@@ -27,8 +27,9 @@ DEMONSTRATORS = ("heuristic", "dwa")  # train.TrainConfig.demonstrator
 class PlannerDemo:
     """A local planner (``dwa`` or ``teb``, the evaluation's parameters) for each env it drives.
 
-    Call with the env, its current states and the envs to drive; it returns their
-    actions as the trainer's twists over the limits, (len(idx), 3) in [-1, 1]. A planner
+    Call with the env, its current states and the envs to drive; it returns the twists
+    it commands there, (len(idx), 3) [m/s, m/s, rad/s] within the robot's limits (the
+    trainer makes them actions: :func:`services.policy.train.twist_action`). A planner
     keeps state (DWA's mover tracker), so :meth:`reset` must be called for an env whose
     episode ended; the trainer does so for every finished episode.
     """
@@ -42,5 +43,4 @@ class PlannerDemo:
 
     def __call__(self, env: FastVecNav, obs: np.ndarray, idx: np.ndarray) -> np.ndarray:
         twists = [self.planners[i].act(env.local_context(int(i), obs[i])) for i in idx]
-        out = np.asarray(twists, dtype=float).reshape(len(idx), 3) / self.robot.limits
-        return np.clip(out, -1.0, 1.0).astype(np.float32)
+        return np.asarray(twists, dtype=float).reshape(len(idx), 3)

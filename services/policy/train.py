@@ -154,8 +154,6 @@ class TrainConfig:
                    ("mode", self.mode in MODES, f"one of {', '.join(MODES)}"),
                    ("warmup", self.warmup in WARMUPS, f"one of {', '.join(WARMUPS)}"),
                    ("demonstrator", self.demonstrator in DEMONSTRATORS, f"one of {', '.join(DEMONSTRATORS)}"),
-                   ("demonstrator", self.demonstrator == "heuristic" or self.mode == "hierarchical",
-                    "heuristic in mode pure (a planner commands twists)"),
                    ("seed", 0 <= self.seed <= SEED_MAX, f"in [0, {SEED_MAX}]"),
                    ("init_std", self.init_std >= 2 * SIGMA_MIN, f">= {2 * SIGMA_MIN:g} (twice the actor's least std)"),
                    ("sac.init_alpha", self.sac.init_alpha > 0, "> 0"),
@@ -415,7 +413,10 @@ class Trainer:
                     act = np.zeros((n, self.env.act_dim), np.float32)  # every episode is the demonstrator's
                 else:
                     act = self.agent.explore(torch.from_numpy(obs)).numpy()
-                drive = np.flatnonzero(ep_demo)  # the envs whose episode the demonstrator drives
+                # the envs the demonstrator drives: all in its warm-up, else the first demo_envs while on
+                # (an episode under way when it stops is finished by the actor, still logged as the demo's)
+                drive = np.arange(n) if warming and cfg.warmup == "demo" else \
+                    np.arange(cfg.demo_envs) if demo_on() else np.arange(0)
                 if len(drive):
                     act[drive, :self.env.act_dim] = self._demo(obs, drive)
                 if self.cones is not None and act.shape[1] == self.env.act_dim:  # a warm-up twist: its mode and a feasible twist
@@ -528,7 +529,8 @@ class Trainer:
         ``warmup_noise``, or the planner's (noise-free: it is the data RLPD learns values from)."""
         if self.planner_demo is None:
             return demo_action(self.env, obs, self.rng, self.cfg.warmup_noise)[idx]
-        return self.planner_demo(self.env, obs, idx)
+        act = twist_action(self.env, self.planner_demo(self.env, obs, idx), idx)
+        return np.clip(act, -1.0, 1.0).astype(np.float32)
 
     def _pretrain(self) -> None:
         """Optional: clone the demonstrator into the actor, then fit the critics to it.
@@ -632,25 +634,30 @@ def demo_action(env: FastVecNav, obs: np.ndarray, rng: np.random.Generator, nois
 
     Body velocity towards the goal bearing b at a speed that falls off near the goal,
     v = s (cos b, sin b) with s = v_max min(1, max(d, 0.15)), scaled down so that vy
-    stays within its limit (keeping the direction). Hierarchical actions are that twist
-    over the limits; pure actions are the fuzzy controller's wheel commands for it over
-    the wheel ranges, so both variants start from the same demonstrations.
+    stays within its limit (keeping the direction), as an action of the env
+    (:func:`twist_action`), so both action modes start from the same demonstrations.
     """
-    robot = env.robot
+    robot = env.robot  # (the twist in the straight-at-the-goal direction, then its action)
     b = obs[:, 37] * np.pi
     d = obs[:, 36] * env.cfg.goal_scale
     s = robot.vx_max * np.clip(d, 0.15, 1.0)
     vx, vy = np.cos(b) * s, np.sin(b) * s
     k = np.maximum(1.0, np.abs(vy) / robot.vy_max)
-    twist = np.stack([vx / k, vy / k, np.zeros_like(vx)], axis=1)
-    if env.act_dim == 3:
-        act = twist / robot.limits
-    else:
-        _, _, steer, speed, _ = target_wheels_batch(env.mapper.fuzzy.selector, twist)
-        steer, speed = kin.optimise_steering(steer, speed, env.world.steer, robot.steer_range)
-        act = np.concatenate([steer / robot.steer_range, speed / robot.wheel_speed_max], axis=1)
+    act = twist_action(env, np.stack([vx / k, vy / k, np.zeros_like(vx)], axis=1), np.arange(env.n))
     act = act + rng.normal(0.0, noise, act.shape)
     return np.clip(act, -1.0, 1.0).astype(np.float32)
+
+
+def twist_action(env: FastVecNav, twist: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Body twists (len(idx), 3) [m/s, m/s, rad/s] for envs ``idx`` as their actions: the twist
+    over the limits (hierarchical), or the wheel commands the fuzzy layer's mode selector
+    gives it, steered the short way from the measured angles, over the wheel ranges (pure)."""
+    robot = env.robot
+    if env.act_dim == 3:
+        return twist / robot.limits
+    _, _, steer, speed, _ = target_wheels_batch(env.mapper.fuzzy.selector, twist)
+    steer, speed = kin.optimise_steering(steer, speed, env.world.steer[idx], robot.steer_range)
+    return np.concatenate([steer / robot.steer_range, speed / robot.wheel_speed_max], axis=1)
 
 
 class _NullWriter:
