@@ -100,6 +100,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
     a.add_argument("--out", default="runs/ablation")
     a.add_argument("--time-limit", type=float, default=0.0, help="minutes per run (0 = no limit)")
+    a.add_argument("--max-updates", type=int, default=0, metavar="N",
+                   help="stop each run at N SAC updates (0 = no limit): the same budget for both variants")
+    a.add_argument("--config", default=None, metavar="RECIPE",
+                   help="the recipe both variants train with (their mode, seed and the stops above set apart)")
     a.add_argument("--no-progress", action="store_true")
     cluster.add_option(a, "the runs (one task per variant and seed)")
     a.set_defaults(func=run_ablation)
@@ -219,6 +223,7 @@ def _train_runs(configs: list, outs: list[Path], args: argparse.Namespace) -> in
 
 def run_ablation(args: argparse.Namespace) -> int:
     from services.policy.ablation import run_ablation as run  # torch: only to train, not to build the parser
+    from services.policy.train import TrainConfig
 
     if (seeds := _seed_list(args.seeds)) is None:
         return 2
@@ -226,8 +231,21 @@ def run_ablation(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.time_limit) and args.time_limit >= 0):
         print(f"error: --time-limit must be a finite number of minutes >= 0, got {args.time_limit}", file=sys.stderr)
         return 2
+    if args.max_updates < 0:
+        print(f"error: --max-updates must be >= 0, got {args.max_updates}", file=sys.stderr)
+        return 2
+    try:
+        base = (TrainConfig.load(args.config) if args.config else TrainConfig()).with_values(
+            {"max_updates": args.max_updates})
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for variant in ("hierarchical", "pure"):  # each variant's config must hold before hours of training start
+        if problem := base.with_values({"mode": variant, "episodes": args.episodes}).problem(_label):
+            print(f"error: {variant}: {problem}", file=sys.stderr)
+            return 2
     with _executor(args.ray) as executor:
         table = run(args.episodes, seeds, Path(args.out), args.time_limit, progress=not args.no_progress,
-                    executor=executor)
+                    base=base, executor=executor)
     print(table)
     return 0
