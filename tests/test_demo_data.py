@@ -19,7 +19,7 @@ from services.common.robot import default_robot
 from services.planner.local import to_world
 from services.policy.demo import PlannerDemo
 from services.policy.sac import NStep, SACConfig
-from services.policy.train import TrainConfig, Trainer
+from services.policy.train import TrainConfig, Trainer, read_metrics
 from services.sim.lidar import beams_body
 from services.task.observation import TaskConfig
 from services.task.vector import FastVecNav, PoolConfig, layout_pool
@@ -160,3 +160,22 @@ def test_in_mode_pure_dwa_demonstrates_the_wheel_commands_of_its_twists(tmp_path
 ])
 def test_the_config_refuses_bad_demo_values(values, message):
     assert message in (TrainConfig().with_values(values).problem() or "")
+
+
+def test_a_seeded_run_with_dwa_data_is_reproduced_exactly(tmp_path):
+    """`make policy` rests on this: the same recipe and seed, stopped at the same update count,
+    give the same actor bit for bit and the same episodes; another seed does not."""
+    cfg = TrainConfig(episodes=1000, envs=3, demo_envs=1, demo_until=1.0, demonstrator="dwa", demo_share=0.5,
+                      warmup="policy", layouts=2, tasks_per_layout=2, learning_starts=30, max_updates=30,
+                      max_steps=20, sac=SACConfig(hidden=16, batch_size=8, n_step=3, critic_layernorm=True,
+                                                  critic_dropout=0.01))
+
+    def run(seed: int, name: str):
+        Trainer(replace(cfg, seed=seed), tmp_path / name, progress=False).run()
+        actor = torch.load(tmp_path / name / "policy.pt", weights_only=True)
+        return actor, read_metrics(tmp_path / name / "metrics.csv")
+
+    (a, ma), (b, mb), (c, _) = run(0, "a"), run(0, "b"), run(1, "c")
+    assert all(torch.equal(a[k], b[k]) for k in a) and len(ma["episode"]) > 0
+    assert all(np.array_equal(ma[k], mb[k], equal_nan=True) for k in ma if k != "wall_s")
+    assert not all(torch.equal(a[k], c[k]) for k in a)
