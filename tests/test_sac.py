@@ -209,6 +209,19 @@ def test_resume_upgrades_a_metrics_csv_from_before_the_route_column(tmp_path):
     assert read_metrics(path)["route"].tolist() == [0.0]
 
 
+def test_resume_drops_the_logged_episodes_past_the_checkpoint(tmp_path):
+    """A run killed between checkpoints logged episodes 1-5 but saved only 3: they run again."""
+    path = tmp_path / "metrics.csv"
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
+        w.writeheader()
+        w.writerows({**dict.fromkeys(METRIC_FIELDS, 0), "episode": e, "return": e} for e in range(1, 6))
+    _upgrade_csv(path, 5)
+    assert read_metrics(path)["episode"].tolist() == [1, 2, 3, 4, 5]
+    _upgrade_csv(path, 3)
+    assert read_metrics(path)["episode"].tolist() == [1, 2, 3] and read_metrics(path)["return"].tolist() == [1, 2, 3]
+
+
 def test_resume_refuses_to_change_the_state_or_the_reward(tmp_path, capsys):
     for flags in (["--steer-in-state"], ["--min-dwell", "2"], ["--config", str(tmp_path / "recipe.yaml")]):
         assert main(["train", "--resume", str(tmp_path), *flags, "--no-progress"]) == 2

@@ -367,7 +367,7 @@ class Trainer:
         csv_path = self.out / "metrics.csv"
         new_file = not csv_path.exists() or self.episode == 0
         if not new_file:
-            _upgrade_csv(csv_path)
+            _upgrade_csv(csv_path, self.episode)
         fcsv = csv_path.open("w" if new_file else "a", newline="")
         writer = csv.DictWriter(fcsv, fieldnames=METRIC_FIELDS)
         if new_file:
@@ -680,13 +680,18 @@ def _progress(total: int, initial: int, enabled: bool):
     return tqdm(total=total, initial=initial, desc="episodes", disable=not enabled, dynamic_ncols=True)
 
 
-def _upgrade_csv(csv_path: Path) -> None:
-    """Rewrite a metrics CSV from before a column was added (resume): missing columns read 0."""
+def _upgrade_csv(csv_path: Path, episodes: int | None = None) -> None:
+    """Rewrite a metrics CSV for a resume: columns added since read 0, and with ``episodes``
+    (the checkpoint's count) the rows of episodes past it are dropped (a run killed between
+    checkpoints logged episodes its saved state does not hold; they are run again)."""
     with csv_path.open(newline="") as f:
         reader = csv.DictReader(f)
-        if tuple(reader.fieldnames or ()) == METRIC_FIELDS:
-            return
+        same = tuple(reader.fieldnames or ()) == METRIC_FIELDS
         rows = list(reader)
+    kept = [r for r in rows if episodes is None or int(float(r.get("episode") or 0)) <= episodes]
+    if same and len(kept) == len(rows):
+        return
+    rows = kept
     with atomic.atomic_path(csv_path) as tmp, tmp.open("w", newline="") as f:  # the run's history stays whole
         w = csv.DictWriter(f, fieldnames=METRIC_FIELDS, extrasaction="ignore")
         w.writeheader()
