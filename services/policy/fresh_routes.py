@@ -97,7 +97,7 @@ def fresh_routes(method: str, routes: int = 150, seed: int = 7, envs: int = 16, 
             with torch.no_grad():
                 act = pol.act(obs)
         else:
-            act = demo(env, obs, idx)
+            act = demo(env, obs, idx) / env.robot.limits  # its twists as actions
         steps = env.steps.copy()
         obs, _, term, trunc, info = env.step(act)
         for i in np.flatnonzero(term | trunc):
