@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from services.policy.fresh_routes import RouteResult, format_routes, fresh_routes
+from services.policy.fresh_routes import RouteResult, format_routes, fresh_routes, object_kind
 from services.policy.networks import Actor, Policy
 from services.task.observation import TaskConfig, obs_dim
 
@@ -33,6 +33,30 @@ def test_a_policy_that_stands_still_times_out_on_every_route(tmp_path):
     assert r.rate == 0.0 and r.policy == str(tmp_path)
 
 
+def full_ahead_policy(directory) -> str:
+    """A policy that drives straight ahead at full speed, whatever it sees."""
+    actor = Actor(obs_dim(TaskConfig()), 3, 8)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.zero_()
+        actor.mean.bias[0] = 5.0  # tanh(5) = 0.9999: vx at its limit
+    Policy(actor, {"obs_dim": obs_dim(TaskConfig()), "act_dim": 3, "hidden": 8}).save(directory)
+    return str(directory)
+
+
+def test_collisions_are_counted_by_what_was_hit(tmp_path):
+    r = fresh_routes("proposed", routes=6, envs=3, seed=3, policy=full_ahead_policy(tmp_path))
+    assert r.collision >= 3 and sum(r.hits.values()) == r.collision
+    assert all(k and not k[-1].isdigit() for k in r.hits)
+    assert "collisions of proposed, by what was hit: " + ", ".join(f"{k} {v}" for k, v in r.hits.items()) \
+        in format_routes([r, RouteResult("dwa", 6, 6, 0, 0, 20.0)])
+
+
+def test_an_obstacles_kind_is_its_name_without_its_index():
+    assert [object_kind(n) for n in ("pillar_12", "grid_3_4", "door_wall", "wall_west", "box7", "?")] == \
+        ["pillar", "grid", "door_wall", "wall_west", "box", "?"]
+
+
 def test_dwa_reaches_fresh_routes_and_the_tally_is_whole():
     r = fresh_routes("dwa", routes=4, envs=4, seed=3)
     assert r.success + r.timeout + r.collision == 4
@@ -53,6 +77,7 @@ def test_the_table_gives_each_rate_over_dwas():
     table = format_routes(rows)
     assert "| proposed (p) | 10 | 60.0 % | 30.0 % | 10.0 % | 20.0 s | 0.75x |" in table
     assert "| dwa | 10 | 80.0 % | 20.0 % | 0.0 % | 18.0 s | 1.00x |" in table
+    assert "collisions of dwa, by what was hit: none" in table
 
 
 def test_the_cli_prints_both_and_writes_json(tmp_path):

@@ -18,7 +18,9 @@ about sqrt(p (1 - p) / N) (4 points at p = 0.7, N = 150).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import re
+from collections import Counter
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
@@ -46,6 +48,7 @@ class RouteResult:
     collision: int
     success_time_s: float  # [s] mean time of the successful routes (nan: none)
     policy: str | None = None  # the policy directory (proposed)
+    hits: dict[str, int] = field(default_factory=dict)  # collisions by the kind of object hit
 
     @property
     def rate(self) -> float:
@@ -88,6 +91,7 @@ def fresh_routes(method: str, routes: int = 150, seed: int = 7, envs: int = 16, 
     quota = routes // envs + (np.arange(envs) < routes % envs)  # q_i: env i's first q_i routes count
     done = np.zeros(envs, dtype=int)
     tally = dict.fromkeys(OUTCOMES, 0)
+    hits: Counter = Counter()
     times: list[float] = []
     obs, _ = env.reset()
     idx = np.arange(envs)
@@ -108,13 +112,20 @@ def fresh_routes(method: str, routes: int = 150, seed: int = 7, envs: int = 16, 
             done[i] += 1
             outcome = "success" if info["is_success"][i] else "collision" if info["collision"][i] else "timeout"
             tally[outcome] += 1
+            if outcome == "collision":
+                hits[object_kind(info["hit"][i])] += 1
             if outcome == "success":
                 times.append((steps[i] + 1) * env.cfg.dt)
             bar.update(1)
             bar.set_postfix(success=f"{tally['success'] / done.sum():.2f}")
     bar.close()
     return RouteResult(method, routes, tally["success"], tally["timeout"], tally["collision"],
-                       float(np.mean(times)) if times else float("nan"), policy)
+                       float(np.mean(times)) if times else float("nan"), policy, dict(hits.most_common()))
+
+
+def object_kind(name: str) -> str:
+    """An obstacle's kind from its scenario name: the name without its index (pillar_12 -> pillar)."""
+    return re.sub(r"[_\d]+$", "", name) or name
 
 
 def format_routes(results: list[RouteResult]) -> str:
@@ -127,4 +138,8 @@ def format_routes(results: list[RouteResult]) -> str:
         ratio = r.rate / peer.rate if peer.rate > 0 else float("nan")
         name = r.method if r.policy is None else f"{r.method} ({r.policy})"
         rows.append(f"| {name} | {r.routes} | " + " | ".join(pct) + f" | {r.success_time_s:.1f} s | {ratio:.2f}x |")
+    rows.append("")
+    for r in results:
+        rows.append(f"collisions of {r.method}, by what was hit: "
+                    + (", ".join(f"{k} {v}" for k, v in r.hits.items()) or "none"))
     return "\n".join(rows)

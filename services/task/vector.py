@@ -18,7 +18,8 @@ R_progress is the distance left along the path,
 
 so the reward pays progress along the route; success is the final goal within 0.2 m.
 
-``info["struck"]`` marks collisions that were a mover's doing; ``info["movers"]`` (N, 4, 5)
+``info["struck"]`` marks collisions that were a mover's doing, ``info["hit"]`` names what
+each collided robot touches; ``info["movers"]`` (N, 4, 5)
 holds the nearest movers' relative positions and velocities in the body frame (privileged:
 :meth:`services.sim.fast.FastWorld.movers_state`), and :meth:`FastVecNav.movers` the same
 for the observation returned (a critic may train with it; no actor may act on it).
@@ -279,6 +280,13 @@ class FastVecNav(VectorEnv):
         """(N, 4, 5) the nearest movers relative to each robot now (privileged, see the module)."""
         return self.world.movers_state()
 
+    def _hits(self, collision: np.ndarray) -> np.ndarray:
+        """(N,) the name of what each collided robot touches ("" where none collided; read before the reset)."""
+        hit = np.full(self.n, "", dtype=object)
+        for i in np.flatnonzero(collision):
+            hit[i] = self.world.collision_name(int(i)) or "?"
+        return hit
+
     def step(self, action: np.ndarray):
         """-> obs (N, obs_dim), reward (N,), terminated (N,), truncated (N,), info (dict of (N, ...) arrays).
 
@@ -301,7 +309,8 @@ class FastVecNav(VectorEnv):
         info = {**terms, "is_success": success, "collision": collision,
                 "drag": np.sqrt(np.sum(self.world.drag**2, axis=1)), "mode": self.mapper.last_mode.copy(),
                 "twist": self.world.twist.copy(), "accel": self.world.accel.copy(), "final_obs": obs.copy(),
-                "route": route, "struck": self.world.struck.copy(), "movers": self.world.movers_state()}
+                "route": route, "struck": self.world.struck.copy(), "movers": self.world.movers_state(),
+                "hit": self._hits(collision)}
         done = terminated | truncated
         info["_final_obs"] = done
         if done.any():
