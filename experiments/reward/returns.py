@@ -26,12 +26,11 @@ import argparse
 import numpy as np
 import torch
 
-from services.common.robot import default_robot
 from services.fuzzy.controller import ControllerSettings
 from services.policy.networks import Policy
 from services.evaluate import DEFAULT_POLICY
 from services.task.observation import REWARDS, TaskConfig, policy_state
-from services.task.vector import FastVecNav, PoolConfig, layout_pool
+from services.policy.fresh_routes import route_env
 
 TERMS = ("progress", "safety", "stability", "yaw", "time", "terminal")
 
@@ -40,14 +39,9 @@ def collect(episodes: int, envs: int, seed: int, slow: float = 0.25, policy_dir:
     """Episodes of the shipped policy on fresh training-like routes: raw per-step sums.
     A share ``slow`` of the envs drive its actions at a quarter of their size, a dawdler
     whose routes time out."""
-    robot = default_robot()
     policy = Policy.load(policy_dir)
     task = policy_state(policy.meta, TaskConfig()).with_reward("paper")
-    routes = layout_pool(robot, PoolConfig(layouts=48, tasks_per_layout=6, dist_range=(3.0, 12.0), seed=seed + 1000,
-                                           structure=0.5))
-    pool = layout_pool(robot, PoolConfig(layouts=8, tasks_per_layout=2, seed=seed + 2000))
-    env = FastVecNav(envs, pool=pool, route_pool=routes, route_frac=1.0, route_steps=None, seed=seed, task_config=task,
-                     controller=ControllerSettings.with_dwell(policy.meta.get("min_dwell")))
+    env = route_env(envs, seed, task, ControllerSettings.with_dwell(policy.meta.get("min_dwell")))
     obs, _ = env.reset()
     raw = {k: np.zeros(envs) for k in ("dd", "deficit", "acc2", "wz", "steps")}
     out: list[dict] = []
