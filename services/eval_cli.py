@@ -27,7 +27,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", default="all", help="S1, S2, S3, all, or a scenario YAML path")
     p.add_argument("--trials", type=int, default=None, help="tasks per scenario (default: all)")
     p.add_argument("--seed", type=SEED, default=0)
-    p.add_argument("--backend", choices=("pybullet", "fast"), default="pybullet")
+    p.add_argument("--backend", choices=("pybullet", "fast"), default=None,
+                   help="the simulator (default pybullet; --fresh-routes: fast only)")
     p.add_argument("--policy", default=None, help="policy directory for 'proposed' (default: the shipped one)")
     p.add_argument("--json", metavar="OUT", default=None, help="write the results as JSON")
     p.add_argument("--plots", metavar="DIR", default=None, help="trajectory and comparison plots")
@@ -114,6 +115,10 @@ def run(args: argparse.Namespace) -> int:
     from services.policy.networks import PolicyError  # torch: not loaded to build the CLI's parser
 
     if args.fresh_routes is not None:
+        if args.backend not in (None, "fast"):
+            print(f"error: --fresh-routes drives the fast backend (the training env), not --backend {args.backend}",
+                  file=sys.stderr)
+            return 2
         return run_fresh_routes(args)
 
     if args.trials is not None and args.trials <= 0:
@@ -125,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    cfg = EvalConfig(backend=args.backend)
+    cfg = EvalConfig(backend=args.backend or "pybullet")
     if args.policy:
         cfg.policy = args.policy
     if args.dock is not None:

@@ -10,7 +10,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from services.policy.fresh_routes import RouteResult, format_routes, fresh_routes, object_kind
+import numpy as np
+
+from services.fuzzy.controller import ControllerSettings
+from services.policy.fresh_routes import RouteResult, format_routes, fresh_routes, object_kind, paired, route_env
 from services.policy.networks import Actor, Policy
 from services.task.observation import TaskConfig, obs_dim
 
@@ -92,3 +95,43 @@ def test_the_cli_prints_both_and_writes_json(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--fresh-routes", "2",
                           "--policy", str(tmp_path / "none")], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and bad.stderr.startswith("error: ")
+
+
+def route_goals(actions: float, steps: int) -> list[list[tuple[float, float]]]:
+    """Each env's route goals, in order, while a constant action drives it ``steps`` steps."""
+    env = route_env(3, 3, TaskConfig(), ControllerSettings())
+    env.pair_draws(3)
+    env.reset()
+    goals = [[tuple(env.final_goal[i].round(6))] for i in range(3)]
+    act = np.zeros((3, 3), np.float32)
+    act[:, 0] = actions
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(act)
+        for i in np.flatnonzero(term | trunc):
+            goals[i].append(tuple(env.final_goal[i].round(6)))
+    return goals
+
+
+def test_with_paired_draws_every_driver_gets_the_same_routes():
+    """Full ahead crashes and starts new routes early, standing still times out: env i's
+    j-th route is the same either way, and the envs' streams differ."""
+    crash, still = route_goals(1.0, 400), route_goals(0.0, 400)
+    assert sum(map(len, crash)) > sum(map(len, still))  # the crashing driver got further down its streams
+    for a, b in zip(crash, still):
+        assert a[:len(b)] == b
+    assert len({g[0] for g in crash}) == 3
+
+
+def test_the_paired_count_is_route_by_route():
+    a = RouteResult("proposed", 4, 2, 1, 1, 20.0, "p", outcomes=["success", "timeout", "success", "collision"])
+    b = RouteResult("dwa", 4, 3, 1, 0, 18.0, outcomes=["success", "success", "timeout", "success"])
+    assert paired(a, b) == {"both": 1, "only_first": 1, "only_peer": 2, "neither": 0}
+    assert "route by route, proposed against dwa: both reach 1, only proposed 1, only dwa 2, neither 0" \
+        in format_routes([a, b])
+    assert paired(a, RouteResult("dwa", 3, 3, 0, 0, 18.0, outcomes=["success"] * 3)) is None
+
+
+def test_fresh_routes_refuse_another_backend(tmp_path):
+    bad = subprocess.run([sys.executable, "-m", "services.cli", "eval", "--fresh-routes", "2", "--backend", "pybullet"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and "--fresh-routes drives the fast backend" in bad.stderr

@@ -73,7 +73,8 @@ def plot(runs: dict[str, list[dict[str, np.ndarray]]], out: Path) -> None:
             continue
         for ax, key in zip(axes, ("return", "success", "q")):
             ys = np.stack([smooth(m[key][:n], 50) if key != "q" else m[key][:n] for m in ms])
-            ep = np.arange(1, n + 1)
+            seen = ~np.isnan(ys).all(axis=0)  # Q is NaN before the first update: no point there
+            ep, ys = np.arange(1, n + 1)[seen], ys[:, seen]
             ax.plot(ep, np.nanmean(ys, 0), label=variant, lw=2)
             ax.fill_between(ep, np.nanmin(ys, 0), np.nanmax(ys, 0), alpha=0.2)
     for ax, title in zip(axes, ("episode return (50-ep avg)", "success rate (50-ep avg)", "Q estimate")):

@@ -9,9 +9,12 @@ seed and seed + 1 (``services.policy.train``), so for seeds below 999 no floor i
 
 Each of the E vectorised envs drives a fixed quota of routes, its first q_i episodes
 (sum q_i = N), so the tally is not biased towards short episodes the way "the first N
-to finish" would be. The envs share one random stream, so two drivers see routes from
-the same distribution, not the same N routes: the spread of a rate p over N routes is
-about sqrt(p (1 - p) / N) (4 points at p = 0.7, N = 150).
+to finish" would be. Each env draws its routes from a stream of its own
+(:meth:`FastVecNav.pair_draws`), so every driver gets the same N routes (floor, start,
+goal; the movers react to whoever drives) and the table compares them route by route:
+routes both reach, routes only one reaches. The spread of one rate p over N routes is
+about sqrt(p (1 - p) / N) (4 points at p = 0.7, N = 150); a paired difference is
+tighter, its routes' share of disagreements is what varies.
 
     swervenav eval --fresh-routes 150 [--policy DIR] [--seed 7]
 """
@@ -49,6 +52,7 @@ class RouteResult:
     success_time_s: float  # [s] mean time of the successful routes (nan: none)
     policy: str | None = None  # the policy directory (proposed)
     hits: dict[str, int] = field(default_factory=dict)  # collisions by the kind of object hit
+    outcomes: list[str] = field(default_factory=list)  # each route's outcome, env by env (the same routes per seed)
 
     @property
     def rate(self) -> float:
@@ -87,12 +91,14 @@ def fresh_routes(method: str, routes: int = 150, seed: int = 7, envs: int = 16, 
         raise ValueError(f"method must be proposed or dwa, got {method!r}")
     envs = min(envs, routes)
     env = route_env(envs, seed, task, controller)
+    env.pair_draws(seed)  # env i's j-th route is the same for every driver
     demo = PlannerDemo("dwa", env.robot, envs) if pol is None else None
     quota = routes // envs + (np.arange(envs) < routes % envs)  # q_i: env i's first q_i routes count
     done = np.zeros(envs, dtype=int)
     tally = dict.fromkeys(OUTCOMES, 0)
     hits: Counter = Counter()
     times: list[float] = []
+    per_env: list[list[str]] = [[] for _ in range(envs)]
     obs, _ = env.reset()
     idx = np.arange(envs)
     bar = tqdm(total=routes, desc=f"fresh routes ({method})", unit="route", disable=not progress, dynamic_ncols=True)
@@ -112,6 +118,7 @@ def fresh_routes(method: str, routes: int = 150, seed: int = 7, envs: int = 16, 
             done[i] += 1
             outcome = "success" if info["is_success"][i] else "collision" if info["collision"][i] else "timeout"
             tally[outcome] += 1
+            per_env[i].append(outcome)
             if outcome == "collision":
                 hits[object_kind(info["hit"][i])] += 1
             if outcome == "success":
@@ -120,7 +127,8 @@ def fresh_routes(method: str, routes: int = 150, seed: int = 7, envs: int = 16, 
             bar.set_postfix(success=f"{tally['success'] / done.sum():.2f}")
     bar.close()
     return RouteResult(method, routes, tally["success"], tally["timeout"], tally["collision"],
-                       float(np.mean(times)) if times else float("nan"), policy, dict(hits.most_common()))
+                       float(np.mean(times)) if times else float("nan"), policy, dict(hits.most_common()),
+                       [o for env_outcomes in per_env for o in env_outcomes])
 
 
 def object_kind(name: str) -> str:
@@ -142,4 +150,20 @@ def format_routes(results: list[RouteResult]) -> str:
     for r in results:
         rows.append(f"collisions of {r.method}, by what was hit: "
                     + (", ".join(f"{k} {v}" for k, v in r.hits.items()) or "none"))
+    for r in results[:-1]:
+        if (pair := paired(r, peer)) is not None:
+            rows.append(f"route by route, {r.method} against {peer.method}: both reach {pair['both']}, only "
+                        f"{r.method} {pair['only_first']}, only {peer.method} {pair['only_peer']}, "
+                        f"neither {pair['neither']}")
     return "\n".join(rows)
+
+
+def paired(a: RouteResult, b: RouteResult) -> dict[str, int] | None:
+    """Route by route: how many routes both drivers reach, only ``a``, only ``b``, neither;
+    None when they did not drive the same routes (another count, or no outcomes kept)."""
+    if not a.outcomes or len(a.outcomes) != len(b.outcomes):
+        return None
+    x = np.array(a.outcomes) == "success"
+    y = np.array(b.outcomes) == "success"
+    return {"both": int((x & y).sum()), "only_first": int((x & ~y).sum()), "only_peer": int((~x & y).sum()),
+            "neither": int((~x & ~y).sum())}

@@ -39,6 +39,7 @@ Every hyperparameter lives in :class:`SACConfig` with the method's defaults.
 from __future__ import annotations
 
 import copy
+from collections import deque
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -128,6 +129,37 @@ class NStep:
         self.count[slide] -= 1
         self.count[ended] = 0
         return env, out
+
+
+class FailureTrace:
+    """The last ``window`` transitions of every env's episode, handed over when it ends in a collision.
+
+    Collisions are rare in the replay (about 0.2 % of an RLPD run's agent transitions),
+    and the critics under-fit them: on the transitions that end in one (target -10) a
+    95-minute run's Q is -3.6, on those that end in arrival (+10) 8.7. The transitions
+    of the ``window`` steps before each collision go to a failure replay as well, from
+    which a fixed share of every batch is drawn (``fail_share``); each keeps its own
+    n-step target, so only how often the critics see them changes.
+    """
+
+    def __init__(self, envs: int, window: int):
+        if window < 1:
+            raise ValueError(f"a failure trace needs a window >= 1, got {window}")
+        self.window = window
+        self.rows: list[deque] = [deque(maxlen=window) for _ in range(envs)]
+
+    def add(self, env: np.ndarray, rows: tuple[np.ndarray, ...]) -> None:
+        """The transitions an n-step step emitted (:meth:`NStep.step_by_env`), by env."""
+        for j, i in enumerate(env):
+            self.rows[i].append(tuple(r[j] for r in rows))
+
+    def end(self, ended: np.ndarray, collided: np.ndarray) -> tuple[np.ndarray, ...] | None:
+        """Episodes ``ended`` (N,) finished, ``collided`` (N,) of them in a collision: the
+        collided ones' traces as transitions (or None), every ended trace cleared."""
+        out = [row for i in np.flatnonzero(ended & collided) for row in self.rows[i]]
+        for i in np.flatnonzero(ended):
+            self.rows[i].clear()
+        return tuple(np.stack(col) for col in zip(*out)) if out else None
 
 
 class ReplayBuffer:

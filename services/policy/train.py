@@ -45,7 +45,7 @@ from services.planner.follower import LOOKAHEAD
 from services.policy.demo import DEMONSTRATORS, PlannerDemo
 from services.policy.networks import MODES as N_MODES
 from services.policy.networks import SIGMA_MIN, Policy, PolicyError, mode_clip_np, mode_cones
-from services.policy.sac import SAC, NStep, ReplayBuffer, SACConfig, soft_update
+from services.policy.sac import SAC, FailureTrace, NStep, ReplayBuffer, SACConfig, soft_update
 from services.sim.rosmap import load_site
 from services.task.vector import FastVecNav, PoolConfig, layout_pool, site_pool
 from services.task.observation import REWARDS, TaskConfig
@@ -99,6 +99,8 @@ class TrainConfig:
     demo_until: float = 0.4  # ... until this fraction of the episodes; their episodes are logged apart
     demonstrator: str = "heuristic"  # heuristic (straight at the goal, plus warmup_noise) or dwa (the evaluation's DWA)
     demo_share: float = 0.0  # RLPD: share of every batch drawn from the demonstrator's own replay (0: one replay)
+    fail_share: float = 0.0  # share of every batch drawn from the steps before the agent's collisions (0: off)
+    fail_window: int = 20  # ... the last this many transitions of each episode that ends in a collision
     curriculum: bool = True  # start with near goals, move them out as the success rate rises
     curriculum_start: float = 0.8  # [m] farthest goal at level 0
     curriculum_success: float = 0.7  # success rate (last 50 episodes) that raises the level
@@ -138,13 +140,13 @@ class TrainConfig:
                 return f"{label(name)} must be a finite number, got {value}"
         checks = [(name, getattr(self, name) >= 1, ">= 1") for name in (
             "episodes", "envs", "updates_per_step", "learning_starts", "max_steps", "layouts", "tasks_per_layout",
-            "checkpoint_every", "threads")]
+            "checkpoint_every", "threads", "fail_window")]
         checks += [(name, getattr(self, name) >= 0, ">= 0") for name in (
             "route_steps", "critic_warmup", "bc_steps", "demo_envs", "warmup_hold", "max_updates", "time_limit_min", "time_penalty",
             "realise_weight", "prior_weight", "warmup_noise")]
         checks += [(name, 0.0 <= getattr(self, name) <= 1.0, "a share in [0, 1]") for name in (
             "route_frac", "structure", "difficulty", "demo_until")]
-        checks += [("demo_share", 0.0 <= self.demo_share < 1.0, "a share in [0, 1)")]
+        checks += [(name, 0.0 <= getattr(self, name) < 1.0, "a share in [0, 1)") for name in ("demo_share", "fail_share")]
         checks += [(name, getattr(self, name) is None or getattr(self, name) >= 0, ">= 0 (or null)")
                    for name in ("yaw_weight", "min_dwell")]
         shaped = self.time_penalty or self.yaw_weight is not None  # realise_weight prices the modes, in either reward
@@ -176,6 +178,9 @@ class TrainConfig:
         if self.demo_share > 0 and not 0 < self.demo_envs < self.envs:
             return (f"{label('demo_share')} needs demonstrator envs: {label('demo_envs')} in [1, "
                     f"{label('envs')} - 1], got {self.demo_envs} of {self.envs}")
+        if self.demo_share + self.fail_share >= 1.0:
+            return (f"{label('demo_share')} + {label('fail_share')} must leave the agent's replay a share of "
+                    f"every batch, got {self.demo_share:g} + {self.fail_share:g}")
         if self.demo_share > 0 and self.warmup == "demo":
             return (f"{label('demo_share')} keeps the demonstrator's data apart, so the warm-up must be the "
                     f"agent's own: {label('warmup')} random or policy, not demo")
@@ -279,6 +284,9 @@ class Trainer:
         # RLPD: the demonstrator's transitions in a replay of their own, a fixed share of every batch
         self.demo_buffer = ReplayBuffer(self.env.obs_dim, self.act_width, cfg.sac.buffer_size, cfg.sac.gamma) \
             if cfg.demo_share > 0 else None
+        # the agent's transitions before each of its collisions, a fixed share of every batch (FailureTrace)
+        self.fail_buffer = ReplayBuffer(self.env.obs_dim, self.act_width, cfg.sac.buffer_size, cfg.sac.gamma) \
+            if cfg.fail_share > 0 else None
         self.planner_demo = PlannerDemo(cfg.demonstrator, self.env.robot, cfg.envs) \
             if cfg.demonstrator != "heuristic" else None
         self.gen = torch.Generator().manual_seed(cfg.seed)
@@ -335,7 +343,9 @@ class Trainer:
         prior = self.agent.prior.state_dict() if self.agent.prior is not None else None
         with atomic.atomic_path(self.out / "checkpoint.pt") as tmp:  # a Ctrl-C never leaves half a file
             demo = self.demo_buffer.state_dict() if self.demo_buffer is not None else None
+            fail = self.fail_buffer.state_dict() if self.fail_buffer is not None else None
             torch.save({"agent": self.agent.state_dict(), "buffer": self.buffer.state_dict(), "demo_buffer": demo,
+                        "fail_buffer": fail,
                         "episode": self.episode,
                         "env_steps": self.env_steps, "wall": self._wall(), "level": self.level, "prior": prior}, tmp)
         self.policy().save(self.out)
@@ -349,6 +359,8 @@ class Trainer:
         self.buffer.load_state_dict(d["buffer"])
         if self.demo_buffer is not None and d.get("demo_buffer") is not None:
             self.demo_buffer.load_state_dict(d["demo_buffer"])
+        if self.fail_buffer is not None and d.get("fail_buffer") is not None:  # (switched on by a resume: empty)
+            self.fail_buffer.load_state_dict(d["fail_buffer"])
         self.episode, self.env_steps, self.wall0 = int(d["episode"]), int(d["env_steps"]), float(d["wall"])
         self.level = float(d.get("level", 1.0))
         if d.get("prior") is not None:
@@ -384,6 +396,7 @@ class Trainer:
         self._apply_level()
         obs, _ = self.env.reset()
         nstep = NStep(n, self.env.obs_dim, self.act_width, cfg.sac.n_step, cfg.sac.gamma)  # this run's open windows
+        trace = FailureTrace(n, cfg.fail_window) if self.fail_buffer is not None else None
         steps0 = self.env_steps
         interrupted = False
 
@@ -427,12 +440,15 @@ class Trainer:
                 done = term | trunc
                 real_next = np.where(done[:, None], info["final_obs"], next_obs)
                 env_of, rows = nstep.step_by_env(obs, act, rew, real_next, term, trunc)
-                if self.demo_buffer is None:
-                    self.buffer.add(*rows)
-                else:  # who drove each transition's episode decides its replay
-                    by_demo = ep_demo[env_of]
+                by_demo = ep_demo[env_of] if self.demo_buffer is not None else np.zeros(len(env_of), dtype=bool)
+                if by_demo.any():  # who drove each transition's episode decides its replay
                     self.demo_buffer.add(*(r[by_demo] for r in rows))
-                    self.buffer.add(*(r[~by_demo] for r in rows))
+                self.buffer.add(*(r[~by_demo] for r in rows))
+                if trace is not None:  # the agent's own collisions only (ep_demo: who drove the ended episode)
+                    trace.add(env_of[~by_demo], tuple(r[~by_demo] for r in rows))
+                    failed = trace.end(done, info["collision"] & ~ep_demo)
+                    if failed is not None:
+                        self.fail_buffer.add(*failed)
                 obs = next_obs
                 self.env_steps += n
                 ep_ret += rew
@@ -516,13 +532,17 @@ class Trainer:
 
     def _sample(self) -> tuple[torch.Tensor, ...]:
         """A batch: uniform over the replay, or with ``demo_share`` rho, round(rho B) of its
-        B transitions from the demonstrator's replay and the rest from the agent's (RLPD)."""
+        B transitions from the demonstrator's replay (RLPD), with ``fail_share`` phi round(phi B)
+        from the failure replay (once it holds B transitions), and the rest from the agent's."""
         b = self.cfg.sac.batch_size
-        if self.demo_buffer is None:
+        if self.demo_buffer is None and self.fail_buffer is None:
             return self.buffer.sample(b, self.gen)
-        k = int(round(self.cfg.demo_share * b))
-        demo, own = self.demo_buffer.sample(k, self.gen), self.buffer.sample(b - k, self.gen)
-        return tuple(torch.cat(pair) for pair in zip(demo, own))
+        parts = []
+        for buf, share in ((self.demo_buffer, self.cfg.demo_share), (self.fail_buffer, self.cfg.fail_share)):
+            if buf is not None and len(buf) >= b:  # (the demo replay holds B before the first update)
+                parts.append(buf.sample(int(round(share * b)), self.gen))
+        parts.append(self.buffer.sample(b - sum(len(p[2]) for p in parts), self.gen))
+        return tuple(torch.cat(cols) for cols in zip(*parts))
 
     def _demo(self, obs: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """The demonstrator's actions (len(idx), act_dim) in envs ``idx``: the heuristic's, with

@@ -160,21 +160,34 @@ class FastVecNav(VectorEnv):
         self.d = np.zeros(n)
         self._beams: tuple[np.ndarray, np.ndarray] | None = None  # the LiDAR's beams in the body frame (local_context)
         self.goal_range: tuple[float, float] | None = None  # curriculum: near goals around the start
+        self.env_random: list[np.random.Generator] | None = None  # paired draws: env i's episodes (pair_draws)
         self._reset_idx(np.arange(n), rebuild=bool(self.route_pool))  # a route installs its own layout
 
     @property
     def is_route(self) -> np.ndarray:
         return np.array([f is not None for f in self.follower])
 
+    def pair_draws(self, seed: int) -> None:
+        """From the next reset on, env i draws its episodes from a stream of its own,
+        ``default_rng([seed, i])``: its j-th episode is then the same whoever drives (the
+        driver changes only when each episode ends), so two drivers can be compared route by
+        route. The default, one shared stream, serves training."""
+        self.env_random = [np.random.default_rng([seed, i]) for i in range(self.n)]
+
+    def _rng(self, i: int) -> np.random.Generator:
+        """The stream env i's episode draws come from."""
+        return self.np_random if self.env_random is None else self.env_random[i]
+
     def _route(self, i: int) -> tuple[Scenario, np.ndarray] | None:
         """A route episode for env i (a planned pool task), or None if this reset is a point goal."""
         self.follower[i] = None
         self.routes.clear(i)
-        if not self.route_pool or self.np_random.random() >= self.route_frac:
+        rng = self._rng(i)
+        if not self.route_pool or rng.random() >= self.route_frac:
             return None
-        k = int(self.np_random.integers(len(self.route_pool)))
+        k = int(rng.integers(len(self.route_pool)))
         scn = self.route_pool[k]
-        t = int(self.np_random.integers(len(scn.tasks)))
+        t = int(rng.integers(len(scn.tasks)))
         task = scn.tasks[t]
         if (k, t) not in self._paths:  # A* on a static floor between fixed ends: plan each pool task once
             gp = self._planners.get(k) or self._planners.setdefault(k, GlobalPlanner(scn, self.robot))
@@ -199,11 +212,12 @@ class FastVecNav(VectorEnv):
                 scn, starts[k] = route
                 self.goal[i] = self.final_goal[i] = self.follower[i].points[-1]
             else:
-                scn = self.pool[int(self.np_random.integers(len(self.pool)))]
-                task = scn.tasks[int(self.np_random.integers(len(scn.tasks)))]
+                rng = self._rng(int(i))
+                scn = self.pool[int(rng.integers(len(self.pool)))]
+                task = scn.tasks[int(rng.integers(len(scn.tasks)))]
                 starts[k], self.goal[i] = task.start, task.goal
                 if self.goal_range is not None:
-                    self.goal[i] = self._near_goal(scn, np.asarray(task.start[:2]), np.asarray(task.goal))
+                    self.goal[i] = self._near_goal(scn, np.asarray(task.start[:2]), np.asarray(task.goal), rng)
                 self.final_goal[i] = self.goal[i]
                 self.limit[i] = self.cfg.max_steps
             if rebuild:
@@ -215,12 +229,13 @@ class FastVecNav(VectorEnv):
         self.steps[idx] = 0
         self.d[idx] = self._targets()[1][idx]
 
-    def _near_goal(self, scn: Scenario, start: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    def _near_goal(self, scn: Scenario, start: np.ndarray, fallback: np.ndarray,
+                   rng: np.random.Generator) -> np.ndarray:
         """A free goal at a distance in ``goal_range`` from ``start`` with a clear straight line."""
         lo, hi = self.goal_range
         clear = self.robot.footprint_width / 2 + 0.1
         for _ in range(12):
-            r, phi = self.np_random.uniform(lo, hi), self.np_random.uniform(-np.pi, np.pi)
+            r, phi = rng.uniform(lo, hi), rng.uniform(-np.pi, np.pi)
             g = start + r * np.array([np.cos(phi), np.sin(phi)])
             line = start + np.linspace(0.0, 1.0, 8)[:, None] * (g - start)
             if np.all(distance_field(scn, line) > clear):
