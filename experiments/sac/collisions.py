@@ -15,12 +15,12 @@ successful episodes.
 from __future__ import annotations
 
 import argparse
-import json
 from collections import Counter, deque
 
 import numpy as np
 import torch
 
+from experiments.sac import critic_fit
 from services.fuzzy.controller import ControllerSettings
 from services.policy.fresh_routes import object_kind, route_env
 from services.policy.networks import Critic, Policy
@@ -30,24 +30,17 @@ from services.task.observation import TaskConfig, policy_state
 HISTORY = 30  # steps kept per env
 
 
-def critics(run: str, obs_dim: int) -> list[Critic]:
-    """The run's two critics (eval mode: no dropout)."""
-    cfg = json.load(open(f"{run}/config.json"))["sac"]
-    state = torch.load(f"{run}/checkpoint.pt", weights_only=False)["agent"]
-    out = []
-    for name in ("q1", "q2"):
-        q = Critic(obs_dim, 3, cfg["critic_hidden"], cfg.get("critic_layers", 2), cfg["critic_layernorm"],
-                   cfg["critic_dropout"])
-        q.load_state_dict(state[name])
-        out.append(q.eval())
-    return out
+def critics(run: str) -> tuple[Critic, Critic]:
+    """The run's two critics, from its checkpoint (eval mode: no dropout)."""
+    sac = critic_fit.load(run)[0]
+    return sac.q1.eval(), sac.q2.eval()
 
 
 def drive(run: str, routes: int) -> list[dict]:
     """Each route's outcome, what it hit, and its last HISTORY steps."""
     pol = Policy.load(run)
     env = route_env(16, 7, policy_state(pol.meta, TaskConfig()), ControllerSettings.with_dwell(pol.meta.get("min_dwell")))
-    q1, q2 = critics(run, env.obs_dim)
+    q1, q2 = critics(run)
     lim = env.robot.limits
     obs, _ = env.reset()
     hist = [deque(maxlen=HISTORY) for _ in range(env.n)]

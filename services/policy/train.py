@@ -359,7 +359,7 @@ class Trainer:
         self.buffer.load_state_dict(d["buffer"])
         if self.demo_buffer is not None and d.get("demo_buffer") is not None:
             self.demo_buffer.load_state_dict(d["demo_buffer"])
-        if self.fail_buffer is not None and d.get("fail_buffer") is not None:  # (switched on by a resume: empty)
+        if self.fail_buffer is not None and d.get("fail_buffer") is not None:  # (an older checkpoint: empty)
             self.fail_buffer.load_state_dict(d["fail_buffer"])
         self.episode, self.env_steps, self.wall0 = int(d["episode"]), int(d["env_steps"]), float(d["wall"])
         self.level = float(d.get("level", 1.0))
@@ -537,11 +537,13 @@ class Trainer:
         b = self.cfg.sac.batch_size
         if self.demo_buffer is None and self.fail_buffer is None:
             return self.buffer.sample(b, self.gen)
-        parts = []
+        parts, own = [], b
         for buf, share in ((self.demo_buffer, self.cfg.demo_share), (self.fail_buffer, self.cfg.fail_share)):
             if buf is not None and len(buf) >= b:  # (the demo replay holds B before the first update)
-                parts.append(buf.sample(int(round(share * b)), self.gen))
-        parts.append(self.buffer.sample(b - sum(len(p[2]) for p in parts), self.gen))
+                k = int(round(share * b))
+                parts.append(buf.sample(k, self.gen))
+                own -= k
+        parts.append(self.buffer.sample(own, self.gen))
         return tuple(torch.cat(cols) for cols in zip(*parts))
 
     def _demo(self, obs: np.ndarray, idx: np.ndarray) -> np.ndarray:
